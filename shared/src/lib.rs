@@ -1,0 +1,18 @@
+//! fetalfarm's core: the lumped model of the human fetal circulation and the methods that
+//! calibrate its 72 parameters. Knows nothing of networks or databases.
+//!
+//! Units everywhere: mmHg, ml, s (flows in ml/s).
+
+pub mod error;
+pub mod fastmath;
+pub mod lanes;
+pub mod model;
+pub mod observation;
+pub mod params;
+pub mod tracings;
+
+pub use error::{ConfigError, ParamError};
+pub use model::{Diverged, Integrator, Model, Record, SimConfig, Simulator};
+pub use observation::ObservationSet;
+pub use params::{NAMES as PARAM_NAMES, NUM_PARAMS, ParameterSet};
+pub use tracings::{NUM_TRACINGS, TRACING_NAMES, Tracings, pulsatility_index};

@@ -1,0 +1,1047 @@
+//! The closed-loop lumped model of the fetal circulation (MODEL.md §2–4, the paper's
+//! appendix D1–D29 and A1–A30) and its explicit integrators.
+//!
+//! The hot loop works on a fixed-size state array, with every parameter turned into the
+//! reciprocal it multiplies by, and the two activation functions tabulated once per cycle
+//! phase: a step does no allocation, no division by a parameter and no transcendental call
+//! except the foramen-ovale power law and three square roots.
+
+use crate::error::ConfigError;
+use crate::lanes::{LANES, Lanes, Real};
+use crate::params::{ParameterSet, p};
+use crate::tracings::{NUM_OUTPUTS, NUM_STATES, NUM_TRACINGS, TRACING_NAMES, Tracings, tr};
+
+/// Cardiac cycle, s.
+pub const T_C: f64 = 0.43;
+/// Ventricular systole, s.
+pub const T_S: f64 = 0.22;
+/// Atrial systole, s.
+pub const T_SA: f64 = 0.13;
+/// Atrial contraction starts this long before the ventricular one, s.
+pub const TAU: f64 = 0.1;
+/// Exponent of both activation functions.
+pub const ALPHA: f64 = 0.3;
+/// The paper's integration step, s.
+pub const DEFAULT_DT: f64 = 4e-4;
+/// Cycles simulated before the recorded one is taken to be periodic.
+pub const DEFAULT_CYCLES: u32 = 20;
+
+/// A differential state vector (D1–D29 order).
+pub type State = [f64; NUM_STATES];
+/// The algebraic outputs (A1–A30 order).
+pub type Outputs = [f64; NUM_OUTPUTS];
+
+/// Ventricular activation A(t) (MODEL.md §2); `t = 0` is the onset of ventricular systole.
+pub fn ventricular_activation(t: f64) -> f64 {
+    let tp = t.rem_euclid(T_C);
+    if tp < T_S {
+        (0.5 * (1.0 - (2.0 * std::f64::consts::PI * tp / T_S).cos())).powf(ALPHA)
+    } else {
+        0.0
+    }
+}
+
+/// Atrial activation A_a(t): the same shape over `T_SA`, starting `TAU` before systole.
+pub fn atrial_activation(t: f64) -> f64 {
+    let s = (t + TAU).rem_euclid(T_C);
+    if s < T_SA {
+        (0.5 * (1.0 - (2.0 * std::f64::consts::PI * s / T_SA).cos())).powf(ALPHA)
+    } else {
+        0.0
+    }
+}
+
+/// The fixed initial state (MODEL.md §4), the same for every parameter set.
+pub fn initial_state() -> State {
+    let mut x = [0.0; NUM_STATES];
+    let pressures = [
+        (tr::p_AA, 44.4),
+        (tr::p_AO1, 43.1),
+        (tr::p_AO2, 41.4),
+        (tr::p_AO3, 40.8),
+        (tr::p_AO4, 40.3),
+        (tr::p_PA1, 44.0),
+        (tr::p_PA2, 43.1),
+        (tr::p_LUNG, 11.0),
+        (tr::p_CA, 42.1),
+        (tr::p_BR, 32.4),
+        (tr::p_SVC, 4.7),
+        (tr::p_UB, 19.3),
+        (tr::p_HE, 5.1),
+        (tr::p_INTE, 11.1),
+        (tr::p_VRE, 32.1),
+        (tr::p_IVC, 4.3),
+        (tr::p_PLAC, 22.4),
+        (tr::p_UV, 6.7),
+        (tr::p_LEG, 10.2),
+    ];
+    for (i, v) in pressures {
+        x[i] = v;
+    }
+    x[tr::V_LV] = 8.0;
+    x[tr::V_RV] = 8.0;
+    x[tr::V_LA] = 3.0;
+    x[tr::V_RA] = 3.0;
+    x
+}
+
+/// The 19 vascular compartments: (pressure state, its compliance parameter).
+pub const COMPARTMENTS: [(usize, usize); 19] = [
+    (tr::p_AO1, p::C_AO1),
+    (tr::p_AO2, p::C_AO2),
+    (tr::p_AO3, p::C_AO3),
+    (tr::p_AO4, p::C_AO4),
+    (tr::p_PA2, p::C_PA2),
+    (tr::p_LUNG, p::C_LUNG),
+    (tr::p_BR, p::C_BR),
+    (tr::p_SVC, p::C_SVC),
+    (tr::p_UB, p::C_UB),
+    (tr::p_IVC, p::C_IVC),
+    (tr::p_HE, p::C_HE),
+    (tr::p_INTE, p::C_INTE),
+    (tr::p_VRE, p::C_VRE),
+    (tr::p_PLAC, p::C_PLAC),
+    (tr::p_LEG, p::C_LEG),
+    (tr::p_UV, p::C_UV),
+    (tr::p_CA, p::C_CA),
+    (tr::p_AA, p::C_AA),
+    (tr::p_PA1, p::C_PA1),
+];
+
+/// Total blood volume Σ C_i·p_i + V_LV + V_LA + V_RV + V_RA, ml (MODEL.md §4).
+pub fn blood_volume(params: &ParameterSet, x: &State) -> f64 {
+    let vascular: f64 = COMPARTMENTS
+        .iter()
+        .map(|&(s, c)| params.get(c) * x[s])
+        .sum();
+    vascular + x[tr::V_LV] + x[tr::V_LA] + x[tr::V_RV] + x[tr::V_RA]
+}
+
+/// Explicit integrator of a step.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Integrator {
+    /// Explicit Euler (the paper's forward model).
+    #[default]
+    Euler,
+    /// Heun, the explicit trapezoidal rule (second order).
+    Heun,
+}
+
+/// Which cycles a run records.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Record {
+    /// Only the last cycle (the "recorded cycle").
+    #[default]
+    LastCycle,
+    /// Every cycle, from t = 0.
+    AllCycles,
+}
+
+/// Settings of a forward run.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SimConfig {
+    pub cycles: u32,
+    /// Step, s; must divide the cycle `T_C` into a whole number of steps.
+    pub dt: f64,
+    pub integrator: Integrator,
+    pub record: Record,
+}
+
+impl Default for SimConfig {
+    fn default() -> Self {
+        Self {
+            cycles: DEFAULT_CYCLES,
+            dt: DEFAULT_DT,
+            integrator: Integrator::Euler,
+            record: Record::LastCycle,
+        }
+    }
+}
+
+impl SimConfig {
+    /// Steps per cardiac cycle; errors when `dt` does not divide the cycle.
+    pub fn steps_per_cycle(&self) -> Result<usize, ConfigError> {
+        if !(self.dt.is_finite() && self.dt > 0.0 && self.dt <= 0.01) {
+            return Err(ConfigError::Dt(self.dt));
+        }
+        let n = T_C / self.dt;
+        let r = n.round();
+        if (n - r).abs() > 1e-6 * n {
+            return Err(ConfigError::DtNotDividingCycle(self.dt));
+        }
+        Ok(r as usize)
+    }
+
+    /// Checks the settings.
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        if self.cycles == 0 {
+            return Err(ConfigError::Cycles(self.cycles));
+        }
+        self.steps_per_cycle().map(|_| ())
+    }
+}
+
+/// A run that blew up: the typed outcome that replaces NaN tracings.
+#[derive(Debug, Clone, Copy, PartialEq, thiserror::Error)]
+#[error("the model diverged at step {step} (t = {time:.4} s): {variable} = {value}")]
+pub struct Diverged {
+    /// Index of the step whose result was out of bounds (0-based).
+    pub step: usize,
+    /// Time at the end of that step, s.
+    pub time: f64,
+    /// The first state found out of bounds.
+    pub variable: &'static str,
+    pub value: f64,
+}
+
+/// Sanity bounds of |state|: pressures (mmHg), flows (ml/s), volumes (ml). Beyond them a
+/// run is diverged: no fetal circulation reaches them.
+const BOUNDS: State = {
+    let mut b = [1e4; NUM_STATES]; // pressures, mmHg
+    let flows = [
+        tr::Q_AA,
+        tr::Q_AO12,
+        tr::Q_APOL,
+        tr::Q_ADUC,
+        tr::Q_MITR,
+        tr::Q_TRIC,
+    ];
+    let mut i = 0;
+    while i < flows.len() {
+        b[flows[i]] = 1e6;
+        i += 1;
+    }
+    b[tr::V_LV] = 1e4;
+    b[tr::V_LA] = 1e4;
+    b[tr::V_RV] = 1e4;
+    b[tr::V_RA] = 1e4;
+    b
+};
+
+/// A ventricle's coefficients (A25–A26 or A28–A29).
+#[derive(Debug, Clone, Copy)]
+struct Ventricle<R> {
+    u0: R,
+    e_dia: R,
+    e_sys: R,
+    rv: R,
+    rv2: R,
+    k: R,
+}
+
+impl<R: Real> Ventricle<R> {
+    /// Outflow and pressure: K·Q² + 2·R_v·Q = P* − p_art solved exactly (MODEL.md §3),
+    /// Q = 0 when P* ≤ p_art. Written without a branch: with d clamped at 0 the root is
+    /// exactly 0 and p_V exactly P*.
+    #[inline(always)]
+    fn outflow(&self, a: R, v: R, p_art: R) -> (R, R) {
+        let p_star = self.u0 * a + (self.e_dia + self.e_sys * a) * v;
+        let d = (p_star - p_art).max0();
+        // Cancellation-free root of K·Q² + 2·R_v·Q − d = 0.
+        let q = d / (self.rv + (self.rv2 + self.k * d).sqrt());
+        (q, p_star - self.rv * q)
+    }
+}
+
+/// The model for one parameter set and step `dt`: parameters turned into what the
+/// equations multiply by, with `dt` folded into the derivative coefficients so that
+/// [`Model::increment`] gives `dt·f(x)` at the cost of `f(x)`.
+#[derive(Debug, Clone)]
+pub struct Model<R = f64> {
+    dt: R,
+    // 1/C of the 19 vascular compartments.
+    ic_aa: R,
+    ic_ao1: R,
+    ic_ao2: R,
+    ic_ao3: R,
+    ic_ao4: R,
+    ic_pa1: R,
+    ic_pa2: R,
+    ic_lung: R,
+    ic_ca: R,
+    ic_br: R,
+    ic_ub: R,
+    ic_svc: R,
+    ic_ivc: R,
+    ic_he: R,
+    ic_inte: R,
+    ic_vre: R,
+    ic_plac: R,
+    ic_leg: R,
+    ic_uv: R,
+    // 1/L.
+    il_aa: R,
+    il_caro: R,
+    il_pa: R,
+    il_da: R,
+    il_li: R,
+    il_ri: R,
+    // Resistances that multiply a flow.
+    r_aa: R,
+    r_caro: R,
+    r_pa: R,
+    r_da: R,
+    // 1/R of the algebraic links.
+    g_isthm: R,
+    g_dtao: R,
+    g_daao: R,
+    g_lung: R,
+    g_la: R,
+    g_mca: R,
+    g_br: R,
+    g_svc: R,
+    g_uba: R,
+    g_ubv: R,
+    g_hv: R,
+    g_ivc: R,
+    g_ha: R,
+    g_elg: R,
+    g_mea: R,
+    g_porv: R,
+    g_rea: R,
+    g_rev: R,
+    g_ua: R,
+    g_plac: R,
+    g_fa: R,
+    g_fv: R,
+    // Ductus venosus A23: R_DV, R_DV², 4·K_DV.
+    r_dv: R,
+    r_dv2: R,
+    k4_dv: R,
+    k_da: R,
+    k_li: R,
+    k_ri: R,
+    // Foramen ovale A24: 1/K_FO and 1/β.
+    ik_fo: R,
+    ibeta_fo: R,
+    left: Ventricle<R>,
+    right: Ventricle<R>,
+    u_alo: R,
+    ic_al: R,
+    u_aro: R,
+    ic_ar: R,
+}
+
+impl Model<f64> {
+    pub fn new(params: &ParameterSet, dt: f64) -> Self {
+        Self::build(|i| params.get(i), dt)
+    }
+}
+
+impl Model<Lanes> {
+    /// One parameter set per lane.
+    pub fn new_lanes(params: &[ParameterSet; LANES], dt: f64) -> Self {
+        Self::build(|i| Lanes(std::array::from_fn(|l| params[l].get(i))), dt)
+    }
+}
+
+impl<R: Real> Model<R> {
+    /// Builds from a getter of parameter `i` (MODEL.md order).
+    #[inline(always)]
+    fn build(get: impl Fn(usize) -> R, dt: f64) -> Self {
+        let v = |i: usize| get(i);
+        let inv = |i: usize| R::splat(1.0) / get(i);
+        // Derivative coefficients carry the step.
+        let inv_dt = |i: usize| R::splat(dt) / get(i);
+        Self {
+            dt: R::splat(dt),
+            ic_aa: inv_dt(p::C_AA),
+            ic_ao1: inv_dt(p::C_AO1),
+            ic_ao2: inv_dt(p::C_AO2),
+            ic_ao3: inv_dt(p::C_AO3),
+            ic_ao4: inv_dt(p::C_AO4),
+            ic_pa1: inv_dt(p::C_PA1),
+            ic_pa2: inv_dt(p::C_PA2),
+            ic_lung: inv_dt(p::C_LUNG),
+            ic_ca: inv_dt(p::C_CA),
+            ic_br: inv_dt(p::C_BR),
+            ic_ub: inv_dt(p::C_UB),
+            ic_svc: inv_dt(p::C_SVC),
+            ic_ivc: inv_dt(p::C_IVC),
+            ic_he: inv_dt(p::C_HE),
+            ic_inte: inv_dt(p::C_INTE),
+            ic_vre: inv_dt(p::C_VRE),
+            ic_plac: inv_dt(p::C_PLAC),
+            ic_leg: inv_dt(p::C_LEG),
+            ic_uv: inv_dt(p::C_UV),
+            il_aa: inv_dt(p::L_AA),
+            il_caro: inv_dt(p::L_CARO),
+            il_pa: inv_dt(p::L_PA),
+            il_da: inv_dt(p::L_DA),
+            il_li: inv_dt(p::L_Li),
+            il_ri: inv_dt(p::L_Ri),
+            r_aa: v(p::R_AA),
+            r_caro: v(p::R_CARO),
+            r_pa: v(p::R_PA),
+            r_da: v(p::R_DA),
+            g_isthm: inv(p::R_ISTHM),
+            g_dtao: inv(p::R_DTAO),
+            g_daao: inv(p::R_DAAO),
+            g_lung: inv(p::R_LUNG),
+            g_la: inv(p::R_LA),
+            g_mca: inv(p::R_MCA),
+            g_br: inv(p::R_BR),
+            g_svc: inv(p::R_SVC),
+            g_uba: inv(p::R_UBA),
+            g_ubv: inv(p::R_UBV),
+            g_hv: inv(p::R_HV),
+            g_ivc: inv(p::R_IVC),
+            g_ha: inv(p::R_HA),
+            g_elg: inv(p::R_ELG),
+            g_mea: inv(p::R_MEA),
+            g_porv: inv(p::R_PORV),
+            g_rea: inv(p::R_REA),
+            g_rev: inv(p::R_REV),
+            g_ua: inv(p::R_UA),
+            g_plac: inv(p::R_PLAC),
+            g_fa: inv(p::R_FA),
+            g_fv: inv(p::R_FV),
+            r_dv: v(p::R_DV),
+            r_dv2: v(p::R_DV) * v(p::R_DV),
+            k4_dv: R::splat(4.0) * v(p::K_DV),
+            k_da: v(p::K_DA),
+            k_li: v(p::K_Li),
+            k_ri: v(p::K_Ri),
+            ik_fo: inv(p::K_FO),
+            ibeta_fo: inv(p::beta_FO),
+            left: Ventricle {
+                u0: v(p::U_LO),
+                e_dia: v(p::E_diaL),
+                e_sys: v(p::E_sysL),
+                rv: v(p::R_vL),
+                rv2: v(p::R_vL) * v(p::R_vL),
+                k: v(p::K_LO),
+            },
+            right: Ventricle {
+                u0: v(p::U_RO),
+                e_dia: v(p::E_diaR),
+                e_sys: v(p::E_sysR),
+                rv: v(p::R_vR),
+                rv2: v(p::R_vR) * v(p::R_vR),
+                k: v(p::K_RO),
+            },
+            u_alo: v(p::U_aLO),
+            ic_al: inv(p::C_aL),
+            u_aro: v(p::U_aRO),
+            ic_ar: inv(p::C_aR),
+        }
+    }
+
+    /// The algebraic outputs A1–A30 at state `x` (writes `y`) and the increments
+    /// `dt·f(x)` of D1–D29 (writes `dx`), with ventricular activation `a` and atrial
+    /// activation `aa`.
+    #[inline(always)]
+    pub fn increment(
+        &self,
+        x: &[R; NUM_STATES],
+        a: R,
+        aa: R,
+        dx: &mut [R; NUM_STATES],
+        y: &mut [R; NUM_OUTPUTS],
+    ) {
+        let p_ao1 = x[tr::p_AO1];
+        let q_aa = x[tr::Q_AA];
+        let p_ao2 = x[tr::p_AO2];
+        let q_ao12 = x[tr::Q_AO12];
+        let p_ao3 = x[tr::p_AO3];
+        let p_ao4 = x[tr::p_AO4];
+        let p_pa2 = x[tr::p_PA2];
+        let q_apol = x[tr::Q_APOL];
+        let p_lung = x[tr::p_LUNG];
+        let q_aduc = x[tr::Q_ADUC];
+        let p_br = x[tr::p_BR];
+        let p_svc = x[tr::p_SVC];
+        let p_ub = x[tr::p_UB];
+        let p_ivc = x[tr::p_IVC];
+        let p_he = x[tr::p_HE];
+        let p_inte = x[tr::p_INTE];
+        let p_vre = x[tr::p_VRE];
+        let p_plac = x[tr::p_PLAC];
+        let p_leg = x[tr::p_LEG];
+        let p_uv = x[tr::p_UV];
+        let p_ca = x[tr::p_CA];
+        let p_aa = x[tr::p_AA];
+        let p_pa1 = x[tr::p_PA1];
+        let v_lv = x[tr::V_LV];
+        let v_la = x[tr::V_LA];
+        let q_mitr = x[tr::Q_MITR];
+        let v_rv = x[tr::V_RV];
+        let v_ra = x[tr::V_RA];
+        let q_tric = x[tr::Q_TRIC];
+
+        // Heart (A25–A30).
+        let p_la = self.u_alo * aa + self.ic_al * v_la; // A27
+        let p_ra = self.u_aro * aa + self.ic_ar * v_ra; // A30
+        let (q_lv, p_lv) = self.left.outflow(a, v_lv, p_aa); // A25–A26
+        let (q_rv, p_rv) = self.right.outflow(a, v_rv, p_pa1); // A28–A29
+
+        // Vascular links (A1–A22).
+        let q_arco = self.g_isthm * (p_ao1 - p_ao2); // A1
+        let q_aodt = self.g_dtao * (p_ao2 - p_ao3); // A2
+        let q_ao34 = self.g_daao * (p_ao3 - p_ao4); // A3
+        let q_pa21 = self.g_lung * (p_pa2 - p_lung); // A4
+        let q_lung = self.g_la * (p_lung - p_la); // A5
+        let q_mca = self.g_mca * (p_ca - p_br); // A6
+        let q_br = self.g_br * (p_br - p_svc); // A7
+        let q_svc = self.g_svc * (p_svc - p_ra); // A8
+        let q_ao13 = self.g_uba * (p_ao1 - p_ub); // A9
+        let q_ub = self.g_ubv * (p_ub - p_svc); // A10
+        let q_he = self.g_hv * (p_he - p_ivc); // A11
+        let q_ivc = self.g_ivc * (p_ivc - p_ra); // A12
+        let q_uv1 = self.g_ha * (p_uv - p_he); // A13
+        let q_ao32 = self.g_elg * (p_ao3 - p_he); // A14
+        let q_ao33 = self.g_mea * (p_ao3 - p_inte); // A15
+        let q_inte = self.g_porv * (p_inte - p_he); // A16
+        let q_kid = self.g_rea * (p_ao3 - p_vre); // A17
+        let q_vre = self.g_rev * (p_vre - p_ivc); // A18
+        let q_aom = self.g_ua * (p_ao4 - p_plac); // A19
+        let q_plac = self.g_plac * (p_plac - p_uv); // A20
+        let q_ao41 = self.g_fa * (p_ao4 - p_leg); // A21
+        let q_leg = self.g_fv * (p_leg - p_ivc); // A22
+
+        // A23: R_DV·Q + K_DV·Q·|Q| = d, cancellation-free for either sign of d.
+        let d_dv = p_uv - p_ivc;
+        let q_vduc =
+            R::splat(2.0) * d_dv / (self.r_dv + (self.r_dv2 + self.k4_dv * d_dv.abs()).sqrt());
+        // A24: one-way foramen ovale (0^(1/β) = 0 when closed).
+        let q_fo = ((p_ivc - p_la).max0() * self.ik_fo).powf(self.ibeta_fo);
+
+        *y = [
+            q_arco, q_aodt, q_ao34, q_pa21, q_lung, q_mca, q_br, q_svc, q_ao13, q_ub, q_he, q_ivc,
+            q_uv1, q_ao32, q_ao33, q_inte, q_kid, q_vre, q_aom, q_plac, q_ao41, q_leg, q_vduc,
+            q_fo, p_lv, q_lv, p_la, p_rv, q_rv, p_ra,
+        ];
+
+        // One-way atrioventricular valves (D26, D29).
+        let dq_mitr = R::closed_valve(
+            q_mitr,
+            p_la,
+            p_lv,
+            self.il_li * (p_la - p_lv - self.k_li * q_mitr * q_mitr.abs()),
+        );
+        let dq_tric = R::closed_valve(
+            q_tric,
+            p_ra,
+            p_rv,
+            self.il_ri * (p_ra - p_rv - self.k_ri * q_tric * q_tric.abs()),
+        );
+
+        *dx = [
+            self.ic_ao1 * (q_aa - q_arco - q_ao12 - q_ao13), // D1
+            self.il_aa * (p_aa - p_ao1 - self.r_aa * q_aa),  // D2
+            self.ic_ao2 * (q_arco + q_aduc - q_aodt),        // D3
+            self.il_caro * (p_ao1 - p_ca - self.r_caro * q_ao12), // D4
+            // D5: the paper prints Q_VRE; the outflow to the kidney is Q_KID (A17), which is
+            // what conserves volume with D17.
+            self.ic_ao3 * (q_aodt - q_kid - q_ao32 - q_ao33 - q_ao34),
+            self.ic_ao4 * (q_ao34 - q_ao41 - q_aom),  // D6
+            self.ic_pa2 * (q_apol - q_pa21 - q_aduc), // D7
+            self.il_pa * (p_pa1 - p_pa2 - self.r_pa * q_apol), // D8
+            self.ic_lung * (q_pa21 - q_lung),         // D9
+            self.il_da * (p_pa2 - p_ao2 - self.r_da * q_aduc - self.k_da * q_aduc * q_aduc.abs()), // D10
+            self.ic_br * (q_mca - q_br),         // D11
+            self.ic_svc * (q_br + q_ub - q_svc), // D12
+            self.ic_ub * (q_ao13 - q_ub),        // D13
+            self.ic_ivc * (q_he + q_vre + q_leg + q_vduc - q_ivc - q_fo), // D14
+            self.ic_he * (q_uv1 + q_ao32 + q_inte - q_he), // D15
+            self.ic_inte * (q_ao33 - q_inte),    // D16
+            self.ic_vre * (q_kid - q_vre),       // D17
+            self.ic_plac * (q_aom - q_plac),     // D18
+            self.ic_leg * (q_ao41 - q_leg),      // D19
+            self.ic_uv * (q_plac - q_uv1 - q_vduc), // D20
+            self.ic_ca * (q_ao12 - q_mca),       // D21
+            self.ic_aa * (q_lv - q_aa),          // D22
+            self.ic_pa1 * (q_rv - q_apol),       // D23
+            self.dt * (q_mitr - q_lv),           // D24
+            self.dt * (q_lung + q_fo - q_mitr),  // D25
+            dq_mitr,                             // D26
+            self.dt * (q_tric - q_rv),           // D27
+            self.dt * (q_svc + q_ivc - q_tric),  // D28
+            dq_tric,                             // D29
+        ];
+    }
+
+    /// The algebraic outputs at state `x` and activations `(a, aa)`.
+    pub fn outputs(&self, x: &[R; NUM_STATES], a: R, aa: R) -> [R; NUM_OUTPUTS] {
+        let mut dx = [R::splat(0.0); NUM_STATES];
+        let mut y = [R::splat(0.0); NUM_OUTPUTS];
+        self.increment(x, a, aa, &mut dx, &mut y);
+        y
+    }
+}
+
+/// Keeps the atrioventricular valve flows non-negative (MODEL.md §3).
+#[inline(always)]
+fn clamp_valves<R: Real>(x: &mut [R; NUM_STATES]) {
+    x[tr::Q_MITR] = x[tr::Q_MITR].max0();
+    x[tr::Q_TRIC] = x[tr::Q_TRIC].max0();
+}
+
+/// True when every state is finite and inside [`BOUNDS`].
+#[inline(always)]
+fn in_bounds(x: &State) -> bool {
+    let mut ok = true;
+    for i in 0..NUM_STATES {
+        ok &= x[i].abs() <= BOUNDS[i];
+    }
+    ok
+}
+
+fn first_out_of_bounds(x: &State) -> (usize, f64) {
+    (0..NUM_STATES)
+        .find(|&i| !(x[i].abs() <= BOUNDS[i]))
+        .map(|i| (i, x[i]))
+        .unwrap_or((0, x[0]))
+}
+
+/// One explicit Euler step: `x ← x + dt·f(x)`; `y` gets the outputs at the old state.
+#[inline(always)]
+pub fn euler_step<R: Real>(
+    model: &Model<R>,
+    x: &mut [R; NUM_STATES],
+    act: (f64, f64),
+    y: &mut [R; NUM_OUTPUTS],
+) {
+    let mut dx = [R::splat(0.0); NUM_STATES];
+    model.increment(x, R::splat(act.0), R::splat(act.1), &mut dx, y);
+    for i in 0..NUM_STATES {
+        x[i] = x[i] + dx[i];
+    }
+    clamp_valves(x);
+}
+
+/// One Heun step (explicit trapezoidal): predictor `x̃ = x + dt·f(t, x)`, corrector
+/// `x ← x + dt/2·(f(t, x) + f(t + dt, x̃))`; `act0`/`act1` are the activations at t and t + dt.
+#[inline(always)]
+pub fn heun_step<R: Real>(
+    model: &Model<R>,
+    x: &mut [R; NUM_STATES],
+    act0: (f64, f64),
+    act1: (f64, f64),
+    y: &mut [R; NUM_OUTPUTS],
+) {
+    let zero = R::splat(0.0);
+    let mut k1 = [zero; NUM_STATES];
+    let mut k2 = [zero; NUM_STATES];
+    let mut y2 = [zero; NUM_OUTPUTS];
+    model.increment(x, R::splat(act0.0), R::splat(act0.1), &mut k1, y);
+    let mut xp = *x;
+    for i in 0..NUM_STATES {
+        xp[i] = xp[i] + k1[i];
+    }
+    clamp_valves(&mut xp);
+    model.increment(&xp, R::splat(act1.0), R::splat(act1.1), &mut k2, &mut y2);
+    let half = R::splat(0.5);
+    for i in 0..NUM_STATES {
+        x[i] = x[i] + half * (k1[i] + k2[i]);
+    }
+    clamp_valves(x);
+}
+
+/// Activation values tabulated per step of one cycle (computed once per phase).
+#[derive(Debug, Clone)]
+pub struct ActivationTable {
+    dt: f64,
+    table: Vec<(f64, f64)>,
+}
+
+impl ActivationTable {
+    pub fn new(dt: f64, steps_per_cycle: usize) -> Self {
+        let table = (0..steps_per_cycle)
+            .map(|j| {
+                let t = j as f64 * dt;
+                (ventricular_activation(t), atrial_activation(t))
+            })
+            .collect();
+        Self { dt, table }
+    }
+
+    /// (A, A_a) at step `k` (time `k·dt`).
+    #[inline(always)]
+    pub fn at(&self, k: usize) -> (f64, f64) {
+        self.table[k % self.table.len()]
+    }
+
+    /// The table, one (A, A_a) per phase step of a cycle.
+    pub fn phases(&self) -> &[(f64, f64)] {
+        &self.table
+    }
+
+    pub fn steps_per_cycle(&self) -> usize {
+        self.table.len()
+    }
+
+    pub fn dt(&self) -> f64 {
+        self.dt
+    }
+}
+
+/// Advances a state by one step from phase `j` of the cycle, writing the outputs at the
+/// old state.
+trait Stepper<R> {
+    fn step(&self, x: &mut [R; NUM_STATES], j: usize, y: &mut [R; NUM_OUTPUTS]);
+}
+
+struct EulerStepper<'a, R> {
+    model: &'a Model<R>,
+    act: &'a [(f64, f64)],
+}
+
+impl<R: Real> Stepper<R> for EulerStepper<'_, R> {
+    #[inline(always)]
+    fn step(&self, x: &mut [R; NUM_STATES], j: usize, y: &mut [R; NUM_OUTPUTS]) {
+        euler_step(self.model, x, self.act[j], y)
+    }
+}
+
+struct HeunStepper<'a, R> {
+    model: &'a Model<R>,
+    act: &'a [(f64, f64)],
+}
+
+impl<R: Real> Stepper<R> for HeunStepper<'_, R> {
+    #[inline(always)]
+    fn step(&self, x: &mut [R; NUM_STATES], j: usize, y: &mut [R; NUM_OUTPUTS]) {
+        let next = if j + 1 == self.act.len() { 0 } else { j + 1 };
+        heun_step(self.model, x, self.act[j], self.act[next], y)
+    }
+}
+
+/// Where a run's samples go: `write(lane, tracing, sample, value)`.
+trait Sink<R> {
+    fn state(&mut self, s: usize, x: &[R; NUM_STATES]);
+    fn outputs(&mut self, s: usize, y: &[R; NUM_OUTPUTS]);
+}
+
+/// Samples of one run, tracing-major.
+struct ScalarSink<'a> {
+    data: &'a mut [f64],
+    samples: usize,
+}
+
+impl Sink<f64> for ScalarSink<'_> {
+    #[inline(always)]
+    fn state(&mut self, s: usize, x: &State) {
+        for (i, &v) in x.iter().enumerate() {
+            self.data[i * self.samples + s] = v;
+        }
+    }
+    #[inline(always)]
+    fn outputs(&mut self, s: usize, y: &Outputs) {
+        for (i, &v) in y.iter().enumerate() {
+            self.data[(NUM_STATES + i) * self.samples + s] = v;
+        }
+    }
+}
+
+/// Samples of `LANES` runs, one tracing-major buffer per lane.
+struct LaneSink<'a> {
+    data: [&'a mut [f64]; LANES],
+    samples: usize,
+}
+
+impl Sink<Lanes> for LaneSink<'_> {
+    #[inline(always)]
+    fn state(&mut self, s: usize, x: &[Lanes; NUM_STATES]) {
+        for (i, v) in x.iter().enumerate() {
+            for l in 0..LANES {
+                self.data[l][i * self.samples + s] = v.0[l];
+            }
+        }
+    }
+    #[inline(always)]
+    fn outputs(&mut self, s: usize, y: &[Lanes; NUM_OUTPUTS]) {
+        for (i, v) in y.iter().enumerate() {
+            for l in 0..LANES {
+                self.data[l][(NUM_STATES + i) * self.samples + s] = v.0[l];
+            }
+        }
+    }
+}
+
+/// Runs the forward model for any number of parameter sets with one configuration; holds
+/// the activation table so that a run allocates only its output.
+#[derive(Debug, Clone)]
+pub struct Simulator {
+    config: SimConfig,
+    act: ActivationTable,
+}
+
+impl Simulator {
+    pub fn new(config: SimConfig) -> Result<Self, ConfigError> {
+        config.validate()?;
+        let n = config.steps_per_cycle()?;
+        Ok(Self {
+            config,
+            act: ActivationTable::new(config.dt, n),
+        })
+    }
+
+    pub fn config(&self) -> &SimConfig {
+        &self.config
+    }
+
+    pub fn activation(&self) -> &ActivationTable {
+        &self.act
+    }
+
+    /// Total steps of a run.
+    pub fn total_steps(&self) -> usize {
+        self.config.cycles as usize * self.act.steps_per_cycle()
+    }
+
+    fn recorded_cycles(&self) -> usize {
+        match self.config.record {
+            Record::LastCycle => 1,
+            Record::AllCycles => self.config.cycles as usize,
+        }
+    }
+
+    /// One run from the fixed initial state.
+    pub fn run(&self, params: &ParameterSet) -> Result<Tracings, Diverged> {
+        self.run_from(params, &initial_state())
+    }
+
+    /// One run from a given state at t = 0.
+    pub fn run_from(&self, params: &ParameterSet, x0: &State) -> Result<Tracings, Diverged> {
+        let model = Model::new(params, self.config.dt);
+        let n = self.act.steps_per_cycle();
+        let first_cycle = self.config.cycles as usize - self.recorded_cycles();
+        let samples = self.recorded_cycles() * n;
+        let mut data = vec![0.0; samples * NUM_TRACINGS];
+        let mut x = *x0;
+        let mut sink = ScalarSink {
+            data: &mut data,
+            samples,
+        };
+        let act = &self.act.table[..];
+        let result = match self.config.integrator {
+            Integrator::Euler => {
+                self.integrate(&mut x, &mut sink, &EulerStepper { model: &model, act })
+            }
+            Integrator::Heun => {
+                self.integrate(&mut x, &mut sink, &HeunStepper { model: &model, act })
+            }
+        };
+        result.map_err(|(saved, first_step, phases)| {
+            self.locate_divergence(params, saved, first_step, phases)
+        })?;
+        Ok(Tracings::new(
+            self.config.dt,
+            first_cycle * n,
+            samples,
+            n,
+            data,
+            x,
+        ))
+    }
+
+    /// Runs many parameter sets from the fixed initial state, `LANES` at a time in SIMD
+    /// lanes. Results are bit-identical to [`Self::run`] of each set.
+    pub fn run_batch(&self, params: &[ParameterSet]) -> Vec<Result<Tracings, Diverged>> {
+        let mut out = Vec::with_capacity(params.len());
+        for chunk in params.chunks(LANES) {
+            if chunk.len() < 2 {
+                out.extend(chunk.iter().map(|p| self.run(p)));
+                continue;
+            }
+            // Pad a short chunk with copies of its first set; the copies are dropped.
+            let sets: [ParameterSet; LANES] =
+                std::array::from_fn(|l| chunk.get(l).copied().unwrap_or(chunk[0]));
+            let results = self.run_lanes(&sets);
+            out.extend(results.into_iter().take(chunk.len()));
+        }
+        out
+    }
+
+    /// `LANES` runs stepped together. A lane that leaves the bounds is re-run alone to
+    /// name its exact step (its result is the same as alone); the others go on.
+    fn run_lanes(&self, params: &[ParameterSet; LANES]) -> Vec<Result<Tracings, Diverged>> {
+        let n = self.act.steps_per_cycle();
+        let first_cycle = self.config.cycles as usize - self.recorded_cycles();
+        let samples = self.recorded_cycles() * n;
+        let mut active = *params;
+        let mut bufs: Vec<Vec<f64>> = (0..LANES)
+            .map(|_| vec![0.0; samples * NUM_TRACINGS])
+            .collect();
+        let mut diverged: [bool; LANES] = [false; LANES];
+        let x0 = initial_state();
+        loop {
+            let model = Model::new_lanes(&active, self.config.dt);
+            let mut x: [Lanes; NUM_STATES] = std::array::from_fn(|i| Lanes::splat(x0[i]));
+            let mut lanes = bufs.iter_mut();
+            let mut sink = LaneSink {
+                data: std::array::from_fn(|_| lanes.next().expect("one buffer per lane").as_mut_slice()),
+                samples,
+            };
+            let act = &self.act.table[..];
+            let result = match self.config.integrator {
+                Integrator::Euler => {
+                    self.integrate(&mut x, &mut sink, &EulerStepper { model: &model, act })
+                }
+                Integrator::Heun => {
+                    self.integrate(&mut x, &mut sink, &HeunStepper { model: &model, act })
+                }
+            };
+            match result {
+                Ok(()) => {
+                    return (0..LANES)
+                        .map(|l| {
+                            if diverged[l] {
+                                self.run(&params[l])
+                            } else {
+                                let xf: State = std::array::from_fn(|i| x[i].0[l]);
+                                Ok(Tracings::new(
+                                    self.config.dt,
+                                    first_cycle * n,
+                                    samples,
+                                    n,
+                                    std::mem::take(&mut bufs[l]),
+                                    xf,
+                                ))
+                            }
+                        })
+                        .collect();
+                }
+                Err(_) => {
+                    // Retire the lanes that left the bounds (they get their own run for the
+                    // exact step) and restart the batch with a safe set in their place.
+                    let bad = self.bad_lanes(&x);
+                    for l in 0..LANES {
+                        if bad[l] {
+                            diverged[l] = true;
+                            active[l] = ParameterSet::reference();
+                        }
+                    }
+                }
+            }
+        }
+    }
+
+    fn bad_lanes(&self, x: &[Lanes; NUM_STATES]) -> [bool; LANES] {
+        std::array::from_fn(|l| {
+            let xl: State = std::array::from_fn(|i| x[i].0[l]);
+            !in_bounds(&xl)
+        })
+    }
+
+    /// Steps `x` through every cycle. Each sample of a recorded cycle is the state before
+    /// its step, with the outputs at that state. Bounds are checked every [`CHECK_EVERY`]
+    /// steps; a chunk that ends out of bounds is reported as (state at its start, its first
+    /// step, its phases) so that it can be stepped again to name the exact step.
+    #[inline(always)]
+    #[allow(clippy::type_complexity)]
+    fn integrate<R: Real + Bounded, F: Stepper<R>, S: Sink<R>>(
+        &self,
+        x: &mut [R; NUM_STATES],
+        sink: &mut S,
+        step: &F,
+    ) -> Result<(), ([R; NUM_STATES], usize, std::ops::Range<usize>)> {
+        let n = self.act.steps_per_cycle();
+        let cycles = self.config.cycles as usize;
+        let first_recorded_cycle = cycles - self.recorded_cycles();
+        for c in 0..cycles {
+            let mut j0 = 0;
+            while j0 < n {
+                let j1 = (j0 + CHECK_EVERY).min(n);
+                let saved = *x;
+                if c >= first_recorded_cycle {
+                    let mut y = [R::splat(0.0); NUM_OUTPUTS];
+                    let s0 = (c - first_recorded_cycle) * n;
+                    for j in j0..j1 {
+                        sink.state(s0 + j, x);
+                        step.step(x, j, &mut y);
+                        sink.outputs(s0 + j, &y);
+                    }
+                } else {
+                    let mut y = [R::splat(0.0); NUM_OUTPUTS];
+                    for j in j0..j1 {
+                        step.step(x, j, &mut y);
+                    }
+                }
+                if !R::all_in_bounds(x) {
+                    return Err((saved, c * n + j0, j0..j1));
+                }
+                j0 = j1;
+            }
+        }
+        Ok(())
+    }
+
+    /// Re-steps, alone and checking every step, a chunk that ended out of bounds.
+    #[cold]
+    fn locate_divergence(
+        &self,
+        params: &ParameterSet,
+        mut x: State,
+        first_step: usize,
+        phases: std::ops::Range<usize>,
+    ) -> Diverged {
+        let model = Model::new(params, self.config.dt);
+        let act = &self.act.table[..];
+        let mut y = [0.0; NUM_OUTPUTS];
+        let last = phases.end - 1;
+        for j in phases.clone() {
+            match self.config.integrator {
+                Integrator::Euler => EulerStepper { model: &model, act }.step(&mut x, j, &mut y),
+                Integrator::Heun => HeunStepper { model: &model, act }.step(&mut x, j, &mut y),
+            }
+            if !in_bounds(&x) || j == last {
+                let k = first_step + (j - phases.start);
+                let (i, value) = first_out_of_bounds(&x);
+                return Diverged {
+                    step: k,
+                    time: (k + 1) as f64 * self.config.dt,
+                    variable: TRACING_NAMES[i],
+                    value,
+                };
+            }
+        }
+        unreachable!("a chunk has at least one step")
+    }
+}
+
+/// The bounds check over every lane.
+trait Bounded: Sized {
+    fn all_in_bounds(x: &[Self; NUM_STATES]) -> bool;
+}
+
+impl Bounded for f64 {
+    #[inline(always)]
+    fn all_in_bounds(x: &State) -> bool {
+        in_bounds(x)
+    }
+}
+
+impl Bounded for Lanes {
+    #[inline(always)]
+    fn all_in_bounds(x: &[Lanes; NUM_STATES]) -> bool {
+        let mut ok = true;
+        for i in 0..NUM_STATES {
+            for l in 0..LANES {
+                ok &= x[i].0[l].abs() <= BOUNDS[i];
+            }
+        }
+        ok
+    }
+}
+
+/// Steps between bounds checks: a divergence is found within this many steps, then
+/// located exactly.
+pub const CHECK_EVERY: usize = 25;
+
+/// Runs one parameter set once (a convenience for one-off runs).
+pub fn simulate(params: &ParameterSet, config: &SimConfig) -> Result<Tracings, ConfigOrDiverged> {
+    let sim = Simulator::new(*config)?;
+    Ok(sim.run(params)?)
+}
+
+/// Either a bad configuration or a diverged run.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum ConfigOrDiverged {
+    #[error(transparent)]
+    Config(#[from] ConfigError),
+    #[error(transparent)]
+    Diverged(#[from] Diverged),
+}

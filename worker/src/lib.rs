@@ -1,0 +1,1 @@
+//! The worker (filled in with the farm).
