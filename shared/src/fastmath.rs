@@ -8,10 +8,8 @@
 //! exp: t = (j + 128·k)·ln2/128 + r, 2^(j/128) from a table, e^r by a degree-5
 //! polynomial), with plain IEEE arithmetic and bit operations only: the same bits on every
 //! machine and in every lane, and a short dependency chain (the foramen ovale sits on the
-//! critical path of a step). The tables are computed once, by slow exact-to-the-ulp
+//! critical path of a step). The tables are computed at compile time, by slow exact-to-the-ulp
 //! series, not by the platform's libm. Relative error about 1e-15, tested against `powf`.
-
-use std::sync::OnceLock;
 
 const LN2_HI: f64 = 6.931_471_803_691_238_164_90e-01; // 0x3fe62e42_fee00000
 const LN2_LO: f64 = 1.908_214_929_270_587_700_02e-10; // 0x3dea39ef_35793c76
@@ -31,14 +29,14 @@ struct Tables {
 }
 
 /// ln by the atanh series, accurate to an ulp (used only to build the tables).
-fn ln_slow(x: f64) -> (f64, f64) {
+const fn ln_slow(x: f64) -> (f64, f64) {
     // x in [0.5, 2]: ln x = 2·atanh((x − 1)/(x + 1)), summed until the terms vanish.
     let s = (x - 1.0) / (x + 1.0);
     let z = s * s;
     let mut term = s;
     let mut sum = 0.0;
     let mut k = 1.0;
-    while term.abs() > 1e-40 {
+    while term > 1e-40 || term < -1e-40 {
         sum += term / k;
         term *= z;
         k += 2.0;
@@ -50,7 +48,7 @@ fn ln_slow(x: f64) -> (f64, f64) {
 }
 
 /// 2^(j/N) by the exponential series, accurate to an ulp (table building only).
-fn exp2_slow(j: usize) -> f64 {
+const fn exp2_slow(j: usize) -> f64 {
     let r = j as f64 / N as f64 * std::f64::consts::LN_2;
     let mut term = 1.0;
     let mut sum = 0.0;
@@ -63,29 +61,31 @@ fn exp2_slow(j: usize) -> f64 {
     sum
 }
 
-fn tables() -> &'static Tables {
-    static T: OnceLock<Tables> = OnceLock::new();
-    T.get_or_init(|| {
-        let mut t = Tables {
-            inv_c: [0.0; N],
-            neg_ln_inv_c_hi: [0.0; N],
-            neg_ln_inv_c_lo: [0.0; N],
-            exp2_j: [0.0; N],
-        };
-        for i in 0..N {
-            let c = 1.0 + (i as f64 + 0.5) / N as f64;
-            // Round 1/c to 20 bits: then r = m·inv_c − 1 is exact enough and ln(inv_c)
-            // is the log of the number actually used.
-            let inv = 1.0 / c;
-            let inv = f64::from_bits(inv.to_bits() & 0xffff_ffff_f000_0000);
-            t.inv_c[i] = inv;
-            let (hi, lo) = ln_slow(inv);
-            t.neg_ln_inv_c_hi[i] = -hi;
-            t.neg_ln_inv_c_lo[i] = -lo;
-            t.exp2_j[i] = exp2_slow(i);
-        }
-        t
-    })
+/// The tables, built at compile time.
+static TABLES: Tables = build_tables();
+
+const fn build_tables() -> Tables {
+    let mut t = Tables {
+        inv_c: [0.0; N],
+        neg_ln_inv_c_hi: [0.0; N],
+        neg_ln_inv_c_lo: [0.0; N],
+        exp2_j: [0.0; N],
+    };
+    let mut i = 0;
+    while i < N {
+        let c = 1.0 + (i as f64 + 0.5) / N as f64;
+        // Round 1/c to 20 bits: then r = m·inv_c − 1 is exact enough and ln(inv_c)
+        // is the log of the number actually used.
+        let inv = 1.0 / c;
+        let inv = f64::from_bits(inv.to_bits() & 0xffff_ffff_f000_0000);
+        t.inv_c[i] = inv;
+        let (hi, lo) = ln_slow(inv);
+        t.neg_ln_inv_c_hi[i] = -hi;
+        t.neg_ln_inv_c_lo[i] = -lo;
+        t.exp2_j[i] = exp2_slow(i);
+        i += 1;
+    }
+    t
 }
 
 /// x^e for x ≥ 0 and e > 0 (0^e = 0; a subnormal x gives 0 too).
@@ -94,7 +94,7 @@ fn tables() -> &'static Tables {
 /// seen to miscompile this kind of bit-level code (rustc 1.95); a call costs a few cycles.
 #[inline(never)]
 pub fn pow_pos(x: f64, e: f64) -> f64 {
-    let t = tables();
+    let t = &TABLES;
     let bits = x.to_bits();
     // x = 2^k·m with m in [1, 2); the table index is the top 7 bits of the mantissa.
     let k = ((bits >> 52) & 0x7ff) as i64 - 1023;
@@ -124,7 +124,11 @@ pub fn pow_pos(x: f64, e: f64) -> f64 {
     let e_s = 1.0 + (s + s2 * ((0.5 + s * (1.0 / 6.0)) + s2 * ((1.0 / 24.0) + s * (1.0 / 120.0))));
     let scale = f64::from_bits(((q.max(-1022) + 1023) as u64) << 52);
     let out = t.exp2_j[j] * e_s * scale;
-    if x < f64::MIN_POSITIVE || q < -1022 { 0.0 } else { out }
+    if x < f64::MIN_POSITIVE || q < -1022 {
+        0.0
+    } else {
+        out
+    }
 }
 
 #[cfg(test)]

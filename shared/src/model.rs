@@ -872,7 +872,9 @@ impl Simulator {
             let mut x: [Lanes; NUM_STATES] = std::array::from_fn(|i| Lanes::splat(x0[i]));
             let mut lanes = bufs.iter_mut();
             let mut sink = LaneSink {
-                data: std::array::from_fn(|_| lanes.next().expect("one buffer per lane").as_mut_slice()),
+                data: std::array::from_fn(|_| {
+                    lanes.next().expect("one buffer per lane").as_mut_slice()
+                }),
                 samples,
             };
             let act = &self.act.table[..];
