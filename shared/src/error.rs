@@ -5,7 +5,9 @@ use thiserror::Error;
 /// Invalid parameter input. Every variant names the culprit.
 #[derive(Debug, Error, Clone, PartialEq)]
 pub enum ParamError {
-    #[error("unknown parameter name `{0}` (names are as in MODEL.md, e.g. R_BR, C_PLAC, E_sysL)")]
+    #[error(
+        "unknown parameter name `{0}` (the 72 names are listed in docs/MODEL.md, e.g. R_BR, C_PLAC, E_sysL)"
+    )]
     UnknownName(String),
     #[error("parameter {name} is not finite ({value})")]
     NonFinite { name: String, value: f64 },

@@ -11,8 +11,8 @@
 //! critical path of a step). The tables are computed at compile time, by slow exact-to-the-ulp
 //! series, not by the platform's libm. Relative error about 1e-15, tested against `powf`.
 
-const LN2_HI: f64 = 6.931_471_803_691_238_164_90e-01; // 0x3fe62e42_fee00000
-const LN2_LO: f64 = 1.908_214_929_270_587_700_02e-10; // 0x3dea39ef_35793c76
+const LN2_HI: f64 = f64::from_bits(0x3fe6_2e42_fee0_0000); // ln 2, top 32 bits
+const LN2_LO: f64 = f64::from_bits(0x3dea_39ef_3579_3c76); // ln 2 − LN2_HI
 /// Table size of both reductions.
 const N: usize = 128;
 /// 1.5·2^52: adding and subtracting it rounds to the nearest integer.
@@ -112,6 +112,8 @@ pub fn pow_pos(x: f64, e: f64) -> f64 {
     let ln_lo = kf * LN2_LO + t.neg_ln_inv_c_lo[i] + (r + r2 * poly);
     let y = e * (ln_hi + ln_lo);
     // exp(y): y = (128·q + j)·ln2/128 + s.
+    // Not `clamp`: min/max map NaN to a bound, exactly as minpd/maxpd in `pow_pos2`.
+    #[allow(clippy::manual_clamp)]
     let y = y.min(709.0).max(-745.0);
     let shifted = y * (N as f64 / std::f64::consts::LN_2) + ROUND_MAGIC;
     let nf = shifted - ROUND_MAGIC;
@@ -128,6 +130,91 @@ pub fn pow_pos(x: f64, e: f64) -> f64 {
         0.0
     } else {
         out
+    }
+}
+
+/// [`pow_pos`] of two pairs at once in an SSE2 register, with exactly the same
+/// operations lane by lane, hence bit for bit the same results (tested).
+///
+/// The floating-point chain runs in both lanes together; the few integer steps (exponent
+/// and table index extraction, the final scaling) are done per lane.
+#[cfg(target_arch = "x86_64")]
+#[inline(never)]
+pub fn pow_pos2(x: [f64; 2], e: [f64; 2]) -> [f64; 2] {
+    use std::arch::x86_64::*;
+    let t = &TABLES;
+    let front = |x: f64| {
+        let bits = x.to_bits();
+        let k = ((bits >> 52) & 0x7ff) as i64 - 1023;
+        let i = ((bits >> (52 - 7)) & (N as u64 - 1)) as usize;
+        let m = f64::from_bits((bits & 0x000f_ffff_ffff_ffff) | 0x3ff0_0000_0000_0000);
+        (k as f64, i, m)
+    };
+    let (k0, i0, m0) = front(x[0]);
+    let (k1, i1, m1) = front(x[1]);
+    // SAFETY: SSE2 is part of the x86-64 baseline; the only memory accesses are the stores
+    // into the local arrays below.
+    unsafe {
+        let set = |a: f64, b: f64| _mm_set_pd(b, a);
+        let c = |v: f64| _mm_set1_pd(v);
+        let (add, sub, mul) = (
+            |a, b| _mm_add_pd(a, b),
+            |a, b| _mm_sub_pd(a, b),
+            |a, b| _mm_mul_pd(a, b),
+        );
+        let m = set(m0, m1);
+        let r = sub(mul(m, set(t.inv_c[i0], t.inv_c[i1])), c(1.0));
+        let r2 = mul(r, r);
+        let p_hi = add(c(-1.0 / 2.0), mul(r, c(1.0 / 3.0)));
+        let p_mid = add(c(-1.0 / 4.0), mul(r, c(1.0 / 5.0)));
+        let p_lo = add(c(-1.0 / 6.0), mul(r, c(1.0 / 7.0)));
+        let poly = add(p_hi, mul(r2, add(p_mid, mul(r2, p_lo))));
+        let kf = set(k0, k1);
+        let ln_hi = add(
+            mul(kf, c(LN2_HI)),
+            set(t.neg_ln_inv_c_hi[i0], t.neg_ln_inv_c_hi[i1]),
+        );
+        let ln_lo = add(
+            add(
+                mul(kf, c(LN2_LO)),
+                set(t.neg_ln_inv_c_lo[i0], t.neg_ln_inv_c_lo[i1]),
+            ),
+            add(r, mul(r2, poly)),
+        );
+        let y = mul(_mm_loadu_pd(e.as_ptr()), add(ln_hi, ln_lo));
+        // minpd/maxpd return the second operand on NaN, as f64::min/max do here.
+        let y = _mm_max_pd(_mm_min_pd(y, c(709.0)), c(-745.0));
+        let shifted = add(mul(y, c(N as f64 / std::f64::consts::LN_2)), c(ROUND_MAGIC));
+        let nf = sub(shifted, c(ROUND_MAGIC));
+        let s = sub(
+            sub(y, mul(nf, c(LN2_HI / N as f64))),
+            mul(nf, c(LN2_LO / N as f64)),
+        );
+        let s2 = mul(s, s);
+        let inner = add(
+            add(c(0.5), mul(s, c(1.0 / 6.0))),
+            mul(s2, add(c(1.0 / 24.0), mul(s, c(1.0 / 120.0)))),
+        );
+        let e_s = add(c(1.0), add(s, mul(s2, inner)));
+        let mut sh = [0.0f64; 2];
+        _mm_storeu_pd(sh.as_mut_ptr(), shifted);
+        let back = |sh: f64| {
+            let n = sh.to_bits().wrapping_sub(ROUND_MAGIC.to_bits()) as i64;
+            let j = (n & (N as i64 - 1)) as usize;
+            let q = n >> 7;
+            let scale = f64::from_bits(((q.max(-1022) + 1023) as u64) << 52);
+            (j, q, scale)
+        };
+        let (j0, q0, sc0) = back(sh[0]);
+        let (j1, q1, sc1) = back(sh[1]);
+        let out = mul(mul(set(t.exp2_j[j0], t.exp2_j[j1]), e_s), set(sc0, sc1));
+        let mut o = [0.0f64; 2];
+        _mm_storeu_pd(o.as_mut_ptr(), out);
+        let zero = |x: f64, q: i64| x < f64::MIN_POSITIVE || q < -1022;
+        [
+            if zero(x[0], q0) { 0.0 } else { o[0] },
+            if zero(x[1], q1) { 0.0 } else { o[1] },
+        ]
     }
 }
 
@@ -149,5 +236,45 @@ mod tests {
         assert_eq!(pow_pos(0.0, 1.6), 0.0);
         assert_eq!(pow_pos(1.0, 1.6), 1.0);
         assert_eq!(pow_pos(4.0, 0.5), 2.0);
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[test]
+    fn paired_pow_is_bit_identical_to_scalar() {
+        let mut state = 0x9e37_79b9_7f4a_7c15u64;
+        let mut next = || {
+            state ^= state << 13;
+            state ^= state >> 7;
+            state ^= state << 17;
+            state
+        };
+        let specials = [
+            0.0,
+            1.0,
+            4.0,
+            1e-310,
+            1e-300,
+            1e300,
+            f64::MIN_POSITIVE,
+            0.37,
+        ];
+        for k in 0..200_000 {
+            let x = if k < specials.len() {
+                specials[k]
+            } else {
+                // Log-uniform over [1e-12, 1e6].
+                10f64.powf(-12.0 + 18.0 * (next() >> 11) as f64 / (1u64 << 53) as f64)
+            };
+            let x2 = f64::from_bits(next() >> 2) % 1e4;
+            let e = [1.6, 0.5 + 2.0 * (next() >> 11) as f64 / (1u64 << 53) as f64];
+            let got = pow_pos2([x, x2], e);
+            assert_eq!(got[0].to_bits(), pow_pos(x, e[0]).to_bits(), "{x}^{}", e[0]);
+            assert_eq!(
+                got[1].to_bits(),
+                pow_pos(x2, e[1]).to_bits(),
+                "{x2}^{}",
+                e[1]
+            );
+        }
     }
 }

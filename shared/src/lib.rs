@@ -3,12 +3,14 @@
 //!
 //! Units everywhere: mmHg, ml, s (flows in ml/s).
 
+pub mod bench;
 pub mod error;
 pub mod fastmath;
 pub mod lanes;
 pub mod model;
 pub mod observation;
 pub mod params;
+pub mod report;
 pub mod tracings;
 
 pub use error::{ConfigError, ParamError};

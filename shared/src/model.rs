@@ -332,7 +332,10 @@ impl Model<f64> {
 impl Model<Lanes> {
     /// One parameter set per lane.
     pub fn new_lanes(params: &[ParameterSet; LANES], dt: f64) -> Self {
-        Self::build(|i| Lanes(std::array::from_fn(|l| params[l].get(i))), dt)
+        Self::build(
+            |i| Lanes::from_array(std::array::from_fn(|l| params[l].get(i))),
+            dt,
+        )
     }
 }
 
@@ -590,7 +593,13 @@ fn in_bounds(x: &State) -> bool {
 
 fn first_out_of_bounds(x: &State) -> (usize, f64) {
     (0..NUM_STATES)
-        .find(|&i| !(x[i].abs() <= BOUNDS[i]))
+        // NaN fails `<=` and so counts as out of bounds.
+        .find(|&i| {
+            !matches!(
+                x[i].abs().partial_cmp(&BOUNDS[i]),
+                Some(std::cmp::Ordering::Less | std::cmp::Ordering::Equal)
+            )
+        })
         .map(|i| (i, x[i]))
         .unwrap_or((0, x[0]))
 }
@@ -745,16 +754,18 @@ impl Sink<Lanes> for LaneSink<'_> {
     #[inline(always)]
     fn state(&mut self, s: usize, x: &[Lanes; NUM_STATES]) {
         for (i, v) in x.iter().enumerate() {
+            let v = v.to_array();
             for l in 0..LANES {
-                self.data[l][i * self.samples + s] = v.0[l];
+                self.data[l][i * self.samples + s] = v[l];
             }
         }
     }
     #[inline(always)]
     fn outputs(&mut self, s: usize, y: &[Lanes; NUM_OUTPUTS]) {
         for (i, v) in y.iter().enumerate() {
+            let v = v.to_array();
             for l in 0..LANES {
-                self.data[l][(NUM_STATES + i) * self.samples + s] = v.0[l];
+                self.data[l][(NUM_STATES + i) * self.samples + s] = v[l];
             }
         }
     }
@@ -893,7 +904,7 @@ impl Simulator {
                             if diverged[l] {
                                 self.run(&params[l])
                             } else {
-                                let xf: State = std::array::from_fn(|i| x[i].0[l]);
+                                let xf: State = std::array::from_fn(|i| x[i].to_array()[l]);
                                 Ok(Tracings::new(
                                     self.config.dt,
                                     first_cycle * n,
@@ -923,7 +934,7 @@ impl Simulator {
 
     fn bad_lanes(&self, x: &[Lanes; NUM_STATES]) -> [bool; LANES] {
         std::array::from_fn(|l| {
-            let xl: State = std::array::from_fn(|i| x[i].0[l]);
+            let xl: State = std::array::from_fn(|i| x[i].to_array()[l]);
             !in_bounds(&xl)
         })
     }
@@ -1022,7 +1033,7 @@ impl Bounded for Lanes {
         let mut ok = true;
         for i in 0..NUM_STATES {
             for l in 0..LANES {
-                ok &= x[i].0[l].abs() <= BOUNDS[i];
+                ok &= x[i].to_array()[l].abs() <= BOUNDS[i];
             }
         }
         ok

@@ -1,0 +1,38 @@
+use fetalfarm_shared::bench::bench;
+
+#[derive(Debug, clap::Args)]
+pub struct Args {
+    /// Forward runs to time.
+    #[arg(long, default_value_t = 1000)]
+    runs: usize,
+    /// Threads sharing the runs (throughput); 1 times single-threaded speed.
+    #[arg(long, default_value_t = 1)]
+    threads: usize,
+    /// Prints one JSON object instead of text.
+    #[arg(long)]
+    json: bool,
+}
+
+pub fn run(a: Args) -> anyhow::Result<()> {
+    anyhow::ensure!(a.runs > 0, "--runs must be at least 1");
+    anyhow::ensure!(a.threads > 0, "--threads must be at least 1");
+    let r = bench(a.runs, a.threads, a.runs.min(200));
+    if a.json {
+        println!("{}", serde_json::to_string(&r)?);
+    } else {
+        println!(
+            "{} forward runs ({} steps each) on {} thread{}: {:.3} s",
+            r.runs,
+            r.steps_per_run,
+            r.threads,
+            if r.threads == 1 { "" } else { "s" },
+            r.seconds
+        );
+        println!(
+            "  {:.3} ms per run, {:.0} runs/s",
+            r.ms_per_run, r.runs_per_s
+        );
+        println!("  one run alone (latency): {:.3} ms", r.latency_ms);
+    }
+    Ok(())
+}

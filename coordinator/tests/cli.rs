@@ -1,0 +1,123 @@
+//! The `fetalfarm` binary as a user runs it.
+
+use std::process::Command;
+
+fn fetalfarm() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_fetalfarm"))
+}
+
+#[test]
+fn simulate_writes_the_59_tracings_summary_and_plot() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("run");
+    let o = fetalfarm()
+        .args(["simulate", "--out"])
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+
+    let csv = std::fs::read_to_string(out.join("tracings.csv")).unwrap();
+    let mut lines = csv.lines();
+    let header: Vec<&str> = lines.next().unwrap().split(',').collect();
+    assert_eq!(header.len(), 60);
+    assert_eq!(header[0], "t");
+    assert_eq!(&header[1..], &fetalfarm_shared::TRACING_NAMES[..]);
+    let rows: Vec<Vec<f64>> = lines
+        .map(|l| l.split(',').map(|v| v.parse().unwrap()).collect())
+        .collect();
+    assert_eq!(rows.len(), 1075);
+    // t in seconds since the start: the recorded cycle is the 20th.
+    assert!((rows[0][0] - 19.0 * 0.43).abs() < 1e-9, "{}", rows[0][0]);
+    assert!((rows[1074][0] - (19.0 * 0.43 + 1074.0 * 4e-4)).abs() < 1e-9);
+    let col = |name: &str| 1 + fetalfarm_shared::tracings::tracing_index(name).unwrap();
+    let p_aa: f64 = rows.iter().map(|r| r[col("p_AA")]).sum::<f64>() / 1075.0;
+    assert!((p_aa - 44.4).abs() / 44.4 < 0.15, "mean p_AA {p_aa}");
+
+    let summary: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap();
+    assert_eq!(summary.as_object().unwrap().len(), 59);
+    let s = &summary["p_AA"];
+    assert!((s["mean"].as_f64().unwrap() - p_aa).abs() < 1e-9);
+    let pi_umb = summary["Q_AOM"]["pi"].as_f64().unwrap();
+    assert!((0.7..=1.1).contains(&pi_umb), "{pi_umb}");
+
+    let svg = std::fs::read_to_string(out.join("tracings.svg")).unwrap();
+    assert!(svg.starts_with("<svg") && svg.contains("Umbilical circulation"));
+}
+
+#[test]
+fn simulate_applies_overrides_and_files() {
+    let dir = tempfile::tempdir().unwrap();
+    let params = dir.path().join("p.toml");
+    std::fs::write(&params, "[parameters]\nR_PLAC = 6.8\n").unwrap();
+    let run = |extra: &[&str], name: &str| {
+        let out = dir.path().join(name);
+        let o = fetalfarm()
+            .arg("simulate")
+            .args(extra)
+            .arg("--out")
+            .arg(&out)
+            .output()
+            .unwrap();
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        let s: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap())
+                .unwrap();
+        s["Q_AOM"]["mean"].as_f64().unwrap()
+    };
+    let reference = run(&[], "ref");
+    let from_file = run(&["--params", params.to_str().unwrap()], "file");
+    let from_set = run(&["--set", "R_PLAC=6.8"], "set");
+    // A doubled placental resistance lowers umbilical flow.
+    assert!(from_file < 0.9 * reference, "{from_file} vs {reference}");
+    assert_eq!(from_file, from_set);
+}
+
+#[test]
+fn bad_input_is_a_clear_error() {
+    let dir = tempfile::tempdir().unwrap();
+    let cases: [(&[&str], &str); 4] = [
+        (&["--set", "R_NOPE=1"], "R_NOPE"),
+        (&["--set", "C_BR=-1"], "C_BR"),
+        (&["--dt", "0.00033"], "0.00033"),
+        (&["--params", "/nonexistent/p.toml"], "/nonexistent/p.toml"),
+    ];
+    for (args, culprit) in cases {
+        let o = fetalfarm()
+            .arg("simulate")
+            .args(args)
+            .arg("--out")
+            .arg(dir.path().join("x"))
+            .output()
+            .unwrap();
+        assert!(!o.status.success(), "{args:?}");
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(err.contains(culprit), "{args:?}: {err}");
+    }
+    // A set that makes Euler blow up is reported as diverged, not written as NaN.
+    let o = fetalfarm()
+        .args(["simulate", "--set", "C_AA=0.00001", "--out"])
+        .arg(dir.path().join("d"))
+        .output()
+        .unwrap();
+    assert!(!o.status.success());
+    assert!(String::from_utf8_lossy(&o.stderr).contains("diverged"));
+    assert!(!dir.path().join("d").join("tracings.csv").exists());
+}
+
+#[test]
+fn bench_json_reports_the_figures() {
+    let o = fetalfarm()
+        .args(["bench", "--runs", "8", "--threads", "2", "--json"])
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(v["runs"], 8);
+    assert_eq!(v["threads"], 2);
+    assert_eq!(v["steps_per_run"], 21500);
+    let ms = v["ms_per_run"].as_f64().unwrap();
+    let rps = v["runs_per_s"].as_f64().unwrap();
+    assert!(ms > 0.0 && (ms * rps - 1000.0).abs() < 1e-6);
+}
