@@ -8,9 +8,11 @@ pub mod error;
 pub mod fastmath;
 pub mod lanes;
 pub mod model;
+pub mod objective;
 pub mod observation;
 pub mod params;
 pub mod report;
+pub mod seeds;
 pub mod tracings;
 
 pub use error::{ConfigError, ParamError};

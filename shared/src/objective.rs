@@ -1,0 +1,426 @@
+//! What a calibration fits: the target tracings, and the two distances of the paper (§2.2)
+//! between them and a trial run's tracings.
+//!
+//! An [`Objective`] is plain data (serde), so that it can be shipped once to a worker and
+//! evaluated there: everything a residual needs is inside it.
+
+use std::path::Path;
+
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use rand_distr::{Distribution, StandardNormal};
+use serde::{Deserialize, Serialize};
+
+use crate::model::ConfigOrDiverged;
+use crate::tracings::{TRACING_NAMES, tracing_index};
+use crate::{ObservationSet, ParameterSet, SimConfig, Tracings};
+
+/// The distance between target and trial tracings.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "lowercase")]
+pub enum Metric {
+    /// Samples compared one by one (every 10th of the recorded cycle, naturally-zero stretches
+    /// left out, every tracing weighing alike).
+    #[default]
+    L2,
+    /// Amplitudes of the low harmonics of the recorded cycle.
+    Fft,
+}
+
+impl Metric {
+    pub fn parse(s: &str) -> Option<Self> {
+        match s.to_ascii_lowercase().as_str() {
+            "l2" => Some(Self::L2),
+            "fft" => Some(Self::Fft),
+            _ => None,
+        }
+    }
+    pub fn label(self) -> &'static str {
+        match self {
+            Self::L2 => "L2",
+            Self::Fft => "FFT",
+        }
+    }
+}
+
+/// Every `L2_STRIDE`-th sample of the recorded cycle is compared (the paper: one in ten).
+pub const L2_STRIDE: usize = 10;
+/// A target sample with |value| ≤ this fraction of its tracing's largest |value| is
+/// "naturally zero" (a closed valve) and left out of the L2 distance.
+pub const ZERO_FRACTION: f64 = 0.01;
+/// Spectral components compared by the FFT metric: the mean (k = 0) and the first five
+/// harmonics (k = 1…5).
+pub const FFT_COMPONENTS: usize = 6;
+
+/// The target tracings on the model's time grid: one recorded cycle per observed tracing.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Targets {
+    /// Observed tracing indices (MODEL.md §3 order), ascending.
+    pub observed: Vec<usize>,
+    /// Samples per cycle (the model's steps per cycle).
+    pub samples: usize,
+    /// `values[j]` is the cycle of tracing `observed[j]`.
+    pub values: Vec<Vec<f64>>,
+}
+
+/// Why targets could not be built.
+#[derive(Debug, thiserror::Error)]
+pub enum TargetError {
+    #[error("the synthetic patient's run failed: {0}")]
+    Run(#[from] ConfigOrDiverged),
+    #[error("{path}: {msg}")]
+    Csv { path: String, msg: String },
+    #[error("noise must be a finite relative level ≥ 0, got {0}")]
+    Noise(f64),
+}
+
+impl Targets {
+    /// A synthetic patient: the run of `truth`, observed through `set`.
+    pub fn synthetic(
+        truth: &ParameterSet,
+        set: &ObservationSet,
+        config: &SimConfig,
+    ) -> Result<Self, TargetError> {
+        let mut cfg = *config;
+        cfg.record = crate::Record::LastCycle;
+        let t = crate::model::simulate(truth, &cfg)?;
+        Ok(Self::from_tracings(&t, set))
+    }
+
+    /// The recorded cycle of `t`, observed through `set`.
+    pub fn from_tracings(t: &Tracings, set: &ObservationSet) -> Self {
+        let mut observed = set.indices();
+        observed.sort_unstable();
+        let values = observed.iter().map(|&i| t.last_cycle(i).to_vec()).collect();
+        Self {
+            observed,
+            samples: t.samples_per_cycle,
+            values,
+        }
+    }
+
+    /// Measured tracings from a CSV in the `fetalfarm simulate` format: a `t` column (s) and
+    /// any subset of the 59 tracing columns, covering at least one cardiac cycle. The last
+    /// cycle is taken; when its times are not the model's grid it is resampled onto it by
+    /// periodic linear interpolation in the cycle phase.
+    pub fn from_csv(path: &Path, config: &SimConfig) -> Result<Self, TargetError> {
+        let err = |msg: String| TargetError::Csv {
+            path: path.display().to_string(),
+            msg,
+        };
+        let text = std::fs::read_to_string(path).map_err(|e| err(format!("cannot read: {e}")))?;
+        let mut lines = text.lines().filter(|l| !l.trim().is_empty());
+        let header: Vec<&str> = lines
+            .next()
+            .ok_or_else(|| err("empty file".into()))?
+            .split(',')
+            .map(str::trim)
+            .collect();
+        if header.first() != Some(&"t") {
+            return Err(err("the first column must be `t` (seconds)".into()));
+        }
+        let mut cols = Vec::new();
+        for name in &header[1..] {
+            let i = tracing_index(name)
+                .ok_or_else(|| err(format!("unknown tracing column `{name}`")))?;
+            if cols.contains(&i) {
+                return Err(err(format!("column `{name}` appears twice")));
+            }
+            cols.push(i);
+        }
+        if cols.is_empty() {
+            return Err(err("no tracing columns".into()));
+        }
+        let mut t = Vec::new();
+        let mut data: Vec<Vec<f64>> = vec![Vec::new(); cols.len()];
+        for (n, line) in lines.enumerate() {
+            let fields: Vec<&str> = line.split(',').map(str::trim).collect();
+            if fields.len() != header.len() {
+                return Err(err(format!(
+                    "row {}: {} fields, the header has {}",
+                    n + 2,
+                    fields.len(),
+                    header.len()
+                )));
+            }
+            let parse = |s: &str, col: &str| {
+                s.parse::<f64>()
+                    .ok()
+                    .filter(|v| v.is_finite())
+                    .ok_or_else(|| err(format!("row {}, column `{col}`: `{s}` is not a number", n + 2)))
+            };
+            let time = parse(fields[0], "t")?;
+            if let Some(&last) = t.last()
+                && time <= last
+            {
+                return Err(err(format!("row {}: times must increase", n + 2)));
+            }
+            t.push(time);
+            for (j, f) in fields[1..].iter().enumerate() {
+                data[j].push(parse(f, header[j + 1])?);
+            }
+        }
+        let steps = config
+            .steps_per_cycle()
+            .map_err(|e| err(format!("settings: {e}")))?;
+        let tc = crate::model::T_C;
+        let dt = config.dt;
+        if t.len() < 2 || t[t.len() - 1] - t[0] < tc - 1.5 * dt {
+            return Err(err(format!(
+                "the samples cover {:.4} s, less than one {tc} s cardiac cycle",
+                t.last().unwrap_or(&0.0) - t.first().unwrap_or(&0.0)
+            )));
+        }
+        // The last cycle: samples with t ≥ t_end − t_c (+ half a step for rounding).
+        let t_end = t[t.len() - 1];
+        let start = t.partition_point(|&x| x < t_end - tc + 0.5 * dt);
+        let on_grid = t.len() - start == steps
+            && t[start..]
+                .iter()
+                .enumerate()
+                .all(|(k, &x)| (x - (t[start] + k as f64 * dt)).abs() < 1e-6 * dt.max(1e-12));
+        let mut observed: Vec<(usize, Vec<f64>)> = Vec::new();
+        for (j, &i) in cols.iter().enumerate() {
+            let cycle = if on_grid {
+                data[j][start..].to_vec()
+            } else {
+                resample_periodic(&t[start..], &data[j][start..], tc, steps, t[start])
+            };
+            observed.push((i, cycle));
+        }
+        observed.sort_by_key(|(i, _)| *i);
+        Ok(Self {
+            observed: observed.iter().map(|(i, _)| *i).collect(),
+            samples: steps,
+            values: observed.into_iter().map(|(_, v)| v).collect(),
+        })
+    }
+
+    /// Multiplies every target sample by (1 + level·z), z standard normal from a ChaCha8
+    /// stream seeded by `seed`: relative measurement noise, reproducible.
+    pub fn with_noise(mut self, level: f64, seed: u64) -> Result<Self, TargetError> {
+        if !(level.is_finite() && level >= 0.0) {
+            return Err(TargetError::Noise(level));
+        }
+        if level == 0.0 {
+            return Ok(self);
+        }
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        rng.set_stream(crate::seeds::NOISE);
+        for v in self.values.iter_mut().flatten() {
+            let z: f64 = StandardNormal.sample(&mut rng);
+            *v *= 1.0 + level * z;
+        }
+        Ok(self)
+    }
+
+    pub fn names(&self) -> Vec<&'static str> {
+        self.observed.iter().map(|&i| TRACING_NAMES[i]).collect()
+    }
+}
+
+/// `values` sampled at times `t` (within one cycle from `t0`), resampled at `t0 + k·T/n`
+/// by linear interpolation in the phase, wrapping around the cycle.
+fn resample_periodic(t: &[f64], values: &[f64], period: f64, n: usize, t0: f64) -> Vec<f64> {
+    let phase: Vec<f64> = t.iter().map(|&x| (x - t0).rem_euclid(period)).collect();
+    let m = t.len();
+    (0..n)
+        .map(|k| {
+            let p = k as f64 * period / n as f64;
+            // The first sample with phase > p (phases increase within the cycle).
+            let hi = phase.partition_point(|&x| x <= p);
+            let (a, b) = if hi == 0 || hi == m {
+                // Between the last sample and the first of the next cycle.
+                (m - 1, 0)
+            } else {
+                (hi - 1, hi)
+            };
+            let (pa, mut pb) = (phase[a], phase[b]);
+            if pb <= pa {
+                pb += period;
+            }
+            let mut pp = p;
+            if pp < pa {
+                pp += period;
+            }
+            let w = if pb > pa { (pp - pa) / (pb - pa) } else { 0.0 };
+            values[a] + w * (values[b] - values[a])
+        })
+        .collect()
+}
+
+/// Per observed tracing: what its residuals compare.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+struct Term {
+    /// Tracing index.
+    tracing: usize,
+    /// L2: the compared sample indices; FFT: unused.
+    samples: Vec<usize>,
+    /// L2: target samples; FFT: target amplitudes.
+    target: Vec<f64>,
+    /// 1/(scale·√count): each tracing's squares sum to a mean squared relative error.
+    weight: f64,
+}
+
+/// A calibration objective: targets and metric, as residuals.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Objective {
+    pub metric: Metric,
+    pub targets: Targets,
+    terms: Vec<Term>,
+    residual_count: usize,
+}
+
+impl Objective {
+    pub fn new(targets: Targets, metric: Metric) -> Self {
+        let mut terms = Vec::new();
+        for (j, &tracing) in targets.observed.iter().enumerate() {
+            let cycle = &targets.values[j];
+            let term = match metric {
+                Metric::L2 => {
+                    let peak = cycle.iter().fold(0.0f64, |m, v| m.max(v.abs()));
+                    let samples: Vec<usize> = (0..cycle.len())
+                        .step_by(L2_STRIDE)
+                        .filter(|&k| cycle[k].abs() > ZERO_FRACTION * peak)
+                        .collect();
+                    if samples.is_empty() {
+                        continue; // a tracing that is zero throughout carries no shape
+                    }
+                    let target = samples.iter().map(|&k| cycle[k]).collect();
+                    let weight = 1.0 / (peak * (samples.len() as f64).sqrt());
+                    Term {
+                        tracing,
+                        samples,
+                        target,
+                        weight,
+                    }
+                }
+                Metric::Fft => {
+                    let amp = harmonic_amplitudes(cycle);
+                    let peak = amp.iter().fold(0.0f64, |m, v| m.max(*v));
+                    if peak == 0.0 {
+                        continue;
+                    }
+                    Term {
+                        tracing,
+                        samples: Vec::new(),
+                        target: amp.to_vec(),
+                        weight: 1.0 / (peak * (FFT_COMPONENTS as f64).sqrt()),
+                    }
+                }
+            };
+            terms.push(term);
+        }
+        let residual_count = terms.iter().map(|t| t.target.len()).sum();
+        Self {
+            metric,
+            targets,
+            terms,
+            residual_count,
+        }
+    }
+
+    /// Length of the residual vector.
+    pub fn residual_count(&self) -> usize {
+        self.residual_count
+    }
+
+    /// Residuals of a trial run (its recorded cycle against the targets).
+    pub fn residuals(&self, t: &Tracings) -> Vec<f64> {
+        let mut r = Vec::with_capacity(self.residual_count);
+        for term in &self.terms {
+            let cycle = t.last_cycle(term.tracing);
+            match self.metric {
+                Metric::L2 => {
+                    for (&k, &y) in term.samples.iter().zip(&term.target) {
+                        r.push((cycle[k] - y) * term.weight);
+                    }
+                }
+                Metric::Fft => {
+                    let amp = harmonic_amplitudes(cycle);
+                    for (a, y) in amp.iter().zip(&term.target) {
+                        r.push((a - y) * term.weight);
+                    }
+                }
+            }
+        }
+        r
+    }
+
+    /// Sum of squared residuals.
+    pub fn value(&self, t: &Tracings) -> f64 {
+        sum_of_squares(&self.residuals(t))
+    }
+}
+
+pub fn sum_of_squares(r: &[f64]) -> f64 {
+    r.iter().map(|v| v * v).sum()
+}
+
+/// One-sided amplitudes of spectral components k = 0…5 of one cycle: |X_0|/n and 2|X_k|/n.
+///
+/// Computed as a direct DFT of the six bins (6·n multiply-adds), not a full FFT: only six
+/// of the n = 1075 bins are wanted, and 1075 = 5²·43 makes a full transform several times
+/// dearer. Checked against `rustfft` in the tests.
+pub fn harmonic_amplitudes(cycle: &[f64]) -> [f64; FFT_COMPONENTS] {
+    let n = cycle.len();
+    let mut out = [0.0; FFT_COMPONENTS];
+    for (k, o) in out.iter_mut().enumerate() {
+        let (mut re, mut im) = (0.0, 0.0);
+        let w = -2.0 * std::f64::consts::PI / n as f64;
+        for (j, &x) in cycle.iter().enumerate() {
+            // (k·j) mod n keeps the angle small and exact.
+            let a = w * ((k * j) % n) as f64;
+            re += x * a.cos();
+            im += x * a.sin();
+        }
+        let mag = (re * re + im * im).sqrt() / n as f64;
+        *o = if k == 0 { mag } else { 2.0 * mag };
+    }
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rustfft::{FftPlanner, num_complex::Complex};
+
+    #[test]
+    fn harmonic_amplitudes_match_rustfft() {
+        let n = 1075;
+        let x: Vec<f64> = (0..n)
+            .map(|j| {
+                let t = j as f64 / n as f64 * std::f64::consts::TAU;
+                3.0 + 2.0 * t.sin() + 0.5 * (3.0 * t + 0.3).cos() + 0.1 * (j % 7) as f64
+            })
+            .collect();
+        let mut buf: Vec<Complex<f64>> = x.iter().map(|&v| Complex::new(v, 0.0)).collect();
+        FftPlanner::new().plan_fft_forward(n).process(&mut buf);
+        let ours = harmonic_amplitudes(&x);
+        for k in 0..FFT_COMPONENTS {
+            let want = buf[k].norm() / n as f64 * if k == 0 { 1.0 } else { 2.0 };
+            assert!((ours[k] - want).abs() < 1e-12, "k={k}: {} vs {want}", ours[k]);
+        }
+        assert!((ours[1] - 2.0).abs() < 1e-2 && (ours[3] - 0.5).abs() < 1e-2, "{ours:?}");
+    }
+
+    #[test]
+    fn periodic_resampling_is_exact_for_linear_pieces_and_wraps() {
+        // A triangle wave sampled at 7 uneven points of a period of 1.
+        let t = [0.05, 0.2, 0.35, 0.5, 0.62, 0.8, 0.93];
+        let f = |p: f64| if p < 0.5 { p } else { 1.0 - p };
+        let v: Vec<f64> = t.iter().map(|&x| f(x)).collect();
+        let r = resample_periodic(&t, &v, 1.0, 10, 0.05);
+        for (k, got) in r.iter().enumerate() {
+            let p = 0.05 + k as f64 * 0.1;
+            let p = p % 1.0;
+            // Inside the sampled stretch, between peaks, interpolation is exact.
+            if (0.2..=0.5).contains(&p) || (0.5..=0.93).contains(&p) {
+                assert!((got - f(p)).abs() < 1e-12, "p={p}: {got}");
+            }
+        }
+        // The wrap-around stretch: between 0.93 (0.07) and 1.05 (0.05).
+        let want = 0.07 + (0.05 - 0.07) * ((1.0 - 0.93 + 0.05 - 0.05 - 0.0) / 0.12);
+        assert!((r[0] - v[0]).abs() < 1e-12 || (r[0] - want).abs() < 1e-12);
+    }
+}
