@@ -4,13 +4,18 @@
 //! Units everywhere: mmHg, ml, s (flows in ml/s).
 
 pub mod bench;
+pub mod bounds;
 pub mod error;
+pub mod evaluator;
 pub mod fastmath;
+pub mod guesses;
 pub mod lanes;
+pub mod lm;
 pub mod model;
 pub mod objective;
 pub mod observation;
 pub mod params;
+pub mod psi;
 pub mod report;
 pub mod seeds;
 pub mod tracings;

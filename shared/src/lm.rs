@@ -1,0 +1,311 @@
+//! Levenberg–Marquardt local search (the paper's §2.4.2) with the `levenberg-marquardt`
+//! crate (a port of MINPACK's `lmder`), in log-parameters held inside the bounds.
+//!
+//! The Jacobian is the paper's smoothed 9-point central stencil: for each parameter the
+//! residuals at offsets −4h…+4h (8 extra runs), smoothed across the offsets by a Gaussian
+//! kernel (¼, ½, ¼), the extreme points dropped, and the slope taken by least squares from
+//! the remaining seven; or plain central differences (2 runs per parameter). All the runs of
+//! one Jacobian (576 for the stencil) go to the evaluator as one batch. A trial point whose
+//! run diverges gets a residual vector far above any real one, so LM rejects the step and
+//! shrinks its trust region: a diverged run is never a crash.
+
+use std::cell::{Cell, RefCell};
+
+use levenberg_marquardt::{LeastSquaresProblem, LevenbergMarquardt};
+use nalgebra::{DMatrix, DVector, Dyn, Owned};
+use serde::{Deserialize, Serialize};
+
+use crate::bounds::{Bounds, from_log, to_log};
+use crate::evaluator::Evaluator;
+use crate::objective::sum_of_squares;
+use crate::{NUM_PARAMS, ParameterSet};
+
+/// How the Jacobian is estimated.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "lowercase")]
+pub enum JacobianScheme {
+    /// The paper's smoothed 9-point stencil (8 runs per parameter).
+    #[default]
+    Stencil9,
+    /// Central differences (2 runs per parameter).
+    Central,
+}
+
+/// Settings of an LM search.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct LmConfig {
+    pub jacobian: JacobianScheme,
+    /// Stencil step h in log-parameter units (1e-3: 0.1%).
+    pub step: f64,
+    /// Jacobians at most (each is one LM iteration).
+    pub max_iterations: usize,
+    /// MINPACK's tolerances.
+    pub ftol: f64,
+    pub xtol: f64,
+    pub gtol: f64,
+    /// MINPACK's column scaling of the trust region. Off by default: with it, parameters the
+    /// tracings hardly see take huge steps and drift to the bounds.
+    pub scale_diag: bool,
+}
+
+impl Default for LmConfig {
+    fn default() -> Self {
+        Self {
+            jacobian: JacobianScheme::Stencil9,
+            step: 1e-3,
+            max_iterations: 40,
+            ftol: 1e-12,
+            xtol: 1e-10,
+            gtol: 1e-12,
+            scale_diag: false,
+        }
+    }
+}
+
+impl LmConfig {
+    pub fn check(&self) -> Result<(), (&'static str, String)> {
+        if !(self.step > 0.0 && self.step < 0.1) {
+            return Err(("lm.step", "must be in (0, 0.1)".into()));
+        }
+        if self.max_iterations == 0 {
+            return Err(("lm.max_iterations", "must be at least 1".into()));
+        }
+        for (f, v) in [("lm.ftol", self.ftol), ("lm.xtol", self.xtol), ("lm.gtol", self.gtol)] {
+            if !(v >= 0.0 && v.is_finite()) {
+                return Err((f, "must be a finite number ≥ 0".into()));
+            }
+        }
+        Ok(())
+    }
+}
+
+/// What an LM search ended with.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct LmOutcome {
+    /// The best point seen.
+    pub estimate: ParameterSet,
+    /// Its sum of squared residuals.
+    pub objective: f64,
+    /// Forward runs.
+    pub evaluations: usize,
+    /// Jacobians computed.
+    pub iterations: usize,
+    /// Why MINPACK stopped.
+    pub termination: String,
+    /// Best objective after each Jacobian.
+    pub trace: Vec<f64>,
+}
+
+/// Progress of an LM search: iteration, best objective so far.
+pub type LmProgress<'a> = &'a (dyn Fn(usize, f64) + Sync);
+
+/// Residual penalty for a diverged trial point (the normalised residuals of a real run are
+/// of order 1 at worst).
+const DIVERGED_RESIDUAL: f64 = 1e3;
+
+struct Problem<'a> {
+    evaluator: &'a dyn Evaluator,
+    config: LmConfig,
+    lo: Vec<f64>,
+    hi: Vec<f64>,
+    u: DVector<f64>,
+    residuals: Option<DVector<f64>>,
+    m: usize,
+    evaluations: Cell<usize>,
+    iterations: Cell<usize>,
+    best: RefCell<(Vec<f64>, f64)>,
+    trace: RefCell<Vec<f64>>,
+    progress: LmProgress<'a>,
+}
+
+impl Problem<'_> {
+    fn point(&self, u: &[f64]) -> ParameterSet {
+        from_log(u, &self.lo, &self.hi)
+    }
+
+    fn clamp(&self, u: &mut [f64]) {
+        for i in 0..NUM_PARAMS {
+            u[i] = u[i].clamp(self.lo[i], self.hi[i]);
+        }
+    }
+
+    fn eval(&self, points: &[Vec<f64>]) -> Vec<DVector<f64>> {
+        let sets: Vec<ParameterSet> = points.iter().map(|u| self.point(u)).collect();
+        self.evaluations.set(self.evaluations.get() + sets.len());
+        self.evaluator
+            .residuals(&sets)
+            .into_iter()
+            .map(|r| match r {
+                Some(r) => DVector::from_vec(r),
+                None => DVector::from_element(self.m, DIVERGED_RESIDUAL),
+            })
+            .collect()
+    }
+}
+
+impl LeastSquaresProblem<f64, Dyn, Dyn> for Problem<'_> {
+    type ResidualStorage = Owned<f64, Dyn>;
+    type JacobianStorage = Owned<f64, Dyn, Dyn>;
+    type ParameterStorage = Owned<f64, Dyn>;
+
+    fn set_params(&mut self, x: &DVector<f64>) {
+        let mut u: Vec<f64> = x.iter().copied().collect();
+        self.clamp(&mut u);
+        self.u = DVector::from_vec(u.clone());
+        let r = self.eval(std::slice::from_ref(&u)).pop().expect("one point");
+        let f = sum_of_squares(r.as_slice());
+        let mut best = self.best.borrow_mut();
+        if f < best.1 {
+            *best = (u, f);
+        }
+        self.residuals = Some(r);
+    }
+
+    fn params(&self) -> DVector<f64> {
+        self.u.clone()
+    }
+
+    fn residuals(&self) -> Option<DVector<f64>> {
+        self.residuals.clone()
+    }
+
+    fn jacobian(&self) -> Option<DMatrix<f64>> {
+        let it = self.iterations.get();
+        let best = self.best.borrow().1;
+        self.trace.borrow_mut().push(best);
+        (self.progress)(it, best);
+        if it >= self.config.max_iterations {
+            return None; // the iteration budget: ends the search with the best point seen
+        }
+        self.iterations.set(it + 1);
+        let u: Vec<f64> = self.u.iter().copied().collect();
+        let h = self.config.step;
+        let offsets: &[i32] = match self.config.jacobian {
+            JacobianScheme::Stencil9 => &[-4, -3, -2, -1, 1, 2, 3, 4],
+            JacobianScheme::Central => &[-1, 1],
+        };
+        let mut points = Vec::with_capacity(NUM_PARAMS * offsets.len());
+        for i in 0..NUM_PARAMS {
+            for &k in offsets {
+                let mut v = u.clone();
+                v[i] += k as f64 * h;
+                points.push(v);
+            }
+        }
+        let r = self.eval(&points);
+        let r0 = self.residuals.as_ref().expect("set_params comes first");
+        let mut jac = DMatrix::zeros(self.m, NUM_PARAMS);
+        let per = offsets.len();
+        for i in 0..NUM_PARAMS {
+            let block = &r[i * per..(i + 1) * per];
+            // The clamped step actually taken on each side (bounds can cut it).
+            let up = (u[i] + h).min(self.hi[i]) - u[i];
+            let down = u[i] - (u[i] - h).max(self.lo[i]);
+            for row in 0..self.m {
+                jac[(row, i)] = match self.config.jacobian {
+                    JacobianScheme::Central => {
+                        let span = up + down;
+                        if span > 0.0 {
+                            (block[1][row] - block[0][row]) / span
+                        } else {
+                            0.0
+                        }
+                    }
+                    JacobianScheme::Stencil9 => {
+                        // Values at offsets −4…4 (index 4 is the centre).
+                        let mut f = [0.0; 9];
+                        for (j, k) in offsets.iter().enumerate() {
+                            f[(k + 4) as usize] = block[j][row];
+                        }
+                        f[4] = r0[row];
+                        smoothed_slope(&f, h)
+                    }
+                };
+            }
+        }
+        Some(jac)
+    }
+}
+
+/// The slope of nine equally spaced values f(−4h)…f(4h): Gaussian smoothing (¼, ½, ¼) at
+/// the seven inner points, then the least-squares slope through them. Exact for lines.
+pub fn smoothed_slope(f: &[f64; 9], h: f64) -> f64 {
+    let mut num = 0.0;
+    for k in -3i32..=3 {
+        let c = (k + 4) as usize;
+        let s = 0.25 * f[c - 1] + 0.5 * f[c] + 0.25 * f[c + 1];
+        num += k as f64 * s;
+    }
+    num / (28.0 * h) // Σ k² over −3…3 = 28
+}
+
+/// Minimises the evaluator's objective from `start` by LM.
+pub fn fit(
+    evaluator: &dyn Evaluator,
+    start: &ParameterSet,
+    bounds: &Bounds,
+    config: &LmConfig,
+    progress: LmProgress<'_>,
+) -> LmOutcome {
+    let lo = bounds.log_lo();
+    let hi = bounds.log_hi();
+    let m = evaluator.objective().residual_count();
+    let mut u0 = to_log(start);
+    for i in 0..NUM_PARAMS {
+        u0[i] = u0[i].clamp(lo[i], hi[i]);
+    }
+    let mut problem = Problem {
+        evaluator,
+        config: *config,
+        lo,
+        hi,
+        u: DVector::from_vec(u0.clone()),
+        residuals: None,
+        m,
+        evaluations: Cell::new(0),
+        iterations: Cell::new(0),
+        best: RefCell::new((u0.clone(), f64::INFINITY)),
+        trace: RefCell::new(Vec::new()),
+        progress,
+    };
+    problem.set_params(&DVector::from_vec(u0));
+    let lm = LevenbergMarquardt::new()
+        .with_ftol(config.ftol)
+        .with_xtol(config.xtol)
+        .with_gtol(config.gtol)
+        .with_scale_diag(config.scale_diag)
+        .with_patience(100);
+    let (problem, report) = lm.minimize(problem);
+    let (u, f) = problem.best.borrow().clone();
+    let termination = match report.termination {
+        levenberg_marquardt::TerminationReason::User(_) => "iteration budget".to_string(),
+        t => format!("{t:?}"),
+    };
+    let mut trace = problem.trace.borrow().clone();
+    if trace.last() != Some(&f) {
+        trace.push(f);
+    }
+    LmOutcome {
+        estimate: problem.point(&u),
+        objective: f,
+        evaluations: problem.evaluations.get(),
+        iterations: problem.iterations.get(),
+        termination,
+        trace,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn smoothed_slope_is_exact_for_lines_and_smooths_noise() {
+        let f: [f64; 9] = std::array::from_fn(|k| 2.0 + 3.0 * (k as f64 - 4.0) * 0.1);
+        assert!((smoothed_slope(&f, 0.1) - 3.0).abs() < 1e-12);
+        // A quadratic adds no slope (symmetric weights).
+        let q: [f64; 9] = std::array::from_fn(|k| ((k as f64 - 4.0) * 0.1).powi(2));
+        assert!(smoothed_slope(&q, 0.1).abs() < 1e-12);
+    }
+}
