@@ -8,7 +8,9 @@ pub mod bounds;
 pub mod error;
 pub mod evaluator;
 pub mod fastmath;
+pub mod figures;
 pub mod guesses;
+pub mod job;
 pub mod lanes;
 pub mod lm;
 pub mod model;
@@ -18,6 +20,8 @@ pub mod params;
 pub mod psi;
 pub mod report;
 pub mod seeds;
+pub mod study;
+pub mod study_report;
 pub mod tracings;
 
 pub use error::{ConfigError, ParamError};

@@ -129,7 +129,7 @@ pub enum Integrator {
 }
 
 /// Which cycles a run records.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
 pub enum Record {
     /// Only the last cycle (the "recorded cycle").
     #[default]
@@ -139,7 +139,7 @@ pub enum Record {
 }
 
 /// Settings of a forward run.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct SimConfig {
     pub cycles: u32,
     /// Step, s; must divide the cycle `T_C` into a whole number of steps.

@@ -1,6 +1,7 @@
 //! Subcommands of `fetalfarm`.
 
 mod bench;
+mod run;
 mod simulate;
 
 use clap::{Parser, Subcommand};
@@ -15,6 +16,8 @@ pub struct Cli {
 
 #[derive(Debug, Subcommand)]
 pub enum Command {
+    /// Calibrates the model on this machine (in-process, local threads) and writes a report.
+    Run(run::Args),
     /// Runs the forward model once and writes its tracings, summary and plot.
     Simulate(simulate::Args),
     /// Times forward runs.
@@ -23,6 +26,7 @@ pub enum Command {
 
 pub fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
+        Command::Run(a) => run::run(a),
         Command::Simulate(a) => simulate::run(a),
         Command::Bench(a) => bench::run(a),
     }

@@ -1,0 +1,337 @@
+//! A calibration job: what the researcher asks for (a [`JobSpec`], from a TOML file or the
+//! command line), checked and resolved into a [`Job`] that carries everything the methods
+//! need — targets, objective, bounds, truth — as plain data.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+use serde::{Deserialize, Serialize};
+
+use crate::bounds::Bounds;
+use crate::guesses::initial_guess;
+use crate::lm::LmConfig;
+use crate::objective::{Metric, Objective, Targets};
+use crate::params::index_of;
+use crate::psi::PsiConfig;
+use crate::tracings::TRACING_NAMES;
+use crate::{ObservationSet, ParameterSet, SimConfig, model};
+
+/// A calibration method.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
+pub enum Method {
+    /// PSI alone.
+    #[serde(rename = "psi")]
+    Psi,
+    /// PSI, then LM from PSI's best.
+    #[serde(rename = "psi+lm")]
+    PsiLm,
+}
+
+impl Method {
+    pub const ALL: [Method; 2] = [Method::Psi, Method::PsiLm];
+
+    pub fn parse(s: &str) -> Option<Self> {
+        Self::ALL.into_iter().find(|m| m.name() == s.to_ascii_lowercase())
+    }
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Psi => "psi",
+            Self::PsiLm => "psi+lm",
+        }
+    }
+    /// The methods whose results a run of this one yields (PSI+LM reports PSI's stage too).
+    pub fn stages(self) -> &'static [Method] {
+        match self {
+            Self::Psi => &[Method::Psi],
+            Self::PsiLm => &[Method::Psi, Method::PsiLm],
+        }
+    }
+    /// The label of the paper's tables, e.g. `PSI_L2+LM_L2`.
+    pub fn label(self, metric: Metric) -> String {
+        let m = metric.label();
+        match self {
+            Self::Psi => format!("PSI_{m}"),
+            Self::PsiLm => format!("PSI_{m}+LM_{m}"),
+        }
+    }
+}
+
+/// What a researcher asks for. Every field has a default, so a job file names only what it
+/// changes; unknown fields are refused.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct JobSpec {
+    /// A name for the job (reports and the farm show it).
+    pub name: Option<String>,
+    /// Observation set: `A`, `B` or `C`. With `targets`, the case picks which of the CSV's
+    /// columns are fitted; without, it is required.
+    pub case: Option<String>,
+    /// The synthetic patient's parameter file (default: the reference fetus). With `targets`,
+    /// only used to score the estimates.
+    pub truth: Option<PathBuf>,
+    /// Measured tracings (CSV in the `fetalfarm simulate` format) instead of a synthetic patient.
+    pub targets: Option<PathBuf>,
+    /// `psi` or `psi+lm`.
+    pub method: String,
+    /// `l2` or `fft`.
+    pub metric: String,
+    /// Initial guesses.
+    pub guesses: u32,
+    /// Seed of every random draw of the job.
+    pub seed: u64,
+    /// Relative noise level added to the targets (0: none).
+    pub noise: f64,
+    /// Local threads (default: all cores). Does not change results.
+    pub threads: Option<usize>,
+    /// Global bounds [centre/f, centre·f] for every parameter.
+    pub bounds_factor: f64,
+    /// Per-parameter bounds, `NAME = [lo, hi]`, overriding `bounds_factor`.
+    pub bounds: BTreeMap<String, [f64; 2]>,
+    /// Cardiac cycles per forward run.
+    pub cycles: u32,
+    /// Time step, s.
+    pub dt: f64,
+    pub psi: PsiConfig,
+    pub lm: LmConfig,
+}
+
+impl Default for JobSpec {
+    fn default() -> Self {
+        Self {
+            name: None,
+            case: None,
+            truth: None,
+            targets: None,
+            method: "psi+lm".into(),
+            metric: "l2".into(),
+            guesses: 10,
+            seed: 1,
+            noise: 0.0,
+            threads: None,
+            bounds_factor: 10.0,
+            bounds: BTreeMap::new(),
+            cycles: model::DEFAULT_CYCLES,
+            dt: model::DEFAULT_DT,
+            psi: PsiConfig::default(),
+            lm: LmConfig::default(),
+        }
+    }
+}
+
+/// A job refused: the field at fault and why.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error("job field `{field}`: {message}")]
+pub struct JobError {
+    pub field: String,
+    pub message: String,
+}
+
+fn bad<T>(field: impl Into<String>, message: impl Into<String>) -> Result<T, JobError> {
+    Err(JobError {
+        field: field.into(),
+        message: message.into(),
+    })
+}
+
+impl JobSpec {
+    /// Parses a job file (TOML). Paths in it are relative to the file's directory.
+    pub fn from_toml_file(path: &Path) -> Result<Self, JobError> {
+        let text = std::fs::read_to_string(path).map_err(|e| JobError {
+            field: "job".into(),
+            message: format!("cannot read {}: {e}", path.display()),
+        })?;
+        let mut spec: Self = toml::from_str(&text).map_err(|e| JobError {
+            field: "job".into(),
+            message: format!("{}: {e}", path.display()),
+        })?;
+        let dir = path.parent().unwrap_or(Path::new("."));
+        for p in [&mut spec.truth, &mut spec.targets].into_iter().flatten() {
+            if p.is_relative() {
+                *p = dir.join(&*p);
+            }
+        }
+        Ok(spec)
+    }
+
+    /// Checks every field and resolves the job: reads the truth and targets, runs the
+    /// synthetic patient, builds the objective and bounds, and checks that every initial
+    /// guess lies inside the bounds. Nothing is computed for a job that is refused.
+    pub fn resolve(&self) -> Result<Job, JobError> {
+        let method = Method::parse(&self.method).map_or_else(
+            || {
+                bad(
+                    "method",
+                    format!("unknown method `{}` (expected psi or psi+lm)", self.method),
+                )
+            },
+            Ok,
+        )?;
+        let metric = Metric::parse(&self.metric).map_or_else(
+            || bad("metric", format!("unknown metric `{}` (expected l2 or fft)", self.metric)),
+            Ok,
+        )?;
+        if self.guesses == 0 {
+            return bad("guesses", "must be at least 1");
+        }
+        if self.guesses > 10_000 {
+            return bad("guesses", "at most 10000");
+        }
+        if !(self.noise.is_finite() && self.noise >= 0.0 && self.noise < 1.0) {
+            return bad("noise", format!("must be a relative level in [0, 1), got {}", self.noise));
+        }
+        if self.threads == Some(0) {
+            return bad("threads", "must be at least 1");
+        }
+        if !(self.bounds_factor.is_finite() && self.bounds_factor > 1.0) {
+            return bad("bounds_factor", format!("must be above 1, got {}", self.bounds_factor));
+        }
+        let sim = SimConfig {
+            cycles: self.cycles,
+            dt: self.dt,
+            ..SimConfig::default()
+        };
+        if self.cycles < 2 {
+            return bad("cycles", "at least 2 (the recorded cycle is the last)");
+        }
+        if let Err(e) = sim.validate() {
+            return bad("dt", e.to_string());
+        }
+        self.psi.check().or_else(|(f, m)| bad(f, m))?;
+        self.lm.check().or_else(|(f, m)| bad(f, m))?;
+        let case = match &self.case {
+            Some(c) => Some(ObservationSet::from_case(c).map_or_else(
+                || bad("case", format!("unknown case `{c}` (expected A, B or C)")),
+                Ok,
+            )?),
+            None => None,
+        };
+        let truth = match &self.truth {
+            Some(p) => Some(ParameterSet::load(p).or_else(|e| bad("truth", e.to_string()))?),
+            None => None,
+        };
+        let targets = match (&self.targets, &case) {
+            (Some(path), case) => {
+                let t = Targets::from_csv(path, &sim).or_else(|e| bad("targets", e.to_string()))?;
+                match case {
+                    None => t,
+                    Some(set) => {
+                        let mut want = set.indices();
+                        want.sort_unstable();
+                        if let Some(&m) = want.iter().find(|i| !t.observed.contains(i)) {
+                            return bad(
+                                "targets",
+                                format!(
+                                    "case {} observes {}, which the CSV lacks",
+                                    set.label(),
+                                    TRACING_NAMES[m]
+                                ),
+                            );
+                        }
+                        let values = want
+                            .iter()
+                            .map(|i| t.values[t.observed.iter().position(|j| j == i).unwrap()].clone())
+                            .collect();
+                        Targets {
+                            observed: want,
+                            samples: t.samples,
+                            values,
+                        }
+                    }
+                }
+            }
+            (None, Some(set)) => {
+                let patient = truth.unwrap_or_else(ParameterSet::reference);
+                Targets::synthetic(&patient, set, &sim).or_else(|e| bad("truth", e.to_string()))?
+            }
+            (None, None) => return bad("case", "give a case (A, B or C) or a targets CSV"),
+        };
+        let targets = targets
+            .with_noise(self.noise, self.seed)
+            .or_else(|e| bad("noise", e.to_string()))?;
+        let observed_label = match (&case, &self.targets) {
+            (Some(c), _) => c.label(),
+            (None, _) => format!("custom({})", targets.observed.len()),
+        };
+        let objective = Objective::new(targets, metric);
+        if objective.residual_count() == 0 {
+            return bad("targets", "the observed tracings are zero throughout: nothing to fit");
+        }
+        // Synthetic patients: guesses around the truth, as in the paper; measured targets:
+        // around the reference fetus (or the given truth).
+        let centre = truth.unwrap_or_else(ParameterSet::reference);
+        let mut bounds = Bounds::around(&centre, self.bounds_factor);
+        for (name, [lo, hi]) in &self.bounds {
+            let field = format!("bounds.{name}");
+            let Some(i) = index_of(name) else {
+                return bad(field, format!("unknown parameter `{name}`"));
+            };
+            if !(lo.is_finite() && hi.is_finite() && *lo > 0.0 && lo < hi) {
+                return bad(field, format!("needs 0 < lo < hi, got [{lo}, {hi}]"));
+            }
+            bounds.lo[i] = *lo;
+            bounds.hi[i] = *hi;
+        }
+        let starts: Vec<ParameterSet> = (0..self.guesses)
+            .map(|g| initial_guess(&centre, self.seed, g))
+            .collect();
+        for (g, s) in starts.iter().enumerate() {
+            if let Some(name) = bounds.first_outside(s) {
+                let field = if self.bounds.contains_key(name) {
+                    format!("bounds.{name}")
+                } else {
+                    "bounds_factor".to_string()
+                };
+                return bad(
+                    field,
+                    format!(
+                        "initial guess {g} has {name} = {} outside the bounds [{}, {}]",
+                        s.get(index_of(name).unwrap()),
+                        bounds.lo[index_of(name).unwrap()],
+                        bounds.hi[index_of(name).unwrap()]
+                    ),
+                );
+            }
+        }
+        Ok(Job {
+            name: self.name.clone().unwrap_or_else(|| {
+                format!("case {observed_label}, {}, {}", method.name(), metric.label())
+            }),
+            method,
+            metric,
+            observed_label,
+            seed: self.seed,
+            truth: if self.targets.is_some() {
+                truth
+            } else {
+                Some(centre)
+            },
+            starts,
+            bounds,
+            sim,
+            psi: self.psi,
+            lm: self.lm,
+            objective: Arc::new(objective),
+        })
+    }
+}
+
+/// A checked, resolved job: plain data, everything the methods need.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Job {
+    pub name: String,
+    pub method: Method,
+    pub metric: Metric,
+    /// `A`, `B`, `C` or `custom(n)`.
+    pub observed_label: String,
+    pub seed: u64,
+    /// The true parameters when known (synthetic patients).
+    pub truth: Option<ParameterSet>,
+    /// Initial guess of each guess index.
+    pub starts: Vec<ParameterSet>,
+    pub bounds: Bounds,
+    pub sim: SimConfig,
+    pub psi: PsiConfig,
+    pub lm: LmConfig,
+    pub objective: Arc<Objective>,
+}

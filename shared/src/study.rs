@@ -1,0 +1,235 @@
+//! Running a job's guesses through its method, and the results of a study.
+
+use std::collections::BTreeMap;
+use std::time::Instant;
+
+use serde::{Deserialize, Serialize};
+
+use crate::evaluator::Evaluator;
+use crate::job::{Job, Method};
+use crate::lm;
+use crate::psi::Psi;
+use crate::{ParameterSet, PARAM_NAMES};
+
+/// One method's result for one guess.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RunResult {
+    pub method: Method,
+    pub guess: u32,
+    /// The initial guess.
+    pub start: ParameterSet,
+    pub estimate: ParameterSet,
+    /// Sum of squared residuals at the estimate.
+    pub objective: f64,
+    /// Forward runs, the stages before this one included.
+    pub evaluations: u64,
+    /// Wall time, the stages before this one included, s. (The only field that differs
+    /// between repetitions of a job.)
+    pub seconds: f64,
+    /// Iterations of the last stage (PSI blocks, LM Jacobians).
+    pub iterations: u64,
+    /// Why the last stage stopped.
+    pub termination: String,
+    /// Best objective after each iteration of the last stage.
+    pub trace: Vec<f64>,
+}
+
+/// What a running study reports.
+#[derive(Debug, Clone)]
+pub enum Progress {
+    /// PSI of `guess` after a block: evaluations so far, fraction done, best objective.
+    Psi {
+        guess: u32,
+        evaluations: usize,
+        fraction: f64,
+        best: f64,
+    },
+    /// LM of `guess` at a Jacobian: iteration, its budget, best objective.
+    Lm {
+        guess: u32,
+        iteration: usize,
+        max_iterations: usize,
+        best: f64,
+    },
+    /// A stage of a guess finished.
+    Finished(Box<RunResult>),
+}
+
+/// Runs guess `g` of `job` through its method; returns a result per stage.
+pub fn run_guess(
+    job: &Job,
+    g: u32,
+    evaluator: &dyn Evaluator,
+    progress: &(dyn Fn(Progress) + Sync),
+) -> Vec<RunResult> {
+    let start = job.starts[g as usize];
+    let t0 = Instant::now();
+    let mut out = Vec::new();
+    let mut psi = Psi::new(job.psi, &start, &job.bounds, job.seed, g);
+    while let Some(block) = psi.ask() {
+        let values = evaluator.objectives(&block);
+        psi.tell(&values);
+        progress(Progress::Psi {
+            guess: g,
+            evaluations: psi.evaluations(),
+            fraction: psi.progress(),
+            best: psi.best().1,
+        });
+    }
+    let (best, value) = psi.best();
+    let psi_result = RunResult {
+        method: Method::Psi,
+        guess: g,
+        start,
+        estimate: best,
+        objective: value,
+        evaluations: psi.evaluations() as u64,
+        seconds: t0.elapsed().as_secs_f64(),
+        iterations: psi.iteration() as u64,
+        termination: if psi.width() < job.psi.min_width {
+            "minimum width".into()
+        } else {
+            "budget".into()
+        },
+        trace: psi.trace.clone(),
+    };
+    progress(Progress::Finished(Box::new(psi_result.clone())));
+    out.push(psi_result);
+    if job.method == Method::PsiLm {
+        let max = job.lm.max_iterations;
+        let report = |iteration: usize, best: f64| {
+            progress(Progress::Lm {
+                guess: g,
+                iteration,
+                max_iterations: max,
+                best,
+            })
+        };
+        let fit = lm::fit(evaluator, &best, &job.bounds, &job.lm, &report);
+        let r = RunResult {
+            method: Method::PsiLm,
+            guess: g,
+            start,
+            estimate: fit.estimate,
+            objective: fit.objective,
+            evaluations: (psi.evaluations() + fit.evaluations) as u64,
+            seconds: t0.elapsed().as_secs_f64(),
+            iterations: fit.iterations as u64,
+            termination: fit.termination,
+            trace: fit.trace,
+        };
+        progress(Progress::Finished(Box::new(r.clone())));
+        out.push(r);
+    }
+    out
+}
+
+/// Runs every guess of `job`, one after the other (each uses all of the evaluator's
+/// parallelism), and returns the results ordered by guess, then method.
+pub fn run_study(
+    job: &Job,
+    evaluator: &dyn Evaluator,
+    progress: &(dyn Fn(Progress) + Sync),
+) -> Vec<RunResult> {
+    (0..job.starts.len() as u32)
+        .flat_map(|g| run_guess(job, g, evaluator, progress))
+        .collect()
+}
+
+/// Per-parameter statistics of one method over the guesses.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ParamStats {
+    pub name: String,
+    pub truth: f64,
+    /// Mean estimate.
+    pub mean: f64,
+    /// x̄: mean over guesses of the signed % difference from the truth.
+    pub xbar: f64,
+    /// σ: 100·sd/mean of the estimates.
+    pub sigma: f64,
+}
+
+/// Statistics of one method: all 72 parameters, in MODEL.md order.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct MethodStats {
+    pub method: Method,
+    pub guesses: usize,
+    pub params: Vec<ParamStats>,
+    /// Mean |x̄| and mean σ over the 12 key parameters (the tables' Average row).
+    pub key_mean_abs_xbar: f64,
+    pub key_mean_sigma: f64,
+    /// Largest |x̄| over the key parameters, and which.
+    pub key_max_abs_xbar: f64,
+    pub key_max_param: String,
+    /// Largest |x̄| over all 72.
+    pub all_max_abs_xbar: f64,
+    /// Largest |% difference| of any parameter in any guess.
+    pub all_max_abs_error: f64,
+}
+
+/// Statistics per method, for the methods that have results (needs the truth).
+pub fn method_stats(runs: &[RunResult], truth: &ParameterSet) -> Vec<MethodStats> {
+    let mut by: BTreeMap<Method, Vec<&RunResult>> = BTreeMap::new();
+    for r in runs {
+        by.entry(r.method).or_default().push(r);
+    }
+    by.into_iter()
+        .map(|(method, rs)| {
+            let params: Vec<ParamStats> = (0..crate::NUM_PARAMS)
+                .map(|i| {
+                    let t = truth.get(i);
+                    let est: Vec<f64> = rs.iter().map(|r| r.estimate.get(i)).collect();
+                    let diffs: Vec<f64> = est.iter().map(|e| 100.0 * (e - t) / t).collect();
+                    let (mean, sd) = crate::guesses::mean_sd(&est);
+                    ParamStats {
+                        name: PARAM_NAMES[i].to_string(),
+                        truth: t,
+                        mean,
+                        xbar: diffs.iter().sum::<f64>() / diffs.len() as f64,
+                        sigma: 100.0 * sd / mean,
+                    }
+                })
+                .collect();
+            let key = crate::params::KEY_PARAMS;
+            let (kmax, kname) = key
+                .iter()
+                .map(|&i| (params[i].xbar.abs(), PARAM_NAMES[i]))
+                .fold((0.0, ""), |a, b| if b.0 > a.0 { b } else { a });
+            let all_max_abs_error = rs
+                .iter()
+                .flat_map(|r| {
+                    (0..crate::NUM_PARAMS)
+                        .map(move |i| 100.0 * ((r.estimate.get(i) - truth.get(i)) / truth.get(i)).abs())
+                })
+                .fold(0.0, f64::max);
+            MethodStats {
+                method,
+                guesses: rs.len(),
+                key_mean_abs_xbar: key.iter().map(|&i| params[i].xbar.abs()).sum::<f64>() / 12.0,
+                key_mean_sigma: key.iter().map(|&i| params[i].sigma).sum::<f64>() / 12.0,
+                key_max_abs_xbar: kmax,
+                key_max_param: kname.to_string(),
+                all_max_abs_xbar: params.iter().map(|p| p.xbar.abs()).fold(0.0, f64::max),
+                all_max_abs_error,
+                params,
+            }
+        })
+        .collect()
+}
+
+/// The paper's minimum-variance pick: per parameter, the method with the smallest σ, and
+/// its x̄ (what a researcher without the truth would trust).
+pub fn min_variance_pick(stats: &[MethodStats]) -> Vec<(Method, f64, f64)> {
+    (0..crate::NUM_PARAMS)
+        .map(|i| {
+            stats
+                .iter()
+                .map(|s| (s.method, s.params[i].xbar, s.params[i].sigma))
+                .fold(None, |best: Option<(Method, f64, f64)>, c| match best {
+                    Some(b) if b.2 <= c.2 => Some(b),
+                    _ => Some(c),
+                })
+                .expect("at least one method")
+        })
+        .collect()
+}
