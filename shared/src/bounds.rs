@@ -4,11 +4,14 @@ use serde::{Deserialize, Serialize};
 
 use crate::{NUM_PARAMS, PARAM_NAMES, ParameterSet};
 
-/// Lower and upper bound of every parameter (absolute values, both > 0).
+/// The search space: lower and upper bound of every parameter (absolute values, both > 0)
+/// and which parameters are free (the others stay at their start values).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Bounds {
     pub lo: Vec<f64>,
     pub hi: Vec<f64>,
+    /// Indices of the free parameters, ascending (all 72 by default).
+    pub free: Vec<usize>,
 }
 
 impl Bounds {
@@ -17,6 +20,7 @@ impl Bounds {
         Self {
             lo: centre.values().iter().map(|v| v / factor).collect(),
             hi: centre.values().iter().map(|v| v * factor).collect(),
+            free: (0..NUM_PARAMS).collect(),
         }
     }
 

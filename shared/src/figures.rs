@@ -49,10 +49,18 @@ pub fn fit_svg(
             .draw(&Text::new("black: target", (10, 20), style.clone()))
             .map_err(err)?;
         legend
-            .draw(&Text::new("blue: fitted", (10, 50), style.clone().color(&PALETTE[0])))
+            .draw(&Text::new(
+                "blue: fitted",
+                (10, 50),
+                style.clone().color(&PALETTE[0]),
+            ))
             .map_err(err)?;
         legend
-            .draw(&Text::new("red frame: observed", (10, 80), style.color(&RED)))
+            .draw(&Text::new(
+                "red frame: observed",
+                (10, 80),
+                style.color(&RED),
+            ))
             .map_err(err)?;
         root.present().map_err(err)?;
     }
@@ -103,12 +111,17 @@ fn panel(
         .draw()
         .map_err(err)?;
     let xs = |s: &[f64]| -> Vec<(f64, f64)> {
-        s.iter().enumerate().map(|(k, &v)| (k as f64 * dt, v)).collect()
+        s.iter()
+            .enumerate()
+            .map(|(k, &v)| (k as f64 * dt, v))
+            .collect()
     };
     if let Some(t) = target {
         let style = BLACK.stroke_width(if observed { 3 } else { 2 });
         if observed {
-            chart.draw_series(LineSeries::new(xs(t), style)).map_err(err)?;
+            chart
+                .draw_series(LineSeries::new(xs(t), style))
+                .map_err(err)?;
         } else {
             chart
                 .draw_series(DashedLineSeries::new(xs(t), 6, 4, style))
@@ -151,10 +164,9 @@ pub fn spread_svg(title: &str, methods: &[(String, Vec<(f64, f64)>)]) -> Result<
         for (k, (label, pts)) in methods.iter().enumerate() {
             let c = PALETTE[k % PALETTE.len()];
             chart
-                .draw_series(
-                    pts.iter()
-                        .map(|&(x, y)| Circle::new((x.abs().max(floor), y.abs().max(floor)), 4, c.filled())),
-                )
+                .draw_series(pts.iter().map(|&(x, y)| {
+                    Circle::new((x.abs().max(floor), y.abs().max(floor)), 4, c.filled())
+                }))
                 .map_err(err)?
                 .label(label.clone())
                 .legend(move |(x, y)| Circle::new((x + 8, y), 4, c.filled()));
@@ -219,16 +231,21 @@ pub fn bars_svg(
         for (j, (label, vals)) in series.iter().enumerate() {
             let c = PALETTE[j % PALETTE.len()];
             chart
-                .draw_series(vals.iter().enumerate().filter(|(_, v)| v.is_finite()).map(|(k, &v)| {
-                    let x0 = k as f64 + 0.1 + j as f64 * w;
-                    Rectangle::new([(x0, 0.0), (x0 + w * 0.9, v)], c.filled())
-                }))
+                .draw_series(vals.iter().enumerate().filter(|(_, v)| v.is_finite()).map(
+                    |(k, &v)| {
+                        let x0 = k as f64 + 0.1 + j as f64 * w;
+                        Rectangle::new([(x0, 0.0), (x0 + w * 0.9, v)], c.filled())
+                    },
+                ))
                 .map_err(err)?
                 .label(label.clone())
                 .legend(move |(x, y)| Rectangle::new([(x, y - 5), (x + 12, y + 5)], c.filled()));
         }
         chart
-            .draw_series(LineSeries::new([(0.0, 0.0), (n, 0.0)], BLACK.stroke_width(1)))
+            .draw_series(LineSeries::new(
+                [(0.0, 0.0), (n, 0.0)],
+                BLACK.stroke_width(1),
+            ))
             .map_err(err)?;
         chart
             .configure_series_labels()

@@ -9,14 +9,18 @@ use crate::{NUM_PARAMS, ParameterSet, TRACING_NAMES, Tracings, pulsatility_index
 /// Smallest and largest relative perturbation of a guess.
 pub const GUESS_RANGE: (f64, f64) = (0.30, 0.40);
 
-/// Guess `g`: every parameter of `centre` moved by a relative amount drawn uniformly in
-/// [30%, 40%], with a random sign, from the stream of (seed, g).
-pub fn initial_guess(centre: &ParameterSet, seed: u64, g: u32) -> ParameterSet {
+/// Guess `g`: every free parameter of `centre` moved by a relative amount drawn uniformly
+/// in [30%, 40%], with a random sign, from the stream of (seed, g). The draws are made for
+/// all 72 parameters whichever are free, so a parameter's move does not depend on the others.
+pub fn initial_guess(centre: &ParameterSet, seed: u64, g: u32, free: &[usize]) -> ParameterSet {
     let mut rng = seeds::rng(seed, seeds::GUESS + g as u64);
     let mut ps = *centre;
     for i in 0..NUM_PARAMS {
         let size = rng.random_range(GUESS_RANGE.0..GUESS_RANGE.1);
         let sign = if rng.random_bool(0.5) { 1.0 } else { -1.0 };
+        if !free.contains(&i) {
+            continue;
+        }
         ps.set(i, centre.get(i) * (1.0 + sign * size))
             .expect("a 30-40% change keeps a positive value positive");
     }
@@ -78,10 +82,21 @@ mod tests {
     #[test]
     fn guesses_are_30_to_40_percent_off_and_reproducible() {
         let c = ParameterSet::reference();
-        let a = initial_guess(&c, 7, 3);
-        assert_eq!(a, initial_guess(&c, 7, 3));
-        assert_ne!(a, initial_guess(&c, 7, 4));
-        assert_ne!(a, initial_guess(&c, 8, 3));
+        let all: Vec<usize> = (0..NUM_PARAMS).collect();
+        let a = initial_guess(&c, 7, 3, &all);
+        assert_eq!(a, initial_guess(&c, 7, 3, &all));
+        assert_ne!(a, initial_guess(&c, 7, 4, &all));
+        assert_ne!(a, initial_guess(&c, 8, 3, &all));
+        // A subset moves exactly as in the full guess; the rest stays.
+        let some = initial_guess(&c, 7, 3, &[2, 40]);
+        for i in 0..NUM_PARAMS {
+            let want = if i == 2 || i == 40 {
+                a.get(i)
+            } else {
+                c.get(i)
+            };
+            assert_eq!(some.get(i), want);
+        }
         let mut signs = 0;
         for i in 0..NUM_PARAMS {
             let r = a.get(i) / c.get(i) - 1.0;

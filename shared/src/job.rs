@@ -32,7 +32,9 @@ impl Method {
     pub const ALL: [Method; 2] = [Method::Psi, Method::PsiLm];
 
     pub fn parse(s: &str) -> Option<Self> {
-        Self::ALL.into_iter().find(|m| m.name() == s.to_ascii_lowercase())
+        Self::ALL
+            .into_iter()
+            .find(|m| m.name() == s.to_ascii_lowercase())
     }
     pub fn name(self) -> &'static str {
         match self {
@@ -88,6 +90,9 @@ pub struct JobSpec {
     pub bounds_factor: f64,
     /// Per-parameter bounds, `NAME = [lo, hi]`, overriding `bounds_factor`.
     pub bounds: BTreeMap<String, [f64; 2]>,
+    /// The parameters to calibrate, by name (default: all 72); the others stay at the truth
+    /// (or the reference fetus).
+    pub free: Option<Vec<String>>,
     /// Cardiac cycles per forward run.
     pub cycles: u32,
     /// Time step, s.
@@ -111,6 +116,7 @@ impl Default for JobSpec {
             threads: None,
             bounds_factor: 10.0,
             bounds: BTreeMap::new(),
+            free: None,
             cycles: model::DEFAULT_CYCLES,
             dt: model::DEFAULT_DT,
             psi: PsiConfig::default(),
@@ -168,7 +174,12 @@ impl JobSpec {
             Ok,
         )?;
         let metric = Metric::parse(&self.metric).map_or_else(
-            || bad("metric", format!("unknown metric `{}` (expected l2 or fft)", self.metric)),
+            || {
+                bad(
+                    "metric",
+                    format!("unknown metric `{}` (expected l2 or fft)", self.metric),
+                )
+            },
             Ok,
         )?;
         if self.guesses == 0 {
@@ -178,13 +189,19 @@ impl JobSpec {
             return bad("guesses", "at most 10000");
         }
         if !(self.noise.is_finite() && self.noise >= 0.0 && self.noise < 1.0) {
-            return bad("noise", format!("must be a relative level in [0, 1), got {}", self.noise));
+            return bad(
+                "noise",
+                format!("must be a relative level in [0, 1), got {}", self.noise),
+            );
         }
         if self.threads == Some(0) {
             return bad("threads", "must be at least 1");
         }
         if !(self.bounds_factor.is_finite() && self.bounds_factor > 1.0) {
-            return bad("bounds_factor", format!("must be above 1, got {}", self.bounds_factor));
+            return bad(
+                "bounds_factor",
+                format!("must be above 1, got {}", self.bounds_factor),
+            );
         }
         let sim = SimConfig {
             cycles: self.cycles,
@@ -230,7 +247,9 @@ impl JobSpec {
                         }
                         let values = want
                             .iter()
-                            .map(|i| t.values[t.observed.iter().position(|j| j == i).unwrap()].clone())
+                            .map(|i| {
+                                t.values[t.observed.iter().position(|j| j == i).unwrap()].clone()
+                            })
                             .collect();
                         Targets {
                             observed: want,
@@ -255,7 +274,10 @@ impl JobSpec {
         };
         let objective = Objective::new(targets, metric);
         if objective.residual_count() == 0 {
-            return bad("targets", "the observed tracings are zero throughout: nothing to fit");
+            return bad(
+                "targets",
+                "the observed tracings are zero throughout: nothing to fit",
+            );
         }
         // Synthetic patients: guesses around the truth, as in the paper; measured targets:
         // around the reference fetus (or the given truth).
@@ -272,8 +294,24 @@ impl JobSpec {
             bounds.lo[i] = *lo;
             bounds.hi[i] = *hi;
         }
+        if let Some(names) = &self.free {
+            if names.is_empty() {
+                return bad("free", "name at least one parameter");
+            }
+            let mut free = Vec::new();
+            for name in names {
+                let Some(i) = index_of(name) else {
+                    return bad("free", format!("unknown parameter `{name}`"));
+                };
+                if !free.contains(&i) {
+                    free.push(i);
+                }
+            }
+            free.sort_unstable();
+            bounds.free = free;
+        }
         let starts: Vec<ParameterSet> = (0..self.guesses)
-            .map(|g| initial_guess(&centre, self.seed, g))
+            .map(|g| initial_guess(&centre, self.seed, g, &bounds.free))
             .collect();
         for (g, s) in starts.iter().enumerate() {
             if let Some(name) = bounds.first_outside(s) {
@@ -295,7 +333,11 @@ impl JobSpec {
         }
         Ok(Job {
             name: self.name.clone().unwrap_or_else(|| {
-                format!("case {observed_label}, {}, {}", method.name(), metric.label())
+                format!(
+                    "case {observed_label}, {}, {}",
+                    method.name(),
+                    metric.label()
+                )
             }),
             method,
             metric,

@@ -47,6 +47,9 @@ pub struct LmConfig {
     /// MINPACK's column scaling of the trust region. Off by default: with it, parameters the
     /// tracings hardly see take huge steps and drift to the bounds.
     pub scale_diag: bool,
+    /// MINPACK's `factor`: the first trust region is this times the norm of the start
+    /// (log-parameters). Small, so the first steps cannot throw parameters to the bounds.
+    pub stepbound: f64,
 }
 
 impl Default for LmConfig {
@@ -54,11 +57,12 @@ impl Default for LmConfig {
         Self {
             jacobian: JacobianScheme::Stencil9,
             step: 1e-3,
-            max_iterations: 40,
+            max_iterations: 50,
             ftol: 1e-12,
             xtol: 1e-10,
             gtol: 1e-12,
             scale_diag: false,
+            stepbound: 0.01,
         }
     }
 }
@@ -68,10 +72,17 @@ impl LmConfig {
         if !(self.step > 0.0 && self.step < 0.1) {
             return Err(("lm.step", "must be in (0, 0.1)".into()));
         }
+        if !(self.stepbound > 0.0 && self.stepbound.is_finite()) {
+            return Err(("lm.stepbound", "must be positive".into()));
+        }
         if self.max_iterations == 0 {
             return Err(("lm.max_iterations", "must be at least 1".into()));
         }
-        for (f, v) in [("lm.ftol", self.ftol), ("lm.xtol", self.xtol), ("lm.gtol", self.gtol)] {
+        for (f, v) in [
+            ("lm.ftol", self.ftol),
+            ("lm.xtol", self.xtol),
+            ("lm.gtol", self.gtol),
+        ] {
             if !(v >= 0.0 && v.is_finite()) {
                 return Err((f, "must be a finite number ≥ 0".into()));
             }
@@ -109,6 +120,11 @@ struct Problem<'a> {
     config: LmConfig,
     lo: Vec<f64>,
     hi: Vec<f64>,
+    /// Free parameter indices: the LM variables are their log-values.
+    free: Vec<usize>,
+    /// Log-values of all 72 (the fixed ones stay as they are).
+    base: Vec<f64>,
+    /// The current variables (free log-values).
     u: DVector<f64>,
     residuals: Option<DVector<f64>>,
     m: usize,
@@ -120,14 +136,17 @@ struct Problem<'a> {
 }
 
 impl Problem<'_> {
-    fn point(&self, u: &[f64]) -> ParameterSet {
-        from_log(u, &self.lo, &self.hi)
+    /// All 72 log-values for variables `x`, clamped into the bounds.
+    fn full(&self, x: &[f64]) -> Vec<f64> {
+        let mut u = self.base.clone();
+        for (j, &i) in self.free.iter().enumerate() {
+            u[i] = x[j].clamp(self.lo[i], self.hi[i]);
+        }
+        u
     }
 
-    fn clamp(&self, u: &mut [f64]) {
-        for i in 0..NUM_PARAMS {
-            u[i] = u[i].clamp(self.lo[i], self.hi[i]);
-        }
+    fn point(&self, u: &[f64]) -> ParameterSet {
+        from_log(u, &self.lo, &self.hi)
     }
 
     fn eval(&self, points: &[Vec<f64>]) -> Vec<DVector<f64>> {
@@ -150,10 +169,12 @@ impl LeastSquaresProblem<f64, Dyn, Dyn> for Problem<'_> {
     type ParameterStorage = Owned<f64, Dyn>;
 
     fn set_params(&mut self, x: &DVector<f64>) {
-        let mut u: Vec<f64> = x.iter().copied().collect();
-        self.clamp(&mut u);
-        self.u = DVector::from_vec(u.clone());
-        let r = self.eval(std::slice::from_ref(&u)).pop().expect("one point");
+        let u = self.full(x.as_slice());
+        self.u = DVector::from_vec(self.free.iter().map(|&i| u[i]).collect());
+        let r = self
+            .eval(std::slice::from_ref(&u))
+            .pop()
+            .expect("one point");
         let f = sum_of_squares(r.as_slice());
         let mut best = self.best.borrow_mut();
         if f < best.1 {
@@ -179,14 +200,15 @@ impl LeastSquaresProblem<f64, Dyn, Dyn> for Problem<'_> {
             return None; // the iteration budget: ends the search with the best point seen
         }
         self.iterations.set(it + 1);
-        let u: Vec<f64> = self.u.iter().copied().collect();
+        let u = self.full(self.u.as_slice());
         let h = self.config.step;
+        let n = self.free.len();
         let offsets: &[i32] = match self.config.jacobian {
             JacobianScheme::Stencil9 => &[-4, -3, -2, -1, 1, 2, 3, 4],
             JacobianScheme::Central => &[-1, 1],
         };
-        let mut points = Vec::with_capacity(NUM_PARAMS * offsets.len());
-        for i in 0..NUM_PARAMS {
+        let mut points = Vec::with_capacity(n * offsets.len());
+        for &i in &self.free {
             for &k in offsets {
                 let mut v = u.clone();
                 v[i] += k as f64 * h;
@@ -195,15 +217,15 @@ impl LeastSquaresProblem<f64, Dyn, Dyn> for Problem<'_> {
         }
         let r = self.eval(&points);
         let r0 = self.residuals.as_ref().expect("set_params comes first");
-        let mut jac = DMatrix::zeros(self.m, NUM_PARAMS);
+        let mut jac = DMatrix::zeros(self.m, n);
         let per = offsets.len();
-        for i in 0..NUM_PARAMS {
-            let block = &r[i * per..(i + 1) * per];
+        for (col, &i) in self.free.iter().enumerate() {
+            let block = &r[col * per..(col + 1) * per];
             // The clamped step actually taken on each side (bounds can cut it).
             let up = (u[i] + h).min(self.hi[i]) - u[i];
             let down = u[i] - (u[i] - h).max(self.lo[i]);
             for row in 0..self.m {
-                jac[(row, i)] = match self.config.jacobian {
+                jac[(row, col)] = match self.config.jacobian {
                     JacobianScheme::Central => {
                         let span = up + down;
                         if span > 0.0 {
@@ -255,12 +277,15 @@ pub fn fit(
     for i in 0..NUM_PARAMS {
         u0[i] = u0[i].clamp(lo[i], hi[i]);
     }
+    let x0: Vec<f64> = bounds.free.iter().map(|&i| u0[i]).collect();
     let mut problem = Problem {
         evaluator,
         config: *config,
         lo,
         hi,
-        u: DVector::from_vec(u0.clone()),
+        free: bounds.free.clone(),
+        base: u0.clone(),
+        u: DVector::from_vec(x0.clone()),
         residuals: None,
         m,
         evaluations: Cell::new(0),
@@ -269,12 +294,13 @@ pub fn fit(
         trace: RefCell::new(Vec::new()),
         progress,
     };
-    problem.set_params(&DVector::from_vec(u0));
+    problem.set_params(&DVector::from_vec(x0));
     let lm = LevenbergMarquardt::new()
         .with_ftol(config.ftol)
         .with_xtol(config.xtol)
         .with_gtol(config.gtol)
         .with_scale_diag(config.scale_diag)
+        .with_stepbound(config.stepbound)
         .with_patience(100);
     let (problem, report) = lm.minimize(problem);
     let (u, f) = problem.best.borrow().clone();

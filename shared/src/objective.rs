@@ -147,7 +147,12 @@ impl Targets {
                 s.parse::<f64>()
                     .ok()
                     .filter(|v| v.is_finite())
-                    .ok_or_else(|| err(format!("row {}, column `{col}`: `{s}` is not a number", n + 2)))
+                    .ok_or_else(|| {
+                        err(format!(
+                            "row {}, column `{col}`: `{s}` is not a number",
+                            n + 2
+                        ))
+                    })
             };
             let time = parse(fields[0], "t")?;
             if let Some(&last) = t.last()
@@ -165,15 +170,22 @@ impl Targets {
             .map_err(|e| err(format!("settings: {e}")))?;
         let tc = crate::model::T_C;
         let dt = config.dt;
-        if t.len() < 2 || t[t.len() - 1] - t[0] < tc - 1.5 * dt {
+        if t.len() < 4 {
             return Err(err(format!(
-                "the samples cover {:.4} s, less than one {tc} s cardiac cycle",
-                t.last().unwrap_or(&0.0) - t.first().unwrap_or(&0.0)
+                "{} samples: too few for a cardiac cycle",
+                t.len()
             )));
         }
-        // The last cycle: samples with t ≥ t_end − t_c (+ half a step for rounding).
+        let spacing = (t[t.len() - 1] - t[0]) / (t.len() - 1) as f64;
+        if t[t.len() - 1] - t[0] < tc - 1.5 * spacing {
+            return Err(err(format!(
+                "the samples cover {:.4} s, less than one {tc} s cardiac cycle",
+                t[t.len() - 1] - t[0]
+            )));
+        }
+        // The last cycle: samples with t > t_end − t_c (+ half a spacing for rounding).
         let t_end = t[t.len() - 1];
-        let start = t.partition_point(|&x| x < t_end - tc + 0.5 * dt);
+        let start = t.partition_point(|&x| x < t_end - tc + 0.5 * spacing);
         let on_grid = t.len() - start == steps
             && t[start..]
                 .iter()
@@ -399,9 +411,16 @@ mod tests {
         let ours = harmonic_amplitudes(&x);
         for k in 0..FFT_COMPONENTS {
             let want = buf[k].norm() / n as f64 * if k == 0 { 1.0 } else { 2.0 };
-            assert!((ours[k] - want).abs() < 1e-12, "k={k}: {} vs {want}", ours[k]);
+            assert!(
+                (ours[k] - want).abs() < 1e-12,
+                "k={k}: {} vs {want}",
+                ours[k]
+            );
         }
-        assert!((ours[1] - 2.0).abs() < 1e-2 && (ours[3] - 0.5).abs() < 1e-2, "{ours:?}");
+        assert!(
+            (ours[1] - 2.0).abs() < 1e-2 && (ours[3] - 0.5).abs() < 1e-2,
+            "{ours:?}"
+        );
     }
 
     #[test]

@@ -11,7 +11,7 @@ use rand::Rng;
 use serde::{Deserialize, Serialize};
 
 use crate::bounds::{Bounds, from_log, to_log};
-use crate::{NUM_PARAMS, ParameterSet, seeds};
+use crate::{ParameterSet, seeds};
 
 /// Settings of a PSI search.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -55,7 +55,10 @@ impl PsiConfig {
             return bad("psi.block", "must be at least 2");
         }
         if self.budget < self.block + 1 {
-            return bad("psi.budget", "must allow at least one block after the start point");
+            return bad(
+                "psi.budget",
+                "must allow at least one block after the start point",
+            );
         }
         if !(self.initial_width > 0.0 && self.initial_width.is_finite()) {
             return bad("psi.initial_width", "must be positive");
@@ -89,6 +92,7 @@ pub struct Psi {
     guess: u32,
     lo: Vec<f64>,
     hi: Vec<f64>,
+    free: Vec<usize>,
     centre: Vec<f64>,
     best_value: f64,
     width: f64,
@@ -102,13 +106,20 @@ pub struct Psi {
 
 impl Psi {
     /// A search from `start` (which the first block evaluates alone).
-    pub fn new(config: PsiConfig, start: &ParameterSet, bounds: &Bounds, seed: u64, guess: u32) -> Self {
+    pub fn new(
+        config: PsiConfig,
+        start: &ParameterSet,
+        bounds: &Bounds,
+        seed: u64,
+        guess: u32,
+    ) -> Self {
         Self {
             config,
             seed,
             guess,
             lo: bounds.log_lo(),
             hi: bounds.log_hi(),
+            free: bounds.free.clone(),
             centre: to_log(start),
             best_value: f64::INFINITY,
             width: config.initial_width,
@@ -141,7 +152,11 @@ impl Psi {
     /// The objective values of the block last asked (+∞ for diverged runs).
     pub fn tell(&mut self, values: &[f64]) {
         let block = self.pending.take().expect("tell follows ask");
-        assert_eq!(values.len(), block.len(), "one value per point of the block");
+        assert_eq!(
+            values.len(),
+            block.len(),
+            "one value per point of the block"
+        );
         self.evaluations += block.len();
         let first = self.iteration == 0 && self.best_value.is_infinite() && block.len() == 1;
         // The lowest value; ties go to the earliest point, so the pick is deterministic.
@@ -153,7 +168,11 @@ impl Psi {
         }
         let improved = match best {
             Some((k, v)) if v < self.best_value => {
-                self.centre = block[k].iter().zip(self.lo.iter().zip(&self.hi)).map(|(u, (l, h))| u.clamp(*l, *h)).collect();
+                self.centre = block[k]
+                    .iter()
+                    .zip(self.lo.iter().zip(&self.hi))
+                    .map(|(u, (l, h))| u.clamp(*l, *h))
+                    .collect();
                 self.best_value = v;
                 true
             }
@@ -207,16 +226,24 @@ impl Psi {
             self.seed,
             seeds::PSI + ((self.guess as u64) << 20) + self.iteration as u64,
         );
-        let (lo, hi): (Vec<f64>, Vec<f64>) = (0..NUM_PARAMS)
-            .map(|i| {
+        let (lo, hi): (Vec<f64>, Vec<f64>) = self
+            .free
+            .iter()
+            .map(|&i| {
                 let l = (self.centre[i] - self.width).max(self.lo[i]);
                 let h = (self.centre[i] + self.width).min(self.hi[i]);
                 (l, h.max(l))
             })
             .unzip();
-        ihs(n, NUM_PARAMS, self.config.candidates, &mut rng)
+        ihs(n, self.free.len(), self.config.candidates, &mut rng)
             .into_iter()
-            .map(|x| (0..NUM_PARAMS).map(|i| lo[i] + x[i] * (hi[i] - lo[i])).collect())
+            .map(|x| {
+                let mut u = self.centre.clone();
+                for (j, &i) in self.free.iter().enumerate() {
+                    u[i] = lo[j] + x[j] * (hi[j] - lo[j]);
+                }
+                u
+            })
             .collect()
     }
 }
@@ -233,9 +260,13 @@ pub fn ihs(n: usize, d: usize, candidates: usize, rng: &mut impl Rng) -> Vec<Vec
     for k in 0..n {
         let remaining = n - k;
         let mut best: Option<(Vec<usize>, f64)> = None;
-        let tries = if k == 0 || remaining == 1 { 1 } else { candidates };
+        let tries = if k == 0 || remaining == 1 {
+            1
+        } else {
+            candidates
+        };
         for _ in 0..tries {
-            let cand: Vec<usize> = (0..d).map(|j| rng.random_range(0..remaining)).collect();
+            let cand: Vec<usize> = (0..d).map(|_| rng.random_range(0..remaining)).collect();
             let point: Vec<usize> = cand.iter().enumerate().map(|(j, &c)| free[j][c]).collect();
             let nearest = bins
                 .iter()

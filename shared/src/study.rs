@@ -9,7 +9,7 @@ use crate::evaluator::Evaluator;
 use crate::job::{Job, Method};
 use crate::lm;
 use crate::psi::Psi;
-use crate::{ParameterSet, PARAM_NAMES};
+use crate::{PARAM_NAMES, ParameterSet};
 
 /// One method's result for one guess.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -198,8 +198,9 @@ pub fn method_stats(runs: &[RunResult], truth: &ParameterSet) -> Vec<MethodStats
             let all_max_abs_error = rs
                 .iter()
                 .flat_map(|r| {
-                    (0..crate::NUM_PARAMS)
-                        .map(move |i| 100.0 * ((r.estimate.get(i) - truth.get(i)) / truth.get(i)).abs())
+                    (0..crate::NUM_PARAMS).map(move |i| {
+                        100.0 * ((r.estimate.get(i) - truth.get(i)) / truth.get(i)).abs()
+                    })
                 })
                 .fold(0.0, f64::max);
             MethodStats {

@@ -14,7 +14,10 @@ use crate::observation::SET_B;
 use crate::params::KEY_PARAMS;
 use crate::report::write_atomic;
 use crate::study::{MethodStats, RunResult, method_stats, min_variance_pick};
-use crate::{NUM_PARAMS, NUM_TRACINGS, PARAM_NAMES, ParameterSet, Simulator, TRACING_NAMES, pulsatility_index};
+use crate::{
+    NUM_PARAMS, NUM_TRACINGS, PARAM_NAMES, ParameterSet, Simulator, TRACING_NAMES,
+    pulsatility_index,
+};
 
 /// A finished study.
 #[derive(Debug, Clone, Serialize)]
@@ -46,7 +49,10 @@ pub fn guess_pi_spread(job: &Job, threads: usize) -> Vec<PiSpread> {
     let Ok(target) = &runs[0] else {
         return Vec::new();
     };
-    let guesses: Vec<_> = runs[1..].iter().filter_map(|r| r.as_ref().ok().cloned()).collect();
+    let guesses: Vec<_> = runs[1..]
+        .iter()
+        .filter_map(|r| r.as_ref().ok().cloned())
+        .collect();
     pi_spread(target, &guesses, &pi_sites(job))
 }
 
@@ -109,7 +115,11 @@ pub fn results_json(study: &Study) -> String {
 }
 
 fn fmt(v: f64) -> String {
-    if v.is_finite() { format!("{v:.1}") } else { "–".into() }
+    if v.is_finite() {
+        format!("{v:.1}")
+    } else {
+        "–".into()
+    }
 }
 
 /// The paper's Tables 3–4 layout for the key parameters plus the Average row.
@@ -126,13 +136,25 @@ pub fn key_table(stats: &[MethodStats], metric: crate::objective::Metric) -> Str
     for &i in &KEY_PARAMS {
         write!(s, "| {} |", PARAM_NAMES[i]).unwrap();
         for m in stats {
-            write!(s, " {} | {} |", fmt(m.params[i].xbar), fmt(m.params[i].sigma)).unwrap();
+            write!(
+                s,
+                " {} | {} |",
+                fmt(m.params[i].xbar),
+                fmt(m.params[i].sigma)
+            )
+            .unwrap();
         }
         s.push('\n');
     }
     s.push_str("| **Average** |");
     for m in stats {
-        write!(s, " **{}** | **{}** |", fmt(m.key_mean_abs_xbar), fmt(m.key_mean_sigma)).unwrap();
+        write!(
+            s,
+            " **{}** | **{}** |",
+            fmt(m.key_mean_abs_xbar),
+            fmt(m.key_mean_sigma)
+        )
+        .unwrap();
     }
     s.push('\n');
     s
@@ -200,7 +222,9 @@ pub fn pi_sensitivity(at: &ParameterSet, sim: &Simulator, threads: usize) -> Opt
         pis[1..]
             .iter()
             .map(|r| match r {
-                Ok(p) => (0..SET_B.len()).map(|c| 100.0 * (p[c] - base[c]) / base[c]).collect(),
+                Ok(p) => (0..SET_B.len())
+                    .map(|c| 100.0 * (p[c] - base[c]) / base[c])
+                    .collect(),
                 Err(_) => vec![f64::NAN; SET_B.len()],
             })
             .collect(),
@@ -240,7 +264,9 @@ pub fn write_study(dir: &Path, study: &Study) -> Result<(), String> {
         job.seed
     )
     .unwrap();
-    let evals: u64 = final_runs(&study.runs, final_method).map(|r| r.evaluations).sum();
+    let evals: u64 = final_runs(&study.runs, final_method)
+        .map(|r| r.evaluations)
+        .sum();
     writeln!(
         md,
         "Wall time {:.1} s on {} thread{}; {} forward runs ({:.0} per second).\n",
@@ -259,7 +285,15 @@ pub fn write_study(dir: &Path, study: &Study) -> Result<(), String> {
         writeln!(md, "% change of the pulsatility index of each observed Doppler site over the {} guesses, relative to the target.\n", job.starts.len()).unwrap();
         md.push_str("| site | E[X] | σ | 100·σ/E[X] |\n|---|---:|---:|---:|\n");
         for r in &study.pi_spread {
-            writeln!(md, "| {} | {} | {} | {} |", r.site, fmt(r.mean), fmt(r.sd), fmt(r.cv)).unwrap();
+            writeln!(
+                md,
+                "| {} | {} | {} | {} |",
+                r.site,
+                fmt(r.mean),
+                fmt(r.sd),
+                fmt(r.cv)
+            )
+            .unwrap();
         }
         md.push('\n');
     }
@@ -280,7 +314,9 @@ pub fn write_study(dir: &Path, study: &Study) -> Result<(), String> {
         )
         .unwrap();
     }
-    md.push_str("\nAll estimates: [runs.csv](runs.csv); everything: [results.json](results.json).\n\n");
+    md.push_str(
+        "\nAll estimates: [runs.csv](runs.csv); everything: [results.json](results.json).\n\n",
+    );
 
     if let Some(truth) = job.truth {
         let stats = method_stats(&study.runs, &truth);
@@ -306,7 +342,15 @@ pub fn write_study(dir: &Path, study: &Study) -> Result<(), String> {
         md.push_str("\nMinimum-variance pick (per parameter, the method with the smallest σ):\n\n| Parameter | method | x̄ | σ |\n|---|---|---:|---:|\n");
         for &i in &KEY_PARAMS {
             let (m, x, s) = pick[i];
-            writeln!(md, "| {} | {} | {} | {} |", PARAM_NAMES[i], m.name(), fmt(x), fmt(s)).unwrap();
+            writeln!(
+                md,
+                "| {} | {} | {} | {} |",
+                PARAM_NAMES[i],
+                m.name(),
+                fmt(x),
+                fmt(s)
+            )
+            .unwrap();
         }
         md.push_str("\nAll 72 parameters: [params.csv](params.csv).\n\n");
 
@@ -321,22 +365,47 @@ pub fn write_study(dir: &Path, study: &Study) -> Result<(), String> {
             .collect();
         write(
             "spread.svg",
-            &figures::spread_svg(&format!("Case {}: spread against error, 72 parameters", job.observed_label), &spread)?,
+            &figures::spread_svg(
+                &format!(
+                    "Case {}: spread against error, 72 parameters",
+                    job.observed_label
+                ),
+                &spread,
+            )?,
         )?;
         let names: Vec<&str> = KEY_PARAMS.iter().map(|&i| PARAM_NAMES[i]).collect();
         let mut series: Vec<(String, Vec<f64>)> = stats
             .iter()
-            .map(|m| (m.method.label(job.metric), KEY_PARAMS.iter().map(|&i| m.params[i].xbar).collect()))
+            .map(|m| {
+                (
+                    m.method.label(job.metric),
+                    KEY_PARAMS.iter().map(|&i| m.params[i].xbar).collect(),
+                )
+            })
             .collect();
-        series.push(("min-variance pick".into(), KEY_PARAMS.iter().map(|&i| pick[i].1).collect()));
+        series.push((
+            "min-variance pick".into(),
+            KEY_PARAMS.iter().map(|&i| pick[i].1).collect(),
+        ));
         write(
             "key_errors.svg",
-            &figures::bars_svg(&format!("Case {}: x̄ of the key parameters by method", job.observed_label), &names, &series)?,
+            &figures::bars_svg(
+                &format!(
+                    "Case {}: x̄ of the key parameters by method",
+                    job.observed_label
+                ),
+                &names,
+                &series,
+            )?,
         )?;
         md.push_str("## Figures\n\n");
-        md.push_str("- [fit.svg](fit.svg): fitted against target tracings, observed ones framed (Fig. 3)\n");
+        md.push_str(
+            "- [fit.svg](fit.svg): fitted against target tracings, observed ones framed (Fig. 3)\n",
+        );
         md.push_str("- [spread.svg](spread.svg): σ against |x̄| for the 72 parameters (Fig. 4)\n");
-        md.push_str("- [key_errors.svg](key_errors.svg): x̄ of the key parameters by method (Figs. 5–6)\n");
+        md.push_str(
+            "- [key_errors.svg](key_errors.svg): x̄ of the key parameters by method (Figs. 5–6)\n",
+        );
         md.push_str("- [sensitivity.svg](sensitivity.svg): % change of each PI for +1% of each parameter (Fig. 7)\n\n");
         md.push_str("![fit](fit.svg)\n\n![spread](spread.svg)\n\n![key errors](key_errors.svg)\n\n![sensitivity](sensitivity.svg)\n");
     } else {
@@ -347,9 +416,13 @@ pub fn write_study(dir: &Path, study: &Study) -> Result<(), String> {
     if let Some(best) = best {
         let runs = map_runs(&sim, &[best.estimate], 1, &|t| t.clone());
         if let Ok(fit) = &runs[0] {
-            let fitted: Vec<Vec<f64>> = (0..NUM_TRACINGS).map(|i| fit.last_cycle(i).to_vec()).collect();
+            let fitted: Vec<Vec<f64>> = (0..NUM_TRACINGS)
+                .map(|i| fit.last_cycle(i).to_vec())
+                .collect();
             let targets = &job.objective.targets;
-            let truth_run = job.truth.and_then(|t| map_runs(&sim, &[t], 1, &|t| t.clone()).pop()?.ok());
+            let truth_run = job
+                .truth
+                .and_then(|t| map_runs(&sim, &[t], 1, &|t| t.clone()).pop()?.ok());
             let target: Vec<Option<Vec<f64>>> = (0..NUM_TRACINGS)
                 .map(|i| {
                     if let Some(j) = targets.observed.iter().position(|&o| o == i) {
@@ -362,7 +435,12 @@ pub fn write_study(dir: &Path, study: &Study) -> Result<(), String> {
             write(
                 "fit.svg",
                 &figures::fit_svg(
-                    &format!("Case {}: best {} fit (guess {}) against the target", job.observed_label, final_method.name(), best.guess),
+                    &format!(
+                        "Case {}: best {} fit (guess {}) against the target",
+                        job.observed_label,
+                        final_method.name(),
+                        best.guess
+                    ),
                     &target,
                     &fitted,
                     &targets.observed,
@@ -375,7 +453,12 @@ pub fn write_study(dir: &Path, study: &Study) -> Result<(), String> {
             let cols: Vec<&str> = SET_B.iter().map(|&i| TRACING_NAMES[i]).collect();
             write(
                 "sensitivity.svg",
-                &figures::heatmap_svg("% change of the PI for +1% of each parameter", &PARAM_NAMES, &cols, &sens)?,
+                &figures::heatmap_svg(
+                    "% change of the PI for +1% of each parameter",
+                    &PARAM_NAMES,
+                    &cols,
+                    &sens,
+                )?,
             )?;
         }
     }

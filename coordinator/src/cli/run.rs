@@ -121,9 +121,11 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     let bars = MultiProgress::new();
     let overall = bars.add(ProgressBar::new(total));
     overall.set_style(
-        ProgressStyle::with_template("{prefix:>8} [{bar:30}] {pos}/{len} stages  {elapsed} (eta {eta})")
-            .expect("valid template")
-            .progress_chars("=> "),
+        ProgressStyle::with_template(
+            "{prefix:>8} [{bar:30}] {pos}/{len} stages  {elapsed} (eta {eta})",
+        )
+        .expect("valid template")
+        .progress_chars("=> "),
     );
     overall.set_prefix("study");
     let stage = bars.add(ProgressBar::new(1000));
@@ -136,15 +138,27 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     let on_progress = |p: Progress| {
         let stage = stage.lock().expect("no panics while held");
         match p {
-            Progress::Psi { guess, evaluations, fraction, best } => {
+            Progress::Psi {
+                guess,
+                evaluations,
+                fraction,
+                best,
+            } => {
                 stage.set_prefix(format!("g{guess} psi"));
                 stage.set_position((fraction * 1000.0) as u64);
                 stage.set_message(format!("{evaluations} runs, objective {best:.3e}"));
             }
-            Progress::Lm { guess, iteration, max_iterations, best } => {
+            Progress::Lm {
+                guess,
+                iteration,
+                max_iterations,
+                best,
+            } => {
                 stage.set_prefix(format!("g{guess} lm"));
                 stage.set_position((iteration * 1000 / max_iterations.max(1)) as u64);
-                stage.set_message(format!("iteration {iteration}/{max_iterations}, objective {best:.3e}"));
+                stage.set_message(format!(
+                    "iteration {iteration}/{max_iterations}, objective {best:.3e}"
+                ));
             }
             Progress::Finished(r) => {
                 overall.inc(1);
@@ -186,6 +200,10 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             );
         }
     }
-    println!("wrote {} (wall time {:.1} s)", a.out.join("report.md").display(), wall);
+    println!(
+        "wrote {} (wall time {:.1} s)",
+        a.out.join("report.md").display(),
+        wall
+    );
     Ok(())
 }
