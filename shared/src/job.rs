@@ -88,8 +88,6 @@ pub struct JobSpec {
     pub threads: Option<usize>,
     /// Global bounds [centre/f, centre·f] for every parameter.
     pub bounds_factor: f64,
-    /// Per-parameter bounds, `NAME = [lo, hi]`, overriding `bounds_factor`.
-    pub bounds: BTreeMap<String, [f64; 2]>,
     /// The parameters to calibrate, by name (default: all 72); the others stay at the truth
     /// (or the reference fetus).
     pub free: Option<Vec<String>>,
@@ -97,6 +95,9 @@ pub struct JobSpec {
     pub cycles: u32,
     /// Time step, s.
     pub dt: f64,
+    // Tables last (TOML writes them after the plain values).
+    /// Per-parameter bounds, `NAME = [lo, hi]`, overriding `bounds_factor`.
+    pub bounds: BTreeMap<String, [f64; 2]>,
     pub psi: PsiConfig,
     pub lm: LmConfig,
 }
@@ -115,10 +116,10 @@ impl Default for JobSpec {
             noise: 0.0,
             threads: None,
             bounds_factor: 10.0,
-            bounds: BTreeMap::new(),
             free: None,
             cycles: model::DEFAULT_CYCLES,
             dt: model::DEFAULT_DT,
+            bounds: BTreeMap::new(),
             psi: PsiConfig::default(),
             lm: LmConfig::default(),
         }
@@ -164,6 +165,17 @@ impl JobSpec {
     /// synthetic patient, builds the objective and bounds, and checks that every initial
     /// guess lies inside the bounds. Nothing is computed for a job that is refused.
     pub fn resolve(&self) -> Result<Job, JobError> {
+        self.resolve_with(None, None)
+    }
+
+    /// [`resolve`](Self::resolve) with the contents of the `truth` (TOML) and `targets`
+    /// (CSV) files given instead of read from their paths (a coordinator gets them from
+    /// the client).
+    pub fn resolve_with(
+        &self,
+        truth_text: Option<&str>,
+        targets_text: Option<&str>,
+    ) -> Result<Job, JobError> {
         let method = Method::parse(&self.method).map_or_else(
             || {
                 bad(
@@ -223,13 +235,29 @@ impl JobSpec {
             )?),
             None => None,
         };
-        let truth = match &self.truth {
-            Some(p) => Some(ParameterSet::load(p).or_else(|e| bad("truth", e.to_string()))?),
-            None => None,
+        let truth = match (truth_text, &self.truth) {
+            (Some(text), p) => Some(ParameterSet::from_toml_str(text).or_else(|e| {
+                let label = p
+                    .as_ref()
+                    .map_or("truth".into(), |p| p.display().to_string());
+                bad("truth", format!("{label}: {e}"))
+            })?),
+            (None, Some(p)) => {
+                Some(ParameterSet::load(p).or_else(|e| bad("truth", e.to_string()))?)
+            }
+            (None, None) => None,
         };
-        let targets = match (&self.targets, &case) {
+        let targets_path = match (targets_text, &self.targets) {
+            (Some(_), p) => Some(p.clone().unwrap_or_else(|| "targets.csv".into())),
+            (None, p) => p.clone(),
+        };
+        let targets = match (&targets_path, &case) {
             (Some(path), case) => {
-                let t = Targets::from_csv(path, &sim).or_else(|e| bad("targets", e.to_string()))?;
+                let t = match targets_text {
+                    Some(text) => Targets::from_csv_str(text, &path.display().to_string(), &sim),
+                    None => Targets::from_csv(path, &sim),
+                }
+                .or_else(|e| bad("targets", e.to_string()))?;
                 match case {
                     None => t,
                     Some(set) => {
@@ -268,7 +296,7 @@ impl JobSpec {
         let targets = targets
             .with_noise(self.noise, self.seed)
             .or_else(|e| bad("noise", e.to_string()))?;
-        let observed_label = match (&case, &self.targets) {
+        let observed_label = match (&case, &targets_path) {
             (Some(c), _) => c.label(),
             (None, _) => format!("custom({})", targets.observed.len()),
         };
@@ -343,7 +371,7 @@ impl JobSpec {
             metric,
             observed_label,
             seed: self.seed,
-            truth: if self.targets.is_some() {
+            truth: if targets_path.is_some() {
                 truth
             } else {
                 Some(centre)
@@ -376,4 +404,21 @@ pub struct Job {
     pub psi: PsiConfig,
     pub lm: LmConfig,
     pub objective: Arc<Objective>,
+}
+
+/// What every task of a job needs besides its own numbers: the objective (with the target
+/// tracings) and the run settings. Sent to a worker once, by content hash.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TaskContext {
+    pub objective: Objective,
+    pub sim: SimConfig,
+}
+
+/// The [`TaskContext`] of a job, serialised.
+pub fn farm_context(job: &Job) -> Vec<u8> {
+    serde_json::to_vec(&TaskContext {
+        objective: (*job.objective).clone(),
+        sim: job.sim,
+    })
+    .expect("plain data serialises")
 }

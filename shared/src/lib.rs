@@ -25,6 +25,7 @@ pub mod study_report;
 pub mod tracings;
 
 pub use error::{ConfigError, ParamError};
+pub use job::farm_context;
 pub use model::{Diverged, Integrator, Model, Record, SimConfig, Simulator};
 pub use observation::ObservationSet;
 pub use params::{NAMES as PARAM_NAMES, NUM_PARAMS, ParameterSet};

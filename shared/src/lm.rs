@@ -133,6 +133,7 @@ struct Problem<'a> {
     best: RefCell<(Vec<f64>, f64)>,
     trace: RefCell<Vec<f64>>,
     progress: LmProgress<'a>,
+    cancel: Option<&'a std::sync::atomic::AtomicBool>,
 }
 
 impl Problem<'_> {
@@ -198,6 +199,12 @@ impl LeastSquaresProblem<f64, Dyn, Dyn> for Problem<'_> {
         (self.progress)(it, best);
         if it >= self.config.max_iterations {
             return None; // the iteration budget: ends the search with the best point seen
+        }
+        if self
+            .cancel
+            .is_some_and(|c| c.load(std::sync::atomic::Ordering::Relaxed))
+        {
+            return None;
         }
         self.iterations.set(it + 1);
         let u = self.full(self.u.as_slice());
@@ -269,6 +276,7 @@ pub fn fit(
     bounds: &Bounds,
     config: &LmConfig,
     progress: LmProgress<'_>,
+    cancel: Option<&std::sync::atomic::AtomicBool>,
 ) -> LmOutcome {
     let lo = bounds.log_lo();
     let hi = bounds.log_hi();
@@ -293,6 +301,7 @@ pub fn fit(
         best: RefCell::new((u0.clone(), f64::INFINITY)),
         trace: RefCell::new(Vec::new()),
         progress,
+        cancel,
     };
     problem.set_params(&DVector::from_vec(x0));
     let lm = LevenbergMarquardt::new()

@@ -104,11 +104,19 @@ impl Targets {
     /// cycle is taken; when its times are not the model's grid it is resampled onto it by
     /// periodic linear interpolation in the cycle phase.
     pub fn from_csv(path: &Path, config: &SimConfig) -> Result<Self, TargetError> {
-        let err = |msg: String| TargetError::Csv {
+        let text = std::fs::read_to_string(path).map_err(|e| TargetError::Csv {
             path: path.display().to_string(),
+            msg: format!("cannot read: {e}"),
+        })?;
+        Self::from_csv_str(&text, &path.display().to_string(), config)
+    }
+
+    /// [`from_csv`](Self::from_csv) of the file's contents; `label` names it in errors.
+    pub fn from_csv_str(text: &str, label: &str, config: &SimConfig) -> Result<Self, TargetError> {
+        let err = |msg: String| TargetError::Csv {
+            path: label.to_string(),
             msg,
         };
-        let text = std::fs::read_to_string(path).map_err(|e| err(format!("cannot read: {e}")))?;
         let mut lines = text.lines().filter(|l| !l.trim().is_empty());
         let header: Vec<&str> = lines
             .next()
@@ -376,20 +384,40 @@ pub fn sum_of_squares(r: &[f64]) -> f64 {
 /// dearer. Checked against `rustfft` in the tests.
 pub fn harmonic_amplitudes(cycle: &[f64]) -> [f64; FFT_COMPONENTS] {
     let n = cycle.len();
+    let tw = twiddles(n);
     let mut out = [0.0; FFT_COMPONENTS];
     for (k, o) in out.iter_mut().enumerate() {
         let (mut re, mut im) = (0.0, 0.0);
-        let w = -2.0 * std::f64::consts::PI / n as f64;
         for (j, &x) in cycle.iter().enumerate() {
-            // (k·j) mod n keeps the angle small and exact.
-            let a = w * ((k * j) % n) as f64;
-            re += x * a.cos();
-            im += x * a.sin();
+            // (k·j) mod n indexes the table of e^(−2πi·m/n).
+            let (c, s) = tw[(k * j) % n];
+            re += x * c;
+            im += x * s;
         }
         let mag = (re * re + im * im).sqrt() / n as f64;
         *o = if k == 0 { mag } else { 2.0 * mag };
     }
     out
+}
+
+/// cos and sin of −2π·m/n for m < n, computed once per n.
+fn twiddles(n: usize) -> std::sync::Arc<Vec<(f64, f64)>> {
+    use std::collections::HashMap;
+    use std::sync::{Arc, Mutex, OnceLock};
+    type Table = Arc<Vec<(f64, f64)>>;
+    static CACHE: OnceLock<Mutex<HashMap<usize, Table>>> = OnceLock::new();
+    let cache = CACHE.get_or_init(|| Mutex::new(HashMap::new()));
+    let mut c = cache.lock().expect("no panics while held");
+    c.entry(n)
+        .or_insert_with(|| {
+            let w = -2.0 * std::f64::consts::PI / n as f64;
+            Arc::new(
+                (0..n)
+                    .map(|m| ((w * m as f64).cos(), (w * m as f64).sin()))
+                    .collect(),
+            )
+        })
+        .clone()
 }
 
 #[cfg(test)]

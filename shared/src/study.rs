@@ -55,7 +55,100 @@ pub enum Progress {
     Finished(Box<RunResult>),
 }
 
-/// Runs guess `g` of `job` through its method; returns a result per stage.
+/// The result of a finished PSI search of guess `g`.
+pub fn psi_result(job: &Job, g: u32, psi: &Psi, seconds: f64) -> RunResult {
+    let (best, value) = psi.best();
+    RunResult {
+        method: Method::Psi,
+        guess: g,
+        start: job.starts[g as usize],
+        estimate: best,
+        objective: value,
+        evaluations: psi.evaluations() as u64,
+        seconds,
+        iterations: psi.iteration() as u64,
+        termination: if psi.width() < job.psi.min_width {
+            "minimum width".into()
+        } else {
+            "budget".into()
+        },
+        trace: psi.trace.clone(),
+    }
+}
+
+/// A per-guess stage that runs as one piece (LM from PSI's best): everything it needs.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct GuessTask {
+    pub stage: Method,
+    pub guess: u32,
+    /// The guess's initial point (reported as the run's start).
+    pub start: ParameterSet,
+    /// Where this stage starts (the previous stage's estimate).
+    pub from: ParameterSet,
+    /// Forward runs and seconds of the stages before.
+    pub prior_evaluations: u64,
+    pub prior_seconds: f64,
+    pub bounds: crate::bounds::Bounds,
+    pub lm: lm::LmConfig,
+}
+
+impl GuessTask {
+    /// The stage after PSI of guess `g`, if the job's method has one.
+    pub fn after_psi(job: &Job, psi: &RunResult) -> Option<Self> {
+        (job.method == Method::PsiLm).then(|| Self {
+            stage: Method::PsiLm,
+            guess: psi.guess,
+            start: psi.start,
+            from: psi.estimate,
+            prior_evaluations: psi.evaluations,
+            prior_seconds: psi.seconds,
+            bounds: job.bounds.clone(),
+            lm: job.lm,
+        })
+    }
+
+    /// Runs the stage. `cancel`, when set, stops it early (the result is then not used).
+    pub fn run(
+        &self,
+        evaluator: &dyn Evaluator,
+        progress: &(dyn Fn(Progress) + Sync),
+        cancel: Option<&std::sync::atomic::AtomicBool>,
+    ) -> RunResult {
+        let t0 = Instant::now();
+        let max = self.lm.max_iterations;
+        let g = self.guess;
+        let report = |iteration: usize, best: f64| {
+            progress(Progress::Lm {
+                guess: g,
+                iteration,
+                max_iterations: max,
+                best,
+            })
+        };
+        let fit = lm::fit(
+            evaluator,
+            &self.from,
+            &self.bounds,
+            &self.lm,
+            &report,
+            cancel,
+        );
+        RunResult {
+            method: self.stage,
+            guess: g,
+            start: self.start,
+            estimate: fit.estimate,
+            objective: fit.objective,
+            evaluations: self.prior_evaluations + fit.evaluations as u64,
+            seconds: self.prior_seconds + t0.elapsed().as_secs_f64(),
+            iterations: fit.iterations as u64,
+            termination: fit.termination,
+            trace: fit.trace,
+        }
+    }
+}
+
+/// Runs guess `g` of `job` through its method on one evaluator; returns a result per stage.
 pub fn run_guess(
     job: &Job,
     g: u32,
@@ -64,7 +157,6 @@ pub fn run_guess(
 ) -> Vec<RunResult> {
     let start = job.starts[g as usize];
     let t0 = Instant::now();
-    let mut out = Vec::new();
     let mut psi = Psi::new(job.psi, &start, &job.bounds, job.seed, g);
     while let Some(block) = psi.ask() {
         let values = evaluator.objectives(&block);
@@ -76,48 +168,11 @@ pub fn run_guess(
             best: psi.best().1,
         });
     }
-    let (best, value) = psi.best();
-    let psi_result = RunResult {
-        method: Method::Psi,
-        guess: g,
-        start,
-        estimate: best,
-        objective: value,
-        evaluations: psi.evaluations() as u64,
-        seconds: t0.elapsed().as_secs_f64(),
-        iterations: psi.iteration() as u64,
-        termination: if psi.width() < job.psi.min_width {
-            "minimum width".into()
-        } else {
-            "budget".into()
-        },
-        trace: psi.trace.clone(),
-    };
+    let psi_result = psi_result(job, g, &psi, t0.elapsed().as_secs_f64());
     progress(Progress::Finished(Box::new(psi_result.clone())));
-    out.push(psi_result);
-    if job.method == Method::PsiLm {
-        let max = job.lm.max_iterations;
-        let report = |iteration: usize, best: f64| {
-            progress(Progress::Lm {
-                guess: g,
-                iteration,
-                max_iterations: max,
-                best,
-            })
-        };
-        let fit = lm::fit(evaluator, &best, &job.bounds, &job.lm, &report);
-        let r = RunResult {
-            method: Method::PsiLm,
-            guess: g,
-            start,
-            estimate: fit.estimate,
-            objective: fit.objective,
-            evaluations: (psi.evaluations() + fit.evaluations) as u64,
-            seconds: t0.elapsed().as_secs_f64(),
-            iterations: fit.iterations as u64,
-            termination: fit.termination,
-            trace: fit.trace,
-        };
+    let mut out = vec![psi_result];
+    if let Some(task) = GuessTask::after_psi(job, &out[0]) {
+        let r = task.run(evaluator, progress, None);
         progress(Progress::Finished(Box::new(r.clone())));
         out.push(r);
     }

@@ -20,7 +20,7 @@ use crate::{
 };
 
 /// A finished study.
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, serde::Deserialize)]
 pub struct Study {
     pub job: Job,
     pub runs: Vec<RunResult>,

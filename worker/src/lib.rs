@@ -1,1 +1,469 @@
-//! The worker (filled in with the farm).
+//! The fetalfarm worker: registers with a coordinator, leases tasks, runs them with
+//! `fetalfarm-shared`, reports, heartbeats on its own timer, reconnects when the coordinator
+//! goes away, and drains on shutdown. Stateless: it can die at any instant and lose only
+//! the time of the tasks it was running.
+
+use std::collections::HashMap;
+use std::future::Future;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
+
+use fetalfarm_proto::v1 as pb;
+use fetalfarm_proto::v1::worker_service_client::WorkerServiceClient;
+use fetalfarm_shared::evaluator::{Evaluator, LocalEvaluator};
+use fetalfarm_shared::job::TaskContext;
+use fetalfarm_shared::study::{GuessTask, RunResult};
+use fetalfarm_shared::{NUM_PARAMS, ParameterSet};
+use tokio::sync::{Notify, watch};
+use tonic::codegen::InterceptedService;
+use tonic::service::Interceptor;
+use tonic::transport::{Channel, ClientTlsConfig, Endpoint};
+
+/// Objective values of the parameter vectors `params` (72 values each).
+pub fn execute_eval(ctx: &TaskContext, params: &[f64], threads: usize) -> Result<Vec<f64>, String> {
+    if params.is_empty() || params.len() % NUM_PARAMS != 0 {
+        return Err(format!(
+            "{} values is not a whole number of 72-parameter vectors",
+            params.len()
+        ));
+    }
+    let sets: Vec<ParameterSet> = params
+        .chunks(NUM_PARAMS)
+        .map(ParameterSet::from_slice)
+        .collect::<Result<_, _>>()
+        .map_err(|e| e.to_string())?;
+    let ev = LocalEvaluator::new(Arc::new(ctx.objective.clone()), ctx.sim, threads);
+    Ok(ev.objectives(&sets))
+}
+
+/// Runs a per-guess stage.
+pub fn execute_guess(
+    ctx: &TaskContext,
+    task: &GuessTask,
+    threads: usize,
+    cancel: &AtomicBool,
+) -> RunResult {
+    let ev = LocalEvaluator::new(Arc::new(ctx.objective.clone()), ctx.sim, threads);
+    task.run(&ev, &|_| {}, Some(cancel))
+}
+
+/// Adds a bearer token to requests.
+#[derive(Clone)]
+pub struct Token(Option<tonic::metadata::MetadataValue<tonic::metadata::Ascii>>);
+
+impl Token {
+    pub fn new(token: Option<&str>) -> anyhow::Result<Self> {
+        Ok(Self(match token {
+            Some(t) => Some(
+                format!("Bearer {t}")
+                    .parse()
+                    .map_err(|_| anyhow::anyhow!("the token cannot be sent as a header"))?,
+            ),
+            None => None,
+        }))
+    }
+}
+
+impl Interceptor for Token {
+    fn call(&mut self, mut req: tonic::Request<()>) -> Result<tonic::Request<()>, tonic::Status> {
+        if let Some(v) = &self.0 {
+            req.metadata_mut().insert("authorization", v.clone());
+        }
+        Ok(req)
+    }
+}
+
+type Client = WorkerServiceClient<InterceptedService<Channel, Token>>;
+
+/// Settings of a worker.
+#[derive(Debug, Clone)]
+pub struct WorkerConfig {
+    /// `http://host:port` or `https://host:port`.
+    pub coordinator: String,
+    pub name: String,
+    /// Tasks run at once.
+    pub slots: usize,
+    /// Threads per task.
+    pub threads: usize,
+    pub token: Option<String>,
+    /// CA certificate (PEM) to trust for `https://`.
+    pub ca_pem: Option<Vec<u8>>,
+    /// On shutdown, how long running tasks may take before they are handed back.
+    pub drain_timeout: Duration,
+}
+
+impl WorkerConfig {
+    pub fn new(coordinator: &str, slots: usize) -> Self {
+        let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+        Self {
+            coordinator: coordinator.to_string(),
+            name: hostname(),
+            slots: slots.max(1),
+            threads: (cores / slots.max(1)).max(1),
+            token: None,
+            ca_pem: None,
+            drain_timeout: Duration::from_secs(60),
+        }
+    }
+}
+
+fn hostname() -> String {
+    std::fs::read_to_string("/etc/hostname")
+        .map(|s| s.trim().to_string())
+        .ok()
+        .filter(|s| !s.is_empty())
+        .unwrap_or_else(|| format!("worker-{}", std::process::id()))
+}
+
+async fn connect(cfg: &WorkerConfig) -> anyhow::Result<Client> {
+    let mut ep = Endpoint::from_shared(cfg.coordinator.clone())?
+        .connect_timeout(Duration::from_secs(5))
+        .http2_keep_alive_interval(Duration::from_secs(10))
+        .keep_alive_timeout(Duration::from_secs(20))
+        .keep_alive_while_idle(true)
+        .tcp_nodelay(true);
+    if cfg.coordinator.starts_with("https://") {
+        let mut tls = ClientTlsConfig::new().with_enabled_roots();
+        if let Some(ca) = &cfg.ca_pem {
+            tls = tls.ca_certificate(tonic::transport::Certificate::from_pem(ca));
+        }
+        ep = ep.tls_config(tls)?;
+    }
+    let ch = ep.connect().await?;
+    Ok(
+        WorkerServiceClient::with_interceptor(ch, Token::new(cfg.token.as_deref())?)
+            .max_decoding_message_size(64 << 20)
+            .max_encoding_message_size(64 << 20),
+    )
+}
+
+type Running = Arc<Mutex<HashMap<(String, u32), Arc<AtomicBool>>>>;
+type WorkerId = Arc<Mutex<String>>;
+
+/// Runs the worker until `shutdown` resolves, then drains.
+pub async fn run(cfg: WorkerConfig, shutdown: impl Future<Output = ()>) -> anyhow::Result<()> {
+    let (stop_tx, stop_rx) = watch::channel(false);
+    let cfg = Arc::new(cfg);
+    let contexts: Arc<Mutex<HashMap<String, Arc<TaskContext>>>> = Arc::default();
+    let running: Running = Arc::default();
+    let finished = Arc::new(Notify::new());
+    let current_id: WorkerId = Arc::default();
+    let main = {
+        let current_id = current_id.clone();
+        let cfg = cfg.clone();
+        let running = running.clone();
+        let finished = finished.clone();
+        let stop_rx = stop_rx.clone();
+        async move {
+            let mut backoff = Duration::from_millis(200);
+            loop {
+                if *stop_rx.borrow() {
+                    return;
+                }
+                match session(
+                    &cfg,
+                    &contexts,
+                    &running,
+                    &finished,
+                    &current_id,
+                    stop_rx.clone(),
+                )
+                .await
+                {
+                    Ok(()) => return,
+                    Err(e) => {
+                        tracing::warn!(
+                            "coordinator session ended: {e:#}; reconnecting in {backoff:?}"
+                        );
+                        let mut s = stop_rx.clone();
+                        tokio::select! {
+                            _ = tokio::time::sleep(backoff) => {}
+                            _ = s.wait_for(|v| *v) => return,
+                        }
+                        backoff = (backoff * 2).min(Duration::from_secs(10));
+                    }
+                }
+            }
+        }
+    };
+    tokio::pin!(main);
+    tokio::select! {
+        _ = &mut main => {}
+        _ = shutdown => {
+            tracing::info!("shutting down: no new tasks; draining {} running", running.lock().unwrap().len());
+            let _ = stop_tx.send(true);
+            // The session keeps heartbeating and reporting while tasks finish.
+            let deadline = tokio::time::Instant::now() + cfg.drain_timeout;
+            loop {
+                if running.lock().expect("no panics").is_empty() {
+                    break;
+                }
+                if tokio::time::timeout_at(deadline, finished.notified()).await.is_err() {
+                    break;
+                }
+            }
+            let left: Vec<_> = running.lock().expect("no panics").drain().collect();
+            if !left.is_empty() {
+                tracing::warn!("handing back {} unfinished tasks", left.len());
+                for (_, flag) in &left {
+                    flag.store(true, Ordering::Relaxed);
+                }
+                let worker_id = current_id.lock().expect("no panics").clone();
+                if let Ok(mut c) = connect(&cfg).await {
+                    for ((task_id, attempt), _) in left {
+                        let _ = c
+                            .complete(pb::CompleteRequest {
+                                worker_id: worker_id.clone(),
+                                task_id,
+                                attempt,
+                                outcome: Some(pb::complete_request::Outcome::Failure(pb::Failure {
+                                    kind: pb::FailureKind::WorkerLost as i32,
+                                    message: "worker shut down".into(),
+                                })),
+                            })
+                            .await;
+                    }
+                }
+            }
+            let _ = tokio::time::timeout(Duration::from_secs(2), &mut main).await;
+        }
+    }
+    Ok(())
+}
+
+async fn session(
+    cfg: &Arc<WorkerConfig>,
+    contexts: &Arc<Mutex<HashMap<String, Arc<TaskContext>>>>,
+    running: &Running,
+    finished: &Arc<Notify>,
+    current_id: &WorkerId,
+    stop: watch::Receiver<bool>,
+) -> anyhow::Result<()> {
+    let mut client = connect(cfg).await?;
+    let reg = client
+        .register(pb::RegisterRequest {
+            name: cfg.name.clone(),
+            slots: cfg.slots as u32,
+            version: env!("CARGO_PKG_VERSION").into(),
+        })
+        .await?
+        .into_inner();
+    let worker_id = reg.worker_id;
+    *current_id.lock().expect("no panics") = worker_id.clone();
+    tracing::info!(%worker_id, slots = cfg.slots, threads = cfg.threads, "registered");
+    // The heartbeat runs on its own timer, never behind the work.
+    let (lost_tx, mut lost_rx) = watch::channel(false);
+    let hb = {
+        let mut client = client.clone();
+        let running = running.clone();
+        let worker_id = worker_id.clone();
+        let every = Duration::from_millis(reg.heartbeat_interval_ms.clamp(50, 60_000));
+        tokio::spawn(async move {
+            let mut tick = tokio::time::interval(every);
+            let mut failures = 0;
+            loop {
+                tick.tick().await;
+                let list: Vec<pb::RunningTask> = running
+                    .lock()
+                    .expect("no panics")
+                    .keys()
+                    .map(|(t, a)| pb::RunningTask {
+                        task_id: t.clone(),
+                        attempt: *a,
+                    })
+                    .collect();
+                match client
+                    .heartbeat(pb::HeartbeatRequest {
+                        worker_id: worker_id.clone(),
+                        running: list,
+                    })
+                    .await
+                {
+                    Ok(r) => {
+                        failures = 0;
+                        let r = r.into_inner();
+                        let map = running.lock().expect("no panics");
+                        for c in r.cancel {
+                            if let Some(flag) = map.get(&(c.task_id.clone(), c.attempt)) {
+                                tracing::info!(task = %c.task_id, "cancelled by the coordinator");
+                                flag.store(true, Ordering::Relaxed);
+                            }
+                        }
+                        if r.reregister {
+                            let _ = lost_tx.send(true);
+                            return;
+                        }
+                    }
+                    Err(e) => {
+                        failures += 1;
+                        if failures >= 3 {
+                            tracing::warn!("heartbeats failing: {e}");
+                            let _ = lost_tx.send(true);
+                            return;
+                        }
+                    }
+                }
+            }
+        })
+    };
+    let result = async {
+        loop {
+            if *stop.borrow() {
+                // Draining: keep the session (heartbeats, reports) until the tasks end.
+                loop {
+                    if running.lock().expect("no panics").is_empty() || *lost_rx.borrow() {
+                        return Ok(());
+                    }
+                    tokio::time::sleep(Duration::from_millis(100)).await;
+                }
+            }
+            if *lost_rx.borrow() {
+                anyhow::bail!("the coordinator no longer knows this worker");
+            }
+            let free = cfg.slots.saturating_sub(running.lock().expect("no panics").len());
+            if free == 0 {
+                let _ = tokio::time::timeout(Duration::from_millis(500), finished.notified()).await;
+                continue;
+            }
+            let mut s = stop.clone();
+            let leased = tokio::select! {
+                r = client.lease(pb::LeaseRequest { worker_id: worker_id.clone(), max_tasks: free as u32, wait_ms: 1000 }) => r?.into_inner(),
+                _ = s.wait_for(|v| *v) => continue,
+                _ = lost_rx.wait_for(|v| *v) => anyhow::bail!("the coordinator no longer knows this worker"),
+            };
+            if leased.reregister {
+                anyhow::bail!("the coordinator asked to register again");
+            }
+            for task in leased.tasks {
+                let flag = Arc::new(AtomicBool::new(false));
+                running
+                    .lock()
+                    .expect("no panics")
+                    .insert((task.task_id.clone(), task.attempt), flag.clone());
+                let client = client.clone();
+                let running = running.clone();
+                let finished = finished.clone();
+                let contexts = contexts.clone();
+                let cfg = cfg.clone();
+                let worker_id = worker_id.clone();
+                tokio::spawn(async move {
+                    let key = (task.task_id.clone(), task.attempt);
+                    let outcome = run_task(&cfg, client.clone(), &contexts, &task, flag.clone()).await;
+                    let still_ours = running.lock().expect("no panics").contains_key(&key);
+                    if still_ours && !flag.load(Ordering::Relaxed) {
+                        report(client, &worker_id, &task, outcome).await;
+                    }
+                    running.lock().expect("no panics").remove(&key);
+                    finished.notify_waiters();
+                });
+            }
+        }
+    }
+    .await;
+    hb.abort();
+    result
+}
+
+async fn run_task(
+    cfg: &WorkerConfig,
+    mut client: Client,
+    contexts: &Mutex<HashMap<String, Arc<TaskContext>>>,
+    task: &pb::Task,
+    cancel: Arc<AtomicBool>,
+) -> Result<pb::TaskOutput, pb::Failure> {
+    let fail = |kind: pb::FailureKind, message: String| pb::Failure {
+        kind: kind as i32,
+        message,
+    };
+    let cached = contexts
+        .lock()
+        .expect("no panics")
+        .get(&task.objective_hash)
+        .cloned();
+    let ctx = match cached {
+        Some(c) => c,
+        None => {
+            let blob = client
+                .get_blob(pb::GetBlobRequest {
+                    hash: task.objective_hash.clone(),
+                })
+                .await
+                .map_err(|e| {
+                    fail(
+                        pb::FailureKind::Internal,
+                        format!("fetching the task context: {e}"),
+                    )
+                })?
+                .into_inner()
+                .data;
+            let c: TaskContext = serde_json::from_slice(&blob)
+                .map_err(|e| fail(pb::FailureKind::InvalidInput, format!("task context: {e}")))?;
+            let c = Arc::new(c);
+            contexts
+                .lock()
+                .expect("no panics")
+                .insert(task.objective_hash.clone(), c.clone());
+            c
+        }
+    };
+    let threads = cfg.threads;
+    let kind = pb::TaskKind::try_from(task.kind).unwrap_or(pb::TaskKind::Unspecified);
+    let task = task.clone();
+    tokio::task::spawn_blocking(move || match kind {
+        pb::TaskKind::Eval => execute_eval(&ctx, &task.params, threads)
+            .map(|values| pb::TaskOutput {
+                values,
+                result_json: vec![],
+            })
+            .map_err(|m| fail(pb::FailureKind::InvalidInput, m)),
+        pb::TaskKind::Guess => {
+            let gt: GuessTask = serde_json::from_slice(&task.guess_json)
+                .map_err(|e| fail(pb::FailureKind::InvalidInput, format!("guess task: {e}")))?;
+            let r = execute_guess(&ctx, &gt, threads, &cancel);
+            Ok(pb::TaskOutput {
+                values: vec![],
+                result_json: serde_json::to_vec(&r).expect("plain data"),
+            })
+        }
+        pb::TaskKind::Unspecified => Err(fail(
+            pb::FailureKind::InvalidInput,
+            "unknown task kind".into(),
+        )),
+    })
+    .await
+    .map_err(|e| fail(pb::FailureKind::Internal, format!("task panicked: {e}")))?
+}
+
+async fn report(
+    mut client: Client,
+    worker_id: &str,
+    task: &pb::Task,
+    outcome: Result<pb::TaskOutput, pb::Failure>,
+) {
+    let outcome = Some(match outcome {
+        Ok(o) => pb::complete_request::Outcome::Output(o),
+        Err(f) => pb::complete_request::Outcome::Failure(f),
+    });
+    let req = pb::CompleteRequest {
+        worker_id: worker_id.to_string(),
+        task_id: task.task_id.clone(),
+        attempt: task.attempt,
+        outcome,
+    };
+    let mut wait = Duration::from_millis(100);
+    for _ in 0..6 {
+        match client.complete(req.clone()).await {
+            Ok(_) => return,
+            Err(e) if e.code() == tonic::Code::Unavailable || e.code() == tonic::Code::Unknown => {
+                tokio::time::sleep(wait).await;
+                wait *= 2;
+            }
+            Err(e) => {
+                tracing::warn!(task = %task.task_id, "report refused: {e}");
+                return;
+            }
+        }
+    }
+    tracing::warn!(task = %task.task_id, "could not report; the lease will expire and the task run again");
+}

@@ -1,6 +1,7 @@
 //! Subcommands of `fetalfarm`.
 
 mod bench;
+mod farm;
 mod run;
 mod simulate;
 
@@ -16,8 +17,21 @@ pub struct Cli {
 
 #[derive(Debug, Subcommand)]
 pub enum Command {
-    /// Calibrates the model on this machine (in-process, local threads) and writes a report.
+    /// Calibrates the model on this machine (in-process coordinator and local threads) and
+    /// writes a report.
     Run(run::Args),
+    /// Serves a coordinator for workers and clients.
+    Serve(farm::ServeArgs),
+    /// Submits a job to a coordinator.
+    Submit(farm::SubmitArgs),
+    /// Follows a job with progress bars until it ends.
+    Watch(farm::JobIdArgs),
+    /// Fetches a job's results and writes the report files.
+    Results(farm::ResultsArgs),
+    /// Cancels a job.
+    Cancel(farm::JobIdArgs),
+    /// Lists the coordinator's jobs.
+    Jobs(farm::JobsArgs),
     /// Runs the forward model once and writes its tracings, summary and plot.
     Simulate(simulate::Args),
     /// Times forward runs.
@@ -27,6 +41,12 @@ pub enum Command {
 pub fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
         Command::Run(a) => run::run(a),
+        Command::Serve(a) => farm::serve(a),
+        Command::Submit(a) => farm::submit(a),
+        Command::Watch(a) => farm::watch(a),
+        Command::Results(a) => farm::results(a),
+        Command::Cancel(a) => farm::cancel(a),
+        Command::Jobs(a) => farm::jobs(a),
         Command::Simulate(a) => simulate::run(a),
         Command::Bench(a) => bench::run(a),
     }

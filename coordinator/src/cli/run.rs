@@ -1,12 +1,13 @@
 use std::path::PathBuf;
-use std::sync::{Arc, Mutex};
-use std::time::Instant;
+use std::time::Duration;
 
+use fetalfarm_coordinator::client;
+use fetalfarm_coordinator::farm::FarmConfig;
+use fetalfarm_coordinator::farm::store::Store;
+use fetalfarm_coordinator::server::{ServeConfig, start};
 use fetalfarm_shared::evaluator::LocalEvaluator;
 use fetalfarm_shared::job::JobSpec;
-use fetalfarm_shared::study::{Progress, run_study};
-use fetalfarm_shared::study_report::{Study, guess_pi_spread, write_study};
-use indicatif::{MultiProgress, ProgressBar, ProgressStyle};
+use fetalfarm_worker::WorkerConfig;
 
 /// The job flags; each overrides the same field of `--job FILE.toml`.
 #[derive(Debug, clap::Args, Clone, Default)]
@@ -94,116 +95,129 @@ pub struct Args {
     /// Local threads (default: all cores; results do not depend on it).
     #[arg(long)]
     threads: Option<usize>,
-    /// Output directory (created if need be).
+    /// Output directory (created if need be). Its `fetalfarm.db` keeps the job: run the same
+    /// command again after a crash and it resumes where it stopped.
     #[arg(long, value_name = "DIR")]
     out: PathBuf,
 }
 
+fn random_token() -> String {
+    use std::hash::{BuildHasher, Hasher};
+    let mut h = std::collections::hash_map::RandomState::new().build_hasher();
+    h.write_u128(
+        std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map_or(0, |d| d.as_nanos()),
+    );
+    h.write_u32(std::process::id());
+    format!(
+        "{:016x}{:016x}",
+        h.finish(),
+        std::collections::hash_map::RandomState::new()
+            .build_hasher()
+            .finish()
+    )
+}
+
+/// `fetalfarm run`: the coordinator and a worker with the local threads, in this process
+/// (over loopback gRPC, exactly the farm's code), the job kept in `DIR/fetalfarm.db`.
 pub fn run(a: Args) -> anyhow::Result<()> {
     let mut spec = a.job.spec()?;
     if let Some(t) = a.threads {
+        anyhow::ensure!(t >= 1, "--threads must be at least 1");
         spec.threads = Some(t);
     }
+    // Refuse a bad job before anything starts, naming the field.
     let job = spec.resolve()?;
     let threads = spec.threads.unwrap_or_else(LocalEvaluator::default_threads);
     std::fs::create_dir_all(&a.out)?;
+    let db = a.out.join("fetalfarm.db");
+    let request = client::submit_request(&spec)?;
+    // A job of the same spec left unfinished in this directory is resumed, not repeated.
+    let resume = Store::open(&db)?
+        .unfinished_jobs()?
+        .into_iter()
+        .find(|j| j.job == job)
+        .map(|j| j.id);
     eprintln!(
-        "{}: {} guesses, {} observed tracings, {} threads",
+        "{}: {} guesses, {} observed tracings, {} threads{}",
         job.name,
         job.starts.len(),
         job.objective.targets.observed.len(),
-        threads
-    );
-    let evaluator = LocalEvaluator::new(job.objective.clone(), job.sim, threads);
-    let t0 = Instant::now();
-    let stages = job.method.stages().len();
-    let total = (job.starts.len() * stages) as u64;
-    let bars = MultiProgress::new();
-    let overall = bars.add(ProgressBar::new(total));
-    overall.set_style(
-        ProgressStyle::with_template(
-            "{prefix:>8} [{bar:30}] {pos}/{len} stages  {elapsed} (eta {eta})",
-        )
-        .expect("valid template")
-        .progress_chars("=> "),
-    );
-    overall.set_prefix("study");
-    let stage = bars.add(ProgressBar::new(1000));
-    stage.set_style(
-        ProgressStyle::with_template("{prefix:>8} [{bar:30}] {msg}")
-            .expect("valid template")
-            .progress_chars("=> "),
-    );
-    let stage = Arc::new(Mutex::new(stage));
-    let on_progress = |p: Progress| {
-        let stage = stage.lock().expect("no panics while held");
-        match p {
-            Progress::Psi {
-                guess,
-                evaluations,
-                fraction,
-                best,
-            } => {
-                stage.set_prefix(format!("g{guess} psi"));
-                stage.set_position((fraction * 1000.0) as u64);
-                stage.set_message(format!("{evaluations} runs, objective {best:.3e}"));
-            }
-            Progress::Lm {
-                guess,
-                iteration,
-                max_iterations,
-                best,
-            } => {
-                stage.set_prefix(format!("g{guess} lm"));
-                stage.set_position((iteration * 1000 / max_iterations.max(1)) as u64);
-                stage.set_message(format!(
-                    "iteration {iteration}/{max_iterations}, objective {best:.3e}"
-                ));
-            }
-            Progress::Finished(r) => {
-                overall.inc(1);
-                bars.suspend(|| {
-                    eprintln!(
-                        "guess {:>3} {:<7} objective {:.3e}  {:>6} runs  {:>6.1} s  ({})",
-                        r.guess,
-                        r.method.name(),
-                        r.objective,
-                        r.evaluations,
-                        r.seconds,
-                        r.termination
-                    )
-                });
-            }
-        }
-    };
-    let runs = run_study(&job, &evaluator, &on_progress);
-    let wall = t0.elapsed().as_secs_f64();
-    stage.lock().expect("no panics").finish_and_clear();
-    overall.finish_and_clear();
-    let pi = guess_pi_spread(&job, threads);
-    let study = Study {
-        job,
-        runs,
-        pi_spread: pi,
-        wall_seconds: wall,
         threads,
-    };
-    write_study(&a.out, &study).map_err(anyhow::Error::msg)?;
-    if let Some(truth) = study.job.truth {
-        for m in fetalfarm_shared::study::method_stats(&study.runs, &truth) {
-            eprintln!(
-                "{:<16} key parameters: mean |x̄| {:.2}%, largest {:.2}% ({})",
-                m.method.label(study.job.metric),
-                m.key_mean_abs_xbar,
-                m.key_max_abs_xbar,
-                m.key_max_param
-            );
-        }
-    }
-    println!(
-        "wrote {} (wall time {:.1} s)",
-        a.out.join("report.md").display(),
-        wall
+        if resume.is_some() { " (resuming)" } else { "" }
     );
-    Ok(())
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()?;
+    rt.block_on(async move {
+        let token = random_token();
+        let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
+        let mut farm_cfg = FarmConfig::default();
+        farm_cfg.scheduler.heartbeat_interval = Duration::from_millis(500);
+        let server = start(
+            ServeConfig {
+                listen: "127.0.0.1:0".parse().expect("an address"),
+                db,
+                worker_token: Some(token.clone()),
+                client_token: Some(token.clone()),
+                tls: None,
+                metrics: None,
+                farm: farm_cfg,
+            },
+            {
+                let mut rx = stop_rx.clone();
+                async move {
+                    let _ = rx.wait_for(|v| *v).await;
+                }
+            },
+        )
+        .await?;
+        let url = format!("http://{}", server.addr);
+        let mut wcfg = WorkerConfig::new(&url, threads);
+        wcfg.threads = threads;
+        wcfg.name = "local".into();
+        wcfg.token = Some(token.clone());
+        wcfg.drain_timeout = Duration::from_secs(1);
+        let worker = tokio::spawn(fetalfarm_worker::run(wcfg, {
+            let mut rx = stop_rx.clone();
+            async move {
+                let _ = rx.wait_for(|v| *v).await;
+            }
+        }));
+        let mut c = client::connect(&url, Some(&token), None).await?;
+        let id = match resume {
+            Some(id) => id,
+            None => {
+                let r = c
+                    .submit(request)
+                    .await
+                    .map_err(|s| anyhow::anyhow!("{}", s.message()))?;
+                r.into_inner().job_id
+            }
+        };
+        let status = client::watch(&mut c, &id, false).await?;
+        let outcome = if status.state == fetalfarm_proto::v1::JobState::Done as i32 {
+            let study = client::results(&mut c, &id, &a.out).await?;
+            for line in client::summary(&study) {
+                eprintln!("{line}");
+            }
+            println!(
+                "wrote {} (wall time {:.1} s)",
+                a.out.join("report.md").display(),
+                study.wall_seconds
+            );
+            Ok(())
+        } else {
+            Err(anyhow::anyhow!(
+                "the job ended {}",
+                client::status_line(&status)
+            ))
+        };
+        let _ = stop_tx.send(true);
+        let _ = worker.await;
+        let _ = server.server.await;
+        outcome
+    })
 }

@@ -1,0 +1,252 @@
+//! `serve`, `submit`, `watch`, `results`, `cancel`, `jobs`.
+
+use std::net::SocketAddr;
+use std::path::PathBuf;
+use std::time::Duration;
+
+use fetalfarm_coordinator::client;
+use fetalfarm_coordinator::farm::FarmConfig;
+use fetalfarm_coordinator::farm::auth::token_from_env;
+use fetalfarm_coordinator::server::{ServeConfig, start};
+use fetalfarm_proto::v1 as pb;
+
+use super::run::JobArgs;
+
+#[derive(Debug, clap::Args)]
+pub struct ServeArgs {
+    /// Address to serve gRPC on.
+    #[arg(long, default_value = "127.0.0.1:7070")]
+    listen: SocketAddr,
+    /// The job store (SQLite; created if need be). Restarting on the same file resumes
+    /// every unfinished job.
+    #[arg(long, value_name = "PATH", default_value = "fetalfarm.db")]
+    db: PathBuf,
+    /// Prometheus metrics address (`/metrics`).
+    #[arg(long, value_name = "ADDR")]
+    metrics: Option<SocketAddr>,
+    /// TLS certificate chain (PEM); with --tls-key.
+    #[arg(long, value_name = "FILE.pem", requires = "tls_key")]
+    tls_cert: Option<PathBuf>,
+    /// TLS private key (PEM).
+    #[arg(long, value_name = "FILE.pem", requires = "tls_cert")]
+    tls_key: Option<PathBuf>,
+    /// Seconds a lease lasts without a heartbeat.
+    #[arg(long, default_value_t = 10.0)]
+    lease_ttl: f64,
+    /// Seconds a job waits with no worker alive before it fails.
+    #[arg(long, default_value_t = 60.0)]
+    no_worker_grace: f64,
+    /// A task running this many times its kind's median time is started again elsewhere.
+    #[arg(long, default_value_t = 4.0)]
+    speculation_factor: f64,
+    /// Parameter vectors per evaluation task.
+    #[arg(long, default_value_t = 50)]
+    piece: usize,
+}
+
+fn secs(v: f64, name: &str) -> anyhow::Result<Duration> {
+    anyhow::ensure!(
+        v.is_finite() && v > 0.0,
+        "--{name} must be a positive number of seconds"
+    );
+    Ok(Duration::from_secs_f64(v))
+}
+
+pub fn serve(a: ServeArgs) -> anyhow::Result<()> {
+    let mut farm = FarmConfig::default();
+    farm.scheduler.lease_ttl = secs(a.lease_ttl, "lease-ttl")?;
+    farm.scheduler.heartbeat_interval =
+        (farm.scheduler.lease_ttl / 4).max(Duration::from_millis(50));
+    farm.scheduler.no_worker_grace = secs(a.no_worker_grace, "no-worker-grace")?;
+    anyhow::ensure!(
+        a.speculation_factor > 1.0,
+        "--speculation-factor must be above 1"
+    );
+    farm.scheduler.speculation_factor = a.speculation_factor;
+    anyhow::ensure!(a.piece >= 1, "--piece must be at least 1");
+    farm.piece = a.piece;
+    let tls = match (&a.tls_cert, &a.tls_key) {
+        (Some(c), Some(k)) => Some((
+            std::fs::read(c).map_err(|e| anyhow::anyhow!("{}: {e}", c.display()))?,
+            std::fs::read(k).map_err(|e| anyhow::anyhow!("{}: {e}", k.display()))?,
+        )),
+        _ => None,
+    };
+    let cfg = ServeConfig {
+        listen: a.listen,
+        db: a.db,
+        worker_token: token_from_env("FETALFARM_WORKER_TOKEN").map_err(anyhow::Error::msg)?,
+        client_token: token_from_env("FETALFARM_CLIENT_TOKEN").map_err(anyhow::Error::msg)?,
+        tls,
+        metrics: a.metrics,
+        farm,
+    };
+    tokio::runtime::Runtime::new()?.block_on(async move {
+        let running = start(cfg, shutdown_signal()).await?;
+        eprintln!("fetalfarm coordinator on {}", running.addr);
+        if let Some(m) = running.metrics_addr {
+            eprintln!("metrics on http://{m}/metrics");
+        }
+        running.server.await??;
+        Ok(())
+    })
+}
+
+async fn shutdown_signal() {
+    #[cfg(unix)]
+    {
+        let mut term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())
+            .expect("a SIGTERM handler");
+        tokio::select! {
+            _ = term.recv() => {}
+            _ = tokio::signal::ctrl_c() => {}
+        }
+    }
+    #[cfg(not(unix))]
+    let _ = tokio::signal::ctrl_c().await;
+}
+
+/// Where the coordinator is and how to reach it.
+#[derive(Debug, clap::Args, Clone)]
+pub struct Remote {
+    /// The coordinator (FETALFARM_COORDINATOR); the client token is read from
+    /// FETALFARM_CLIENT_TOKEN (or the file named by FETALFARM_CLIENT_TOKEN_FILE).
+    #[arg(
+        long,
+        env = "FETALFARM_COORDINATOR",
+        default_value = "http://127.0.0.1:7070"
+    )]
+    coordinator: String,
+    /// CA certificate (PEM) to trust for an https:// coordinator.
+    #[arg(long, value_name = "FILE.pem")]
+    ca: Option<PathBuf>,
+}
+
+impl Remote {
+    async fn connect(&self) -> anyhow::Result<client::Client> {
+        let token = token_from_env("FETALFARM_CLIENT_TOKEN").map_err(anyhow::Error::msg)?;
+        let ca = match &self.ca {
+            Some(p) => Some(std::fs::read(p).map_err(|e| anyhow::anyhow!("{}: {e}", p.display()))?),
+            None => None,
+        };
+        client::connect(&self.coordinator, token.as_deref(), ca.as_deref()).await
+    }
+}
+
+#[derive(Debug, clap::Args)]
+pub struct SubmitArgs {
+    #[command(flatten)]
+    remote: Remote,
+    #[command(flatten)]
+    job: JobArgs,
+    /// Wait for the job to end, with progress bars.
+    #[arg(long)]
+    wait: bool,
+    /// With --wait: write the results here.
+    #[arg(long, value_name = "DIR", requires = "wait")]
+    out: Option<PathBuf>,
+}
+
+#[derive(Debug, clap::Args)]
+pub struct JobIdArgs {
+    #[command(flatten)]
+    remote: Remote,
+    /// The job id (see `fetalfarm jobs`).
+    job: String,
+}
+
+#[derive(Debug, clap::Args)]
+pub struct ResultsArgs {
+    #[command(flatten)]
+    remote: Remote,
+    job: String,
+    /// Output directory.
+    #[arg(long, value_name = "DIR")]
+    out: PathBuf,
+}
+
+#[derive(Debug, clap::Args)]
+pub struct JobsArgs {
+    #[command(flatten)]
+    remote: Remote,
+}
+
+fn rt() -> anyhow::Result<tokio::runtime::Runtime> {
+    Ok(tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()?)
+}
+
+pub fn submit(a: SubmitArgs) -> anyhow::Result<()> {
+    let spec = a.job.spec()?;
+    rt()?.block_on(async move {
+        let mut c = a.remote.connect().await?;
+        let id = client::submit(&mut c, &spec).await?;
+        println!("{id}");
+        if a.wait {
+            let st = client::watch(&mut c, &id, false).await?;
+            eprintln!("{}", client::status_line(&st));
+            anyhow::ensure!(
+                st.state == pb::JobState::Done as i32,
+                "the job did not finish"
+            );
+            if let Some(out) = a.out {
+                let study = client::results(&mut c, &id, &out).await?;
+                for line in client::summary(&study) {
+                    eprintln!("{line}");
+                }
+                eprintln!("wrote {}", out.join("report.md").display());
+            }
+        }
+        Ok(())
+    })
+}
+
+pub fn watch(a: JobIdArgs) -> anyhow::Result<()> {
+    rt()?.block_on(async move {
+        let mut c = a.remote.connect().await?;
+        let st = client::watch(&mut c, &a.job, false).await?;
+        println!("{}", client::status_line(&st));
+        Ok(())
+    })
+}
+
+pub fn results(a: ResultsArgs) -> anyhow::Result<()> {
+    rt()?.block_on(async move {
+        let mut c = a.remote.connect().await?;
+        let study = client::results(&mut c, &a.job, &a.out).await?;
+        for line in client::summary(&study) {
+            eprintln!("{line}");
+        }
+        println!("wrote {}", a.out.join("report.md").display());
+        Ok(())
+    })
+}
+
+pub fn cancel(a: JobIdArgs) -> anyhow::Result<()> {
+    rt()?.block_on(async move {
+        let mut c = a.remote.connect().await?;
+        let st = c
+            .cancel(pb::JobRef { job_id: a.job })
+            .await
+            .map_err(|s| anyhow::anyhow!("{}", s.message()))?
+            .into_inner();
+        println!("{}", client::status_line(&st));
+        Ok(())
+    })
+}
+
+pub fn jobs(a: JobsArgs) -> anyhow::Result<()> {
+    rt()?.block_on(async move {
+        let mut c = a.remote.connect().await?;
+        let l = c
+            .list(pb::ListRequest {})
+            .await
+            .map_err(|s| anyhow::anyhow!("{}", s.message()))?
+            .into_inner();
+        for j in l.jobs {
+            println!("{}", client::status_line(&j));
+        }
+        Ok(())
+    })
+}

@@ -1,0 +1,570 @@
+//! The task queue and the leases: which worker runs what, until when.
+//!
+//! Purely in memory and purely reactive: drivers submit tasks and await their outcome;
+//! workers lease, heartbeat and complete; `tick` expires leases and workers, re-dispatches
+//! stragglers and gives up when no worker is left. Nothing here is durable — the drivers
+//! re-create missing tasks from the store after a restart.
+
+use std::collections::{HashMap, HashSet, VecDeque};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use tokio::sync::{Notify, oneshot};
+
+use fetalfarm_shared::study::RunResult;
+
+/// Timing and retry settings.
+#[derive(Debug, Clone, Copy)]
+pub struct SchedulerConfig {
+    /// A lease not renewed for this long is lost (the task goes back to the queue).
+    pub lease_ttl: Duration,
+    /// How often workers are asked to heartbeat.
+    pub heartbeat_interval: Duration,
+    /// Infrastructure failures (worker lost, timeout, internal) tolerated per task.
+    pub max_attempts: u32,
+    /// A task still running after this multiple of the median time of its kind is started
+    /// again on another worker; the first result wins.
+    pub speculation_factor: f64,
+    /// With no worker alive for this long, waiting tasks fail.
+    pub no_worker_grace: Duration,
+}
+
+impl Default for SchedulerConfig {
+    fn default() -> Self {
+        Self {
+            lease_ttl: Duration::from_secs(10),
+            heartbeat_interval: Duration::from_secs(2),
+            max_attempts: 3,
+            speculation_factor: 4.0,
+            no_worker_grace: Duration::from_secs(60),
+        }
+    }
+}
+
+/// What a task asks a worker to do.
+#[derive(Debug, Clone)]
+pub enum TaskSpec {
+    /// Objective values of parameter vectors (72 values each, concatenated).
+    Eval { context: String, params: Vec<f64> },
+    /// A per-guess stage (JSON of `fetalfarm_shared::study::GuessTask`).
+    Guess { context: String, task_json: Vec<u8> },
+}
+
+impl TaskSpec {
+    fn kind(&self) -> usize {
+        match self {
+            Self::Eval { .. } => 0,
+            Self::Guess { .. } => 1,
+        }
+    }
+}
+
+/// A task's result.
+#[derive(Debug, Clone)]
+pub enum TaskOutput {
+    Eval(Vec<f64>),
+    Guess(Box<RunResult>),
+}
+
+/// Why a task failed for good.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum TaskError {
+    #[error("invalid input: {0}")]
+    InvalidInput(String),
+    #[error("failed after {attempts} attempts, last: {last}")]
+    Exhausted { attempts: u32, last: String },
+    #[error("cancelled")]
+    Cancelled,
+    #[error("no worker alive for {0:?}")]
+    NoWorkers(Duration),
+}
+
+/// How an attempt failed, as the worker reports it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum FailureKind {
+    InvalidInput,
+    WorkerLost,
+    Timeout,
+    Cancelled,
+    Internal,
+}
+
+impl FailureKind {
+    /// Whether the failure is the infrastructure's (worth another attempt).
+    pub fn retryable(self) -> bool {
+        matches!(self, Self::WorkerLost | Self::Timeout | Self::Internal)
+    }
+}
+
+/// A task handed to a worker.
+#[derive(Debug, Clone)]
+pub struct Leased {
+    pub task_id: String,
+    pub attempt: u32,
+    pub job_id: String,
+    pub spec: Arc<TaskSpec>,
+}
+
+struct Running {
+    attempt: u32,
+    worker: String,
+    started: Instant,
+    expires: Instant,
+}
+
+struct Entry {
+    job_id: String,
+    spec: Arc<TaskSpec>,
+    /// Attempts started so far (the next one gets this number).
+    started: u32,
+    /// Infrastructure failures charged.
+    failures: u32,
+    last_failure: String,
+    queued: bool,
+    speculated: bool,
+    running: Vec<Running>,
+    reply: Option<oneshot::Sender<Result<TaskOutput, TaskError>>>,
+}
+
+struct WorkerInfo {
+    name: String,
+    slots: u32,
+    last_seen: Instant,
+}
+
+/// Counters for the metrics endpoint.
+#[derive(Debug, Default, Clone)]
+pub struct Counters {
+    pub tasks_submitted: u64,
+    pub tasks_done: u64,
+    pub tasks_failed: u64,
+    pub attempts_retried: u64,
+    pub attempts_speculative: u64,
+    pub evaluations: u64,
+    /// Sum and count of completed task latencies, s.
+    pub latency_sum: f64,
+    pub latency_count: u64,
+}
+
+struct Inner {
+    tasks: HashMap<String, Entry>,
+    queue: VecDeque<String>,
+    workers: HashMap<String, WorkerInfo>,
+    /// Attempts the workers must stop, per worker.
+    cancels: HashMap<String, HashSet<(String, u32)>>,
+    /// Recent run times per task kind, s.
+    durations: [VecDeque<f64>; 2],
+    no_workers_since: Option<Instant>,
+    next_id: u64,
+    counters: Counters,
+}
+
+/// A snapshot for metrics and health.
+#[derive(Debug, Clone)]
+pub struct Snapshot {
+    pub queued: usize,
+    pub running: usize,
+    pub workers: Vec<(String, String, u32, f64)>,
+    pub counters: Counters,
+}
+
+pub struct Scheduler {
+    inner: Mutex<Inner>,
+    work: Notify,
+    pub config: SchedulerConfig,
+}
+
+impl Scheduler {
+    pub fn new(config: SchedulerConfig) -> Arc<Self> {
+        Arc::new(Self {
+            inner: Mutex::new(Inner {
+                tasks: HashMap::new(),
+                queue: VecDeque::new(),
+                workers: HashMap::new(),
+                cancels: HashMap::new(),
+                durations: [VecDeque::new(), VecDeque::new()],
+                no_workers_since: None,
+                next_id: 0,
+                counters: Counters::default(),
+            }),
+            work: Notify::new(),
+            config,
+        })
+    }
+
+    fn lock(&self) -> std::sync::MutexGuard<'_, Inner> {
+        self.inner
+            .lock()
+            .expect("no panics while the scheduler is held")
+    }
+
+    /// Queues a task; the receiver gets its outcome.
+    pub fn submit(
+        &self,
+        job_id: &str,
+        spec: TaskSpec,
+    ) -> oneshot::Receiver<Result<TaskOutput, TaskError>> {
+        let (tx, rx) = oneshot::channel();
+        let mut g = self.lock();
+        g.next_id += 1;
+        let id = format!("t{}", g.next_id);
+        g.tasks.insert(
+            id.clone(),
+            Entry {
+                job_id: job_id.to_string(),
+                spec: Arc::new(spec),
+                started: 0,
+                failures: 0,
+                last_failure: String::new(),
+                queued: true,
+                speculated: false,
+                running: Vec::new(),
+                reply: Some(tx),
+            },
+        );
+        g.queue.push_back(id);
+        g.counters.tasks_submitted += 1;
+        drop(g);
+        self.work.notify_waiters();
+        rx
+    }
+
+    pub fn register(&self, name: &str, slots: u32) -> String {
+        let mut g = self.lock();
+        g.next_id += 1;
+        let id = format!("w{}-{}", g.next_id, name);
+        g.workers.insert(
+            id.clone(),
+            WorkerInfo {
+                name: name.to_string(),
+                slots,
+                last_seen: Instant::now(),
+            },
+        );
+        g.no_workers_since = None;
+        id
+    }
+
+    /// Up to `max` tasks for `worker`; `None` if the worker is unknown.
+    pub fn try_lease(&self, worker: &str, max: usize) -> Option<Vec<Leased>> {
+        let mut g = self.lock();
+        let now = Instant::now();
+        let ttl = self.config.lease_ttl;
+        g.workers.get_mut(worker)?.last_seen = now;
+        let mut out = Vec::new();
+        while out.len() < max {
+            let Some(id) = g.queue.pop_front() else { break };
+            let Some(e) = g.tasks.get_mut(&id) else {
+                continue;
+            };
+            if !e.queued {
+                continue;
+            }
+            // A duplicate never goes to the worker already running the task.
+            if e.running.iter().any(|r| r.worker == worker) {
+                g.queue.push_back(id);
+                if g.queue.len() <= out.len() + 1 {
+                    break;
+                }
+                continue;
+            }
+            e.queued = false;
+            let attempt = e.started;
+            e.started += 1;
+            e.running.push(Running {
+                attempt,
+                worker: worker.to_string(),
+                started: now,
+                expires: now + ttl,
+            });
+            out.push(Leased {
+                task_id: id.clone(),
+                attempt,
+                job_id: e.job_id.clone(),
+                spec: e.spec.clone(),
+            });
+        }
+        Some(out)
+    }
+
+    /// Like [`try_lease`](Self::try_lease), waiting up to `wait` for work.
+    pub async fn lease(&self, worker: &str, max: usize, wait: Duration) -> Option<Vec<Leased>> {
+        let deadline = Instant::now() + wait;
+        loop {
+            let notified = self.work.notified();
+            let got = self.try_lease(worker, max)?;
+            if !got.is_empty() || Instant::now() >= deadline {
+                return Some(got);
+            }
+            let _ = tokio::time::timeout_at(deadline.into(), notified).await;
+        }
+    }
+
+    /// Renews the leases of `running`; returns the attempts to cancel, or `None` if the
+    /// worker is unknown.
+    pub fn heartbeat(&self, worker: &str, running: &[(String, u32)]) -> Option<Vec<(String, u32)>> {
+        let mut g = self.lock();
+        let now = Instant::now();
+        g.workers.get_mut(worker)?.last_seen = now;
+        let ttl = self.config.lease_ttl;
+        let mut cancel: Vec<(String, u32)> = g
+            .cancels
+            .remove(worker)
+            .map(|s| s.into_iter().collect())
+            .unwrap_or_default();
+        for (id, attempt) in running {
+            match g.tasks.get_mut(id) {
+                Some(e) => match e
+                    .running
+                    .iter_mut()
+                    .find(|r| r.attempt == *attempt && r.worker == worker)
+                {
+                    Some(r) => r.expires = now + ttl,
+                    None => cancel.push((id.clone(), *attempt)),
+                },
+                None => cancel.push((id.clone(), *attempt)),
+            }
+        }
+        cancel.sort();
+        cancel.dedup();
+        Some(cancel)
+    }
+
+    /// A worker's report. Returns whether the result was used.
+    pub fn complete(
+        &self,
+        worker: &str,
+        task: &str,
+        attempt: u32,
+        outcome: Result<TaskOutput, (FailureKind, String)>,
+    ) -> bool {
+        let mut g = self.lock();
+        if let Some(w) = g.workers.get_mut(worker) {
+            w.last_seen = Instant::now();
+        }
+        let Some(e) = g.tasks.get_mut(task) else {
+            return false; // finished already (a duplicate lost the race), or cancelled
+        };
+        let Some(pos) = e
+            .running
+            .iter()
+            .position(|r| r.attempt == attempt && r.worker == worker)
+        else {
+            return false;
+        };
+        let run = e.running.remove(pos);
+        match outcome {
+            Ok(output) => {
+                let elapsed = run.started.elapsed().as_secs_f64();
+                let kind = e.spec.kind();
+                let evaluations = match (&*e.spec, &output) {
+                    (TaskSpec::Eval { params, .. }, _) => (params.len() / 72) as u64,
+                    (_, TaskOutput::Guess(r)) => r.evaluations,
+                    _ => 0,
+                };
+                let others: Vec<(String, u32)> = e
+                    .running
+                    .iter()
+                    .map(|r| (r.worker.clone(), r.attempt))
+                    .collect();
+                let e = g.tasks.remove(task).expect("present");
+                if let Some(tx) = e.reply {
+                    let _ = tx.send(Ok(output));
+                }
+                for (w, a) in others {
+                    g.cancels
+                        .entry(w)
+                        .or_default()
+                        .insert((task.to_string(), a));
+                }
+                let d = &mut g.durations[kind];
+                d.push_back(elapsed);
+                if d.len() > 200 {
+                    d.pop_front();
+                }
+                let c = &mut g.counters;
+                c.tasks_done += 1;
+                c.evaluations += evaluations;
+                c.latency_sum += elapsed;
+                c.latency_count += 1;
+                true
+            }
+            Err((kind, message)) => {
+                if kind == FailureKind::Cancelled {
+                    return false;
+                }
+                if !kind.retryable() {
+                    let e = g.tasks.remove(task).expect("present");
+                    g.counters.tasks_failed += 1;
+                    if let Some(tx) = e.reply {
+                        let _ = tx.send(Err(TaskError::InvalidInput(message)));
+                    }
+                    return true;
+                }
+                e.failures += 1;
+                e.last_failure = format!("{kind:?}: {message}");
+                self.retry_or_fail(&mut g, task);
+                true
+            }
+        }
+    }
+
+    /// After a failed attempt: queue again if attempts remain and none is running.
+    fn retry_or_fail(&self, g: &mut Inner, task: &str) {
+        let max = self.config.max_attempts;
+        let Some(e) = g.tasks.get_mut(task) else {
+            return;
+        };
+        if e.failures >= max {
+            let e = g.tasks.remove(task).expect("present");
+            g.counters.tasks_failed += 1;
+            if let Some(tx) = e.reply {
+                let _ = tx.send(Err(TaskError::Exhausted {
+                    attempts: e.failures,
+                    last: e.last_failure,
+                }));
+            }
+        } else if e.running.is_empty() && !e.queued {
+            e.queued = true;
+            g.queue.push_front(task.to_string());
+            g.counters.attempts_retried += 1;
+            self.work.notify_waiters();
+        }
+    }
+
+    /// Drops every task of `job`: their awaiting drivers get `Cancelled`, and the workers
+    /// running them are told to stop.
+    pub fn cancel_job(&self, job: &str) {
+        let mut g = self.lock();
+        let ids: Vec<String> = g
+            .tasks
+            .iter()
+            .filter(|(_, e)| e.job_id == job)
+            .map(|(k, _)| k.clone())
+            .collect();
+        for id in ids {
+            let e = g.tasks.remove(&id).expect("present");
+            for r in &e.running {
+                g.cancels
+                    .entry(r.worker.clone())
+                    .or_default()
+                    .insert((id.clone(), r.attempt));
+            }
+            if let Some(tx) = e.reply {
+                let _ = tx.send(Err(TaskError::Cancelled));
+            }
+        }
+    }
+
+    /// Periodic housekeeping: lost leases and workers, stragglers, the no-worker grace.
+    pub fn tick(&self) {
+        let mut g = self.lock();
+        let now = Instant::now();
+        let ttl = self.config.lease_ttl;
+        // Workers not seen for a lease time are gone; so are their leases.
+        let gone: Vec<String> = g
+            .workers
+            .iter()
+            .filter(|(_, w)| now.duration_since(w.last_seen) > ttl)
+            .map(|(k, _)| k.clone())
+            .collect();
+        for w in &gone {
+            g.workers.remove(w);
+            g.cancels.remove(w);
+        }
+        // Expired leases (the worker's or just the task's).
+        let mut failed: Vec<String> = Vec::new();
+        for (id, e) in g.tasks.iter_mut() {
+            let before = e.running.len();
+            e.running
+                .retain(|r| r.expires > now && !gone.contains(&r.worker));
+            let lost = before - e.running.len();
+            if lost > 0 {
+                e.failures += lost as u32;
+                e.last_failure = "WorkerLost: lease expired".into();
+                failed.push(id.clone());
+            }
+        }
+        for id in failed {
+            self.retry_or_fail(&mut g, &id);
+        }
+        // Stragglers: run again elsewhere once well past the median of their kind.
+        let medians: Vec<Option<f64>> = g
+            .durations
+            .iter()
+            .map(|d| {
+                if d.len() < 5 {
+                    return None;
+                }
+                let mut v: Vec<f64> = d.iter().copied().collect();
+                v.sort_by(f64::total_cmp);
+                Some(v[v.len() / 2])
+            })
+            .collect();
+        let factor = self.config.speculation_factor;
+        let live = g.workers.len();
+        let mut again = Vec::new();
+        for (id, e) in g.tasks.iter_mut() {
+            if e.speculated || e.queued || e.running.len() != 1 || live < 2 {
+                continue;
+            }
+            if let Some(m) = medians[e.spec.kind()] {
+                let age = now.duration_since(e.running[0].started).as_secs_f64();
+                if age > factor * m.max(0.05) {
+                    e.speculated = true;
+                    e.queued = true;
+                    again.push(id.clone());
+                }
+            }
+        }
+        for id in again {
+            g.queue.push_back(id);
+            g.counters.attempts_speculative += 1;
+            self.work.notify_waiters();
+        }
+        // No worker at all while work waits: after the grace, give up on it.
+        if g.workers.is_empty() && !g.tasks.is_empty() {
+            let since = *g.no_workers_since.get_or_insert(now);
+            let grace = self.config.no_worker_grace;
+            if now.duration_since(since) >= grace {
+                let ids: Vec<String> = g.tasks.keys().cloned().collect();
+                for id in ids {
+                    let e = g.tasks.remove(&id).expect("present");
+                    g.counters.tasks_failed += 1;
+                    if let Some(tx) = e.reply {
+                        let _ = tx.send(Err(TaskError::NoWorkers(grace)));
+                    }
+                }
+                g.no_workers_since = None;
+            }
+        } else if !g.workers.is_empty() {
+            g.no_workers_since = None;
+        }
+    }
+
+    pub fn snapshot(&self) -> Snapshot {
+        let g = self.lock();
+        let now = Instant::now();
+        Snapshot {
+            queued: g.tasks.values().filter(|e| e.queued).count(),
+            running: g.tasks.values().filter(|e| !e.running.is_empty()).count(),
+            workers: g
+                .workers
+                .iter()
+                .map(|(id, w)| {
+                    (
+                        id.clone(),
+                        w.name.clone(),
+                        w.slots,
+                        now.duration_since(w.last_seen).as_secs_f64(),
+                    )
+                })
+                .collect(),
+            counters: g.counters.clone(),
+        }
+    }
+
+    pub fn live_workers(&self) -> usize {
+        self.lock().workers.len()
+    }
+}

@@ -1,0 +1,116 @@
+//! Starting a coordinator: the gRPC services, health, metrics, tokens and TLS.
+
+use std::future::Future;
+use std::net::SocketAddr;
+use std::path::PathBuf;
+use std::sync::Arc;
+
+use anyhow::Context;
+use fetalfarm_proto::v1::client_service_server::ClientServiceServer;
+use fetalfarm_proto::v1::worker_service_server::WorkerServiceServer;
+use tokio::net::TcpListener;
+use tonic::transport::{Identity, Server, ServerTlsConfig};
+
+use crate::farm::auth::BearerAuth;
+use crate::farm::service::{Clients, Workers};
+use crate::farm::store::Store;
+use crate::farm::{Farm, FarmConfig, metrics};
+
+/// Largest gRPC message accepted, bytes.
+pub const MAX_MESSAGE: usize = 32 << 20;
+
+/// How to serve.
+#[derive(Debug, Clone)]
+pub struct ServeConfig {
+    pub listen: SocketAddr,
+    pub db: PathBuf,
+    pub worker_token: Option<String>,
+    pub client_token: Option<String>,
+    /// PEM certificate chain and key for TLS.
+    pub tls: Option<(Vec<u8>, Vec<u8>)>,
+    /// Address of the Prometheus endpoint (`/metrics`).
+    pub metrics: Option<SocketAddr>,
+    pub farm: FarmConfig,
+}
+
+/// A started coordinator.
+pub struct Running {
+    pub addr: SocketAddr,
+    pub metrics_addr: Option<SocketAddr>,
+    pub farm: Arc<Farm>,
+    pub server: tokio::task::JoinHandle<Result<(), tonic::transport::Error>>,
+}
+
+/// Checks the settings, opens the store (resuming unfinished jobs), binds and serves until
+/// `shutdown` resolves.
+pub async fn start(
+    cfg: ServeConfig,
+    shutdown: impl Future<Output = ()> + Send + 'static,
+) -> anyhow::Result<Running> {
+    if !cfg.listen.ip().is_loopback() && (cfg.worker_token.is_none() || cfg.client_token.is_none())
+    {
+        anyhow::bail!(
+            "refusing to serve on {} without tokens: set FETALFARM_WORKER_TOKEN and FETALFARM_CLIENT_TOKEN (or listen on a loopback address)",
+            cfg.listen
+        );
+    }
+    let store = Store::open(&cfg.db)
+        .with_context(|| format!("opening the job store {}", cfg.db.display()))?;
+    let farm = Farm::start(store, cfg.farm);
+    let listener = TcpListener::bind(cfg.listen)
+        .await
+        .with_context(|| format!("binding {}", cfg.listen))?;
+    let addr = listener.local_addr()?;
+    let metrics_addr = match cfg.metrics {
+        Some(m) => {
+            let l = TcpListener::bind(m)
+                .await
+                .with_context(|| format!("binding the metrics address {m}"))?;
+            let a = l.local_addr()?;
+            tokio::spawn(metrics::serve(l, farm.clone()));
+            Some(a)
+        }
+        None => None,
+    };
+    let (health_reporter, health) = tonic_health::server::health_reporter();
+    health_reporter
+        .set_serving::<WorkerServiceServer<Workers>>()
+        .await;
+    health_reporter
+        .set_serving::<ClientServiceServer<Clients>>()
+        .await;
+    let workers = WorkerServiceServer::new(Workers { farm: farm.clone() })
+        .max_decoding_message_size(MAX_MESSAGE)
+        .max_encoding_message_size(MAX_MESSAGE);
+    let clients = ClientServiceServer::new(Clients { farm: farm.clone() })
+        .max_decoding_message_size(MAX_MESSAGE)
+        .max_encoding_message_size(MAX_MESSAGE);
+    let mut builder = Server::builder()
+        .http2_keepalive_interval(Some(std::time::Duration::from_secs(20)))
+        .http2_keepalive_timeout(Some(std::time::Duration::from_secs(20)))
+        .tcp_nodelay(true);
+    if let Some((cert, key)) = &cfg.tls {
+        builder = builder
+            .tls_config(ServerTlsConfig::new().identity(Identity::from_pem(cert, key)))
+            .context("TLS settings")?;
+    }
+    let router = builder
+        .add_service(health)
+        .add_service(tonic::service::interceptor::InterceptedService::new(
+            workers,
+            BearerAuth::new(cfg.worker_token.clone()),
+        ))
+        .add_service(tonic::service::interceptor::InterceptedService::new(
+            clients,
+            BearerAuth::new(cfg.client_token.clone()),
+        ));
+    let incoming = tokio_stream::wrappers::TcpListenerStream::new(listener);
+    let server = tokio::spawn(router.serve_with_incoming_shutdown(incoming, shutdown));
+    tracing::info!(%addr, "coordinator serving");
+    Ok(Running {
+        addr,
+        metrics_addr,
+        farm,
+        server,
+    })
+}

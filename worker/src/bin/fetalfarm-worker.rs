@@ -1,0 +1,90 @@
+//! `fetalfarm-worker`: a stateless worker for cluster operators.
+
+use std::path::PathBuf;
+use std::time::Duration;
+
+use clap::Parser;
+use fetalfarm_worker::{WorkerConfig, run};
+
+#[global_allocator]
+static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
+/// Pulls calibration tasks from a fetalfarm coordinator and runs them. The bearer token is
+/// read from FETALFARM_WORKER_TOKEN (or the file named by FETALFARM_WORKER_TOKEN_FILE).
+#[derive(Debug, Parser)]
+#[command(name = "fetalfarm-worker", version, about)]
+struct Args {
+    /// The coordinator, e.g. http://coordinator:7070 (https:// for TLS).
+    #[arg(long, env = "FETALFARM_COORDINATOR")]
+    coordinator: String,
+    /// Tasks run at once.
+    #[arg(long, default_value_t = 1)]
+    slots: usize,
+    /// Threads per task (default: the cores divided by the slots).
+    #[arg(long)]
+    threads: Option<usize>,
+    /// Name shown by the coordinator (default: the host name).
+    #[arg(long)]
+    name: Option<String>,
+    /// CA certificate (PEM) to trust for an https:// coordinator.
+    #[arg(long, value_name = "FILE.pem")]
+    ca: Option<PathBuf>,
+    /// On SIGTERM, seconds running tasks may take before they are handed back.
+    #[arg(long, default_value_t = 60)]
+    drain_timeout: u64,
+}
+
+fn token() -> anyhow::Result<Option<String>> {
+    let var = "FETALFARM_WORKER_TOKEN";
+    if let Ok(t) = std::env::var(var)
+        && !t.trim().is_empty()
+    {
+        return Ok(Some(t.trim().to_string()));
+    }
+    if let Ok(path) = std::env::var(format!("{var}_FILE")) {
+        let t = std::fs::read_to_string(&path)
+            .map_err(|e| anyhow::anyhow!("{var}_FILE={path}: {e}"))?;
+        return Ok(Some(t.trim().to_string()));
+    }
+    Ok(None)
+}
+
+#[tokio::main]
+async fn main() -> anyhow::Result<()> {
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
+        )
+        .with_writer(std::io::stderr)
+        .init();
+    let a = Args::parse();
+    anyhow::ensure!(a.slots >= 1, "--slots must be at least 1");
+    let mut cfg = WorkerConfig::new(&a.coordinator, a.slots);
+    if let Some(t) = a.threads {
+        anyhow::ensure!(t >= 1, "--threads must be at least 1");
+        cfg.threads = t;
+    }
+    if let Some(n) = a.name {
+        cfg.name = n;
+    }
+    cfg.token = token()?;
+    if let Some(ca) = &a.ca {
+        cfg.ca_pem = Some(std::fs::read(ca).map_err(|e| anyhow::anyhow!("{}: {e}", ca.display()))?);
+    }
+    cfg.drain_timeout = Duration::from_secs(a.drain_timeout);
+    run(cfg, shutdown_signal()).await
+}
+
+async fn shutdown_signal() {
+    #[cfg(unix)]
+    {
+        let mut term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())
+            .expect("a SIGTERM handler");
+        tokio::select! {
+            _ = term.recv() => {}
+            _ = tokio::signal::ctrl_c() => {}
+        }
+    }
+    #[cfg(not(unix))]
+    let _ = tokio::signal::ctrl_c().await;
+}
