@@ -1,0 +1,244 @@
+//! The farm end to end: the real coordinator and worker binaries on loopback, a real SQLite
+//! file, faults injected by killing processes.
+
+use std::sync::Mutex;
+use std::time::Duration;
+
+use fetalfarm_coordinator::client;
+use fetalfarm_proto::v1 as pb;
+use fetalfarm_tests::*;
+
+/// The scenarios share two cores and time leases: one at a time.
+static SERIAL: Mutex<()> = Mutex::new(());
+
+fn serial() -> std::sync::MutexGuard<'static, ()> {
+    SERIAL.lock().unwrap_or_else(|e| e.into_inner())
+}
+
+#[test]
+fn one_and_two_workers_match_the_library_bit_for_bit() {
+    let _g = serial();
+    let spec = small_job();
+    let want = reference(&spec);
+    for workers in [1, 2] {
+        let dir = tempfile::tempdir().unwrap();
+        let coord = Coordinator::start(&dir.path().join("f.db"), 0, &[]);
+        let _ws: Vec<Proc> = (0..workers)
+            .map(|k| worker(&coord.url(), 1, 1, &format!("w{k}")))
+            .collect();
+        runtime().block_on(async {
+            let mut c = connect(&coord.url()).await;
+            let id = client::submit(&mut c, &spec).await.unwrap();
+            let st = client::watch(&mut c, &id, true).await.unwrap();
+            assert_eq!(st.state, pb::JobState::Done as i32, "{st:?}");
+            assert_eq!(st.stages_done, 4);
+            let got = farm_results(&mut c, &id).await;
+            assert_identical(&want, &got);
+            // The report files are written from the farm's results.
+            let out = dir.path().join("out");
+            client::results(&mut c, &id, &out).await.unwrap();
+            assert!(out.join("report.md").exists() && out.join("results.json").exists());
+        });
+        assert!(coord.metric("fetalfarm_tasks_done_total") >= 10.0);
+    }
+}
+
+#[test]
+fn a_worker_killed_mid_task_loses_nothing() {
+    let _g = serial();
+    let spec = small_job();
+    let want = reference(&spec);
+    let dir = tempfile::tempdir().unwrap();
+    let coord = Coordinator::start(&dir.path().join("f.db"), 0, &["--lease-ttl", "1"]);
+    let mut victim = worker(&coord.url(), 1, 1, "victim");
+    let _other = worker(&coord.url(), 1, 1, "survivor");
+    runtime().block_on(async {
+        let mut c = connect(&coord.url()).await;
+        let id = client::submit(&mut c, &spec).await.unwrap();
+        // Once work is under way, kill one worker outright.
+        wait_for(&mut c, &id, Duration::from_secs(60), |s| {
+            s.evaluations > 0 || s.stages_done > 0
+        })
+        .await;
+        tokio::time::sleep(Duration::from_millis(300)).await;
+        victim.kill();
+        let st = wait_for(&mut c, &id, Duration::from_secs(120), is_final).await;
+        assert_eq!(st.state, pb::JobState::Done as i32, "{st:?}");
+        assert_identical(&want, &farm_results(&mut c, &id).await);
+    });
+}
+
+#[test]
+fn a_coordinator_killed_mid_job_resumes_on_the_same_store() {
+    let _g = serial();
+    let mut spec = small_job();
+    spec.psi.budget = 601; // long enough to be caught mid-PSI
+    let want = reference(&spec);
+    let dir = tempfile::tempdir().unwrap();
+    let db = dir.path().join("f.db");
+    let port = free_port();
+    let mut coord = Coordinator::start(&db, port, &[]);
+    let url = coord.url();
+    let _w = worker(&url, 2, 1, "w");
+    let id = runtime().block_on(async {
+        let mut c = connect(&url).await;
+        let id = client::submit(&mut c, &spec).await.unwrap();
+        wait_for(&mut c, &id, Duration::from_secs(60), |s| s.stages_done >= 1).await;
+        id
+    });
+    coord.proc.kill();
+    let st_before = {
+        // Restart on the same file and port: the worker reconnects by itself.
+        coord = Coordinator::start(&db, port, &[]);
+        runtime().block_on(async {
+            let mut c = connect(&coord.url()).await;
+            let st = wait_for(&mut c, &id, Duration::from_secs(120), is_final).await;
+            assert_eq!(st.state, pb::JobState::Done as i32, "{st:?}");
+            assert_identical(&want, &farm_results(&mut c, &id).await);
+            st
+        })
+    };
+    assert_eq!(st_before.stages_done, 4);
+}
+
+#[test]
+fn with_every_worker_gone_a_job_fails_after_the_grace_unless_one_returns() {
+    let _g = serial();
+    let spec = small_job();
+    let dir = tempfile::tempdir().unwrap();
+    let coord = Coordinator::start(
+        &dir.path().join("f.db"),
+        0,
+        &["--lease-ttl", "1", "--no-worker-grace", "3"],
+    );
+    runtime().block_on(async {
+        let mut c = connect(&coord.url()).await;
+        // No worker ever: the job fails with the reason.
+        let id = client::submit(&mut c, &spec).await.unwrap();
+        let st = wait_for(&mut c, &id, Duration::from_secs(30), is_final).await;
+        assert_eq!(st.state, pb::JobState::Failed as i32);
+        assert!(st.error.contains("no worker alive"), "{}", st.error);
+
+        // A worker dies, another comes back within the grace: the job finishes.
+        let mut w = worker(&coord.url(), 1, 1, "first");
+        let id = client::submit(&mut c, &spec).await.unwrap();
+        wait_for(&mut c, &id, Duration::from_secs(60), |s| {
+            s.evaluations > 0 || s.stages_done > 0
+        })
+        .await;
+        w.kill();
+        tokio::time::sleep(Duration::from_millis(1500)).await;
+        let _w2 = worker(&coord.url(), 1, 1, "second");
+        let st = wait_for(&mut c, &id, Duration::from_secs(120), is_final).await;
+        assert_eq!(st.state, pb::JobState::Done as i32, "{st:?}");
+        assert_identical(&reference(&spec), &farm_results(&mut c, &id).await);
+    });
+}
+
+#[test]
+fn a_busy_worker_keeps_its_lease() {
+    let _g = serial();
+    // One guess whose LM stage runs for several lease times on one thread.
+    let mut spec = small_job();
+    spec.guesses = 1;
+    spec.case = Some("B".into());
+    spec.free = None;
+    spec.psi.budget = 61;
+    spec.lm.max_iterations = 8;
+    let dir = tempfile::tempdir().unwrap();
+    let coord = Coordinator::start(&dir.path().join("f.db"), 0, &["--lease-ttl", "1"]);
+    let _w = worker(&coord.url(), 1, 1, "busy");
+    runtime().block_on(async {
+        let mut c = connect(&coord.url()).await;
+        let id = client::submit(&mut c, &spec).await.unwrap();
+        let st = wait_for(&mut c, &id, Duration::from_secs(180), is_final).await;
+        assert_eq!(st.state, pb::JobState::Done as i32, "{st:?}");
+        let lm = farm_results(&mut c, &id)
+            .await
+            .into_iter()
+            .find(|r| r.method != fetalfarm_shared::job::Method::Psi)
+            .unwrap();
+        // The stage outlived the lease time several times over, without a retry.
+        assert!(lm.seconds > 3.0, "LM took {} s", lm.seconds);
+    });
+    assert_eq!(coord.metric("fetalfarm_attempts_retried_total"), 0.0);
+}
+
+#[test]
+fn bad_input_gets_clear_errors_and_the_coordinator_stays_healthy() {
+    let _g = serial();
+    let dir = tempfile::tempdir().unwrap();
+    let coord = Coordinator::start(&dir.path().join("f.db"), 0, &[]);
+    runtime().block_on(async {
+        // Wrong and missing tokens.
+        for token in [Some("nope"), None] {
+            let mut bad = client::connect(&coord.url(), token, None).await.unwrap();
+            let e = bad.list(pb::ListRequest {}).await.unwrap_err();
+            assert_eq!(e.code(), tonic::Code::Unauthenticated, "{e}");
+        }
+        let mut c = connect(&coord.url()).await;
+        let submit = |spec_toml: &str, targets: &str| pb::SubmitRequest {
+            spec_toml: spec_toml.into(),
+            truth_toml: String::new(),
+            targets_csv: targets.into(),
+        };
+        let cases = [
+            (submit("case = \"B\"\nguesses = [", ""), "job"),
+            (submit("case = \"B\"\nfree = [\"R_NOPE\"]", ""), "free"),
+            (submit("case = \"B\"\nguesses = 100000000", ""), "guesses"),
+            (submit("case = \"Q\"", ""), "case"),
+            (submit("case = \"B\"\nmethod = \"magic\"", ""), "method"),
+            (submit("colour = \"red\"", ""), "colour"),
+            (
+                submit("guesses = 1\ntargets = \"m.csv\"", "t,Q_XX\n0,1\n"),
+                "targets",
+            ),
+        ];
+        for (req, field) in cases {
+            let e = c.submit(req).await.unwrap_err();
+            assert_eq!(e.code(), tonic::Code::InvalidArgument, "{e}");
+            assert!(e.message().contains(field), "{field}: {}", e.message());
+        }
+        // A message over the size limit is refused without harm.
+        let huge = "x".repeat(40 << 20);
+        let e = c.submit(submit("case = \"B\"", &huge)).await.unwrap_err();
+        assert!(
+            matches!(
+                e.code(),
+                tonic::Code::ResourceExhausted
+                    | tonic::Code::OutOfRange
+                    | tonic::Code::InvalidArgument
+                    | tonic::Code::Internal
+                    | tonic::Code::Unknown
+            ),
+            "{e}"
+        );
+        // A job that does not exist.
+        let e = c
+            .status(pb::JobRef {
+                job_id: "jnope".into(),
+            })
+            .await
+            .unwrap_err();
+        assert_eq!(e.code(), tonic::Code::NotFound);
+        // Still serving.
+        let mut c = connect(&coord.url()).await;
+        let l = c.list(pb::ListRequest {}).await.unwrap().into_inner();
+        assert!(l.jobs.is_empty());
+    });
+    assert_eq!(coord.metric("fetalfarm_jobs_queued"), 0.0);
+}
+
+#[test]
+fn serving_beyond_loopback_without_tokens_is_refused() {
+    let out = std::process::Command::new(bin_dir().join("fetalfarm"))
+        .args(["serve", "--listen", "0.0.0.0:0", "--db"])
+        .arg(tempfile::tempdir().unwrap().path().join("f.db"))
+        .env_remove("FETALFARM_WORKER_TOKEN")
+        .env_remove("FETALFARM_CLIENT_TOKEN")
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("without tokens"), "{err}");
+}
