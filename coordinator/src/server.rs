@@ -104,7 +104,9 @@ pub async fn start(
             clients,
             BearerAuth::new(cfg.client_token.clone()),
         ));
-    let incoming = tokio_stream::wrappers::TcpListenerStream::new(listener);
+    // Nagle off on every accepted connection: small replies (a lease, an ack) must not wait
+    // for delayed ACKs.
+    let incoming = tonic::transport::server::TcpIncoming::from(listener).with_nodelay(Some(true));
     let server = tokio::spawn(router.serve_with_incoming_shutdown(incoming, shutdown));
     tracing::info!(%addr, "coordinator serving");
     Ok(Running {

@@ -827,13 +827,20 @@ impl Simulator {
             samples,
         };
         let act = &self.act.table[..];
+        let mut unused = 0;
         let result = match self.config.integrator {
-            Integrator::Euler => {
-                self.integrate(&mut x, &mut sink, &EulerStepper { model: &model, act })
-            }
-            Integrator::Heun => {
-                self.integrate(&mut x, &mut sink, &HeunStepper { model: &model, act })
-            }
+            Integrator::Euler => self.integrate(
+                &mut x,
+                &mut sink,
+                &EulerStepper { model: &model, act },
+                &mut unused,
+            ),
+            Integrator::Heun => self.integrate(
+                &mut x,
+                &mut sink,
+                &HeunStepper { model: &model, act },
+                &mut unused,
+            ),
         };
         result.map_err(|(saved, first_step, phases)| {
             self.locate_divergence(params, saved, first_step, phases)
@@ -866,21 +873,21 @@ impl Simulator {
         out
     }
 
-    /// `LANES` runs stepped together. A lane that leaves the bounds is re-run alone to
-    /// name its exact step (its result is the same as alone); the others go on.
+    /// `LANES` runs stepped together. A lane that leaves the bounds is retired (the others
+    /// go on undisturbed) and run again alone, which names its exact step; its result is the
+    /// same as alone.
     fn run_lanes(&self, params: &[ParameterSet; LANES]) -> Vec<Result<Tracings, Diverged>> {
         let n = self.act.steps_per_cycle();
         let first_cycle = self.config.cycles as usize - self.recorded_cycles();
         let samples = self.recorded_cycles() * n;
-        let mut active = *params;
         let mut bufs: Vec<Vec<f64>> = (0..LANES)
             .map(|_| vec![0.0; samples * NUM_TRACINGS])
             .collect();
-        let mut diverged: [bool; LANES] = [false; LANES];
         let x0 = initial_state();
-        loop {
-            let model = Model::new_lanes(&active, self.config.dt);
-            let mut x: [Lanes; NUM_STATES] = std::array::from_fn(|i| Lanes::splat(x0[i]));
+        let model = Model::new_lanes(params, self.config.dt);
+        let mut x: [Lanes; NUM_STATES] = std::array::from_fn(|i| Lanes::splat(x0[i]));
+        let mut retired = 0u32;
+        {
             let mut lanes = bufs.iter_mut();
             let mut sink = LaneSink {
                 data: std::array::from_fn(|_| {
@@ -890,53 +897,38 @@ impl Simulator {
             };
             let act = &self.act.table[..];
             let result = match self.config.integrator {
-                Integrator::Euler => {
-                    self.integrate(&mut x, &mut sink, &EulerStepper { model: &model, act })
-                }
-                Integrator::Heun => {
-                    self.integrate(&mut x, &mut sink, &HeunStepper { model: &model, act })
-                }
+                Integrator::Euler => self.integrate(
+                    &mut x,
+                    &mut sink,
+                    &EulerStepper { model: &model, act },
+                    &mut retired,
+                ),
+                Integrator::Heun => self.integrate(
+                    &mut x,
+                    &mut sink,
+                    &HeunStepper { model: &model, act },
+                    &mut retired,
+                ),
             };
-            match result {
-                Ok(()) => {
-                    return (0..LANES)
-                        .map(|l| {
-                            if diverged[l] {
-                                self.run(&params[l])
-                            } else {
-                                let xf: State = std::array::from_fn(|i| x[i].to_array()[l]);
-                                Ok(Tracings::new(
-                                    self.config.dt,
-                                    first_cycle * n,
-                                    samples,
-                                    n,
-                                    std::mem::take(&mut bufs[l]),
-                                    xf,
-                                ))
-                            }
-                        })
-                        .collect();
-                }
-                Err(_) => {
-                    // Retire the lanes that left the bounds (they get their own run for the
-                    // exact step) and restart the batch with a safe set in their place.
-                    let bad = self.bad_lanes(&x);
-                    for l in 0..LANES {
-                        if bad[l] {
-                            diverged[l] = true;
-                            active[l] = ParameterSet::reference();
-                        }
-                    }
-                }
-            }
+            debug_assert!(result.is_ok(), "a batch retires lanes instead of stopping");
         }
-    }
-
-    fn bad_lanes(&self, x: &[Lanes; NUM_STATES]) -> [bool; LANES] {
-        std::array::from_fn(|l| {
-            let xl: State = std::array::from_fn(|i| x[i].to_array()[l]);
-            !in_bounds(&xl)
-        })
+        (0..LANES)
+            .map(|l| {
+                if retired & (1 << l) != 0 {
+                    self.run(&params[l])
+                } else {
+                    let xf: State = std::array::from_fn(|i| x[i].to_array()[l]);
+                    Ok(Tracings::new(
+                        self.config.dt,
+                        first_cycle * n,
+                        samples,
+                        n,
+                        std::mem::take(&mut bufs[l]),
+                        xf,
+                    ))
+                }
+            })
+            .collect()
     }
 
     /// Steps `x` through every cycle. Each sample of a recorded cycle is the state before
@@ -950,6 +942,7 @@ impl Simulator {
         x: &mut [R; NUM_STATES],
         sink: &mut S,
         step: &F,
+        retired: &mut u32,
     ) -> Result<(), ([R; NUM_STATES], usize, std::ops::Range<usize>)> {
         let n = self.act.steps_per_cycle();
         let cycles = self.config.cycles as usize;
@@ -973,7 +966,7 @@ impl Simulator {
                         step.step(x, j, &mut y);
                     }
                 }
-                if !R::all_in_bounds(x) {
+                if !R::check_chunk(x, retired) {
                     return Err((saved, c * n + j0, j0..j1));
                 }
                 j0 = j1;
@@ -1015,28 +1008,58 @@ impl Simulator {
     }
 }
 
-/// The bounds check over every lane.
+/// The bounds check after a chunk of steps.
 trait Bounded: Sized {
-    fn all_in_bounds(x: &[Self; NUM_STATES]) -> bool;
+    /// Whether stepping may go on. A single run stops at its first chunk out of bounds. In a
+    /// batch, a lane out of bounds is retired instead: its bit is set in `retired` and its
+    /// state reset to the (finite) initial state, so that it cannot disturb anything while the
+    /// other lanes go on; it is run again alone afterwards to name its exact step.
+    fn check_chunk(x: &mut [Self; NUM_STATES], retired: &mut u32) -> bool;
 }
 
 impl Bounded for f64 {
     #[inline(always)]
-    fn all_in_bounds(x: &State) -> bool {
+    fn check_chunk(x: &mut State, _retired: &mut u32) -> bool {
         in_bounds(x)
     }
 }
 
 impl Bounded for Lanes {
     #[inline(always)]
-    fn all_in_bounds(x: &[Lanes; NUM_STATES]) -> bool {
+    fn check_chunk(x: &mut [Lanes; NUM_STATES], retired: &mut u32) -> bool {
         let mut ok = true;
         for i in 0..NUM_STATES {
             for l in 0..LANES {
                 ok &= x[i].to_array()[l].abs() <= BOUNDS[i];
             }
         }
-        ok
+        if !ok {
+            Self::retire(x, retired);
+        }
+        true
+    }
+}
+
+impl Lanes {
+    #[cold]
+    fn retire(x: &mut [Lanes; NUM_STATES], retired: &mut u32) {
+        let x0 = initial_state();
+        let arrays: Vec<[f64; LANES]> = x.iter().map(|v| v.to_array()).collect();
+        for l in 0..LANES {
+            let lane: State = std::array::from_fn(|i| arrays[i][l]);
+            if !in_bounds(&lane) {
+                *retired |= 1 << l;
+            }
+        }
+        for (i, v) in x.iter_mut().enumerate() {
+            let mut a = arrays[i];
+            for l in 0..LANES {
+                if *retired & (1 << l) != 0 {
+                    a[l] = x0[i];
+                }
+            }
+            *v = Lanes::from_array(a);
+        }
     }
 }
 

@@ -355,7 +355,7 @@ async fn session(
                         report(client, &worker_id, &task, outcome).await;
                     }
                     running.lock().expect("no panics").remove(&key);
-                    finished.notify_waiters();
+                    finished.notify_one();
                 });
             }
         }

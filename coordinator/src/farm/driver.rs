@@ -280,7 +280,17 @@ impl Farm {
                     .unwrap_or_else(|| {
                         Psi::new(job.psi, &job.starts[g as usize], &job.bounds, job.seed, g)
                     });
-                while let Some(block) = psi.ask() {
+                loop {
+                    // Sampling a block (IHS) and telling it are CPU work: off the async
+                    // threads, so RPCs are never kept waiting behind them.
+                    let (p, block) = tokio::task::spawn_blocking(move || {
+                        let b = psi.ask();
+                        (psi, b)
+                    })
+                    .await
+                    .map_err(|e| format!("PSI panicked: {e}"))?;
+                    psi = p;
+                    let Some(block) = block else { break };
                     let key = psi.evaluations() as u32;
                     let values = self.evaluate_block(id, g, key, &block, hash).await?;
                     psi.tell(&values);
