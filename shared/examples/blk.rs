@@ -2,7 +2,11 @@ use fetalfarm_shared::evaluator::{Evaluator, LocalEvaluator};
 use fetalfarm_shared::job::JobSpec;
 use fetalfarm_shared::psi::Psi;
 fn main() {
-    let spec = JobSpec { case: Some("B".into()), guesses: 1, ..JobSpec::default() };
+    let spec = JobSpec {
+        case: Some("B".into()),
+        guesses: 1,
+        ..JobSpec::default()
+    };
     let job = spec.resolve().unwrap();
     let mut psi = Psi::new(job.psi, &job.starts[0], &job.bounds, 1, 0);
     let b = psi.ask().unwrap();
@@ -13,6 +17,10 @@ fn main() {
         let t0 = std::time::Instant::now();
         let v = ev.objectives(&block);
         let inf = v.iter().filter(|x| x.is_infinite()).count();
-        println!("threads {threads}: {:.3} ms/run, {inf} of {} diverged", t0.elapsed().as_secs_f64() * 1e3 / block.len() as f64, block.len());
+        println!(
+            "threads {threads}: {:.3} ms/run, {inf} of {} diverged",
+            t0.elapsed().as_secs_f64() * 1e3 / block.len() as f64,
+            block.len()
+        );
     }
 }

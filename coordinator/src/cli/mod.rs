@@ -2,6 +2,7 @@
 
 mod bench;
 mod farm;
+mod health;
 mod run;
 mod simulate;
 
@@ -32,6 +33,8 @@ pub enum Command {
     Cancel(farm::JobIdArgs),
     /// Lists the coordinator's jobs.
     Jobs(farm::JobsArgs),
+    /// Checks a coordinator's or worker's gRPC health (exit status 0 when serving).
+    Health(health::Args),
     /// Runs the forward model once and writes its tracings, summary and plot.
     Simulate(simulate::Args),
     /// Times forward runs.
@@ -47,6 +50,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Results(a) => farm::results(a),
         Command::Cancel(a) => farm::cancel(a),
         Command::Jobs(a) => farm::jobs(a),
+        Command::Health(a) => health::run(a),
         Command::Simulate(a) => simulate::run(a),
         Command::Bench(a) => bench::run(a),
     }

@@ -29,6 +29,10 @@ struct Args {
     /// CA certificate (PEM) to trust for an https:// coordinator.
     #[arg(long, value_name = "FILE.pem")]
     ca: Option<PathBuf>,
+    /// Serve the standard gRPC health service here (for readiness and liveness probes):
+    /// SERVING while the worker takes tasks, NOT_SERVING once it drains.
+    #[arg(long, value_name = "ADDR")]
+    health: Option<std::net::SocketAddr>,
     /// On SIGTERM, seconds running tasks may take before they are handed back.
     #[arg(long, default_value_t = 60)]
     drain_timeout: u64,
@@ -72,7 +76,33 @@ async fn main() -> anyhow::Result<()> {
         cfg.ca_pem = Some(std::fs::read(ca).map_err(|e| anyhow::anyhow!("{}: {e}", ca.display()))?);
     }
     cfg.drain_timeout = Duration::from_secs(a.drain_timeout);
-    run(cfg, shutdown_signal()).await
+    let reporter = match a.health {
+        Some(addr) => {
+            let (reporter, service) = tonic_health::server::health_reporter();
+            reporter
+                .set_service_status("", tonic_health::ServingStatus::Serving)
+                .await;
+            let listener = tokio::net::TcpListener::bind(addr)
+                .await
+                .map_err(|e| anyhow::anyhow!("--health {addr}: {e}"))?;
+            let incoming = tonic::transport::server::TcpIncoming::from(listener);
+            tokio::spawn(
+                tonic::transport::Server::builder()
+                    .add_service(service)
+                    .serve_with_incoming(incoming),
+            );
+            Some(reporter)
+        }
+        None => None,
+    };
+    run(cfg, async move {
+        shutdown_signal().await;
+        if let Some(r) = reporter {
+            r.set_service_status("", tonic_health::ServingStatus::NotServing)
+                .await;
+        }
+    })
+    .await
 }
 
 async fn shutdown_signal() {

@@ -1,0 +1,39 @@
+# A coordinator and two workers (`docker compose up --scale worker=N` for more).
+# Tokens come from deploy/fetalfarm.env (copy fetalfarm.env.example and change them).
+version: "2.4"
+
+services:
+  coordinator:
+    image: ${FETALFARM_IMAGE:-fetalfarm:local}
+    command: ["serve", "--listen", "0.0.0.0:7070", "--db", "/data/fetalfarm.db",
+              "--metrics", "0.0.0.0:9090", "--lease-ttl", "5", "--no-worker-grace", "120"]
+    env_file: ${FETALFARM_ENV_FILE:-fetalfarm.env}
+    environment:
+      RUST_LOG: info
+    volumes:
+      - store:/data
+    ports:
+      - "${FETALFARM_PORT:-7070}:7070"
+      - "${FETALFARM_METRICS_PORT:-9090}:9090"
+    healthcheck:
+      test: ["CMD", "/usr/local/bin/fetalfarm", "health", "--coordinator", "http://127.0.0.1:7070"]
+      interval: 2s
+      timeout: 2s
+      retries: 15
+
+  worker:
+    image: ${FETALFARM_IMAGE:-fetalfarm:local}
+    entrypoint: ["/usr/local/bin/fetalfarm-worker"]
+    command: ["--coordinator", "http://coordinator:7070", "--slots", "1", "--threads", "1",
+              "--drain-timeout", "20"]
+    env_file: ${FETALFARM_ENV_FILE:-fetalfarm.env}
+    environment:
+      RUST_LOG: info
+    scale: 2
+    stop_grace_period: 30s
+    depends_on:
+      coordinator:
+        condition: service_healthy
+
+volumes:
+  store:
