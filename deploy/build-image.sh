@@ -21,6 +21,8 @@ ctx="$(mktemp -d)"
 trap 'rm -rf "$ctx"' EXIT
 mkdir -p "$ctx/rootfs/usr/local/bin" "$ctx/rootfs/data" "$ctx/rootfs/tmp" "$ctx/rootfs/etc"
 cp "$BIN/fetalfarm" "$BIN/fetalfarm-worker" "$ctx/rootfs/usr/local/bin/"
+# Line tables are for profiling on the host; the image does without them.
+strip --strip-debug "$ctx/rootfs/usr/local/bin/"* 2>/dev/null || true
 chmod 1777 "$ctx/rootfs/data" "$ctx/rootfs/tmp"
 if [ "$BASE" = scratch ]; then
     # The shared libraries the binaries load, at their own paths.

@@ -1,0 +1,98 @@
+# The coordinator: one replica with its SQLite store on a persistent volume. A restart (or a
+# reschedule onto another node with the same volume) resumes every unfinished job.
+apiVersion: v1
+kind: Service
+metadata:
+  name: fetalfarm-coordinator
+  labels:
+    app.kubernetes.io/name: fetalfarm
+    app.kubernetes.io/component: coordinator
+spec:
+  selector:
+    app.kubernetes.io/name: fetalfarm
+    app.kubernetes.io/component: coordinator
+  ports:
+    - name: grpc
+      port: 7070
+      targetPort: grpc
+    - name: metrics
+      port: 9090
+      targetPort: metrics
+---
+apiVersion: apps/v1
+kind: StatefulSet
+metadata:
+  name: fetalfarm-coordinator
+  labels:
+    app.kubernetes.io/name: fetalfarm
+    app.kubernetes.io/component: coordinator
+spec:
+  serviceName: fetalfarm-coordinator
+  replicas: 1
+  selector:
+    matchLabels:
+      app.kubernetes.io/name: fetalfarm
+      app.kubernetes.io/component: coordinator
+  template:
+    metadata:
+      labels:
+        app.kubernetes.io/name: fetalfarm
+        app.kubernetes.io/component: coordinator
+      annotations:
+        prometheus.io/scrape: "true"
+        prometheus.io/port: "9090"
+    spec:
+      securityContext:
+        runAsUser: 65534
+        runAsGroup: 65534
+        fsGroup: 65534
+      terminationGracePeriodSeconds: 30
+      containers:
+        - name: coordinator
+          image: fetalfarm:0.1.0
+          args: ["serve", "--listen", "0.0.0.0:7070", "--db", "/data/fetalfarm.db",
+                 "--metrics", "0.0.0.0:9090", "--no-worker-grace", "300"]
+          ports:
+            - name: grpc
+              containerPort: 7070
+            - name: metrics
+              containerPort: 9090
+          env:
+            - name: FETALFARM_WORKER_TOKEN
+              valueFrom:
+                secretKeyRef:
+                  name: fetalfarm-tokens
+                  key: worker-token
+            - name: FETALFARM_CLIENT_TOKEN
+              valueFrom:
+                secretKeyRef:
+                  name: fetalfarm-tokens
+                  key: client-token
+            - name: RUST_LOG
+              value: info
+          readinessProbe:
+            grpc:
+              port: 7070
+            periodSeconds: 5
+          livenessProbe:
+            grpc:
+              port: 7070
+            periodSeconds: 10
+            failureThreshold: 6
+          resources:
+            requests:
+              cpu: 500m
+              memory: 256Mi
+            limits:
+              memory: 1Gi
+          volumeMounts:
+            - name: data
+              mountPath: /data
+  volumeClaimTemplates:
+    - metadata:
+        name: data
+      spec:
+        accessModes: ["ReadWriteOnce"]
+        resources:
+          requests:
+            storage: 1Gi
