@@ -13,7 +13,7 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 TAG="${1:-fetalfarm:local}"
 BASE="${BASE:-scratch}"
-BIN=target/release
+BIN="${CARGO_TARGET_DIR:-target}/release"
 for b in fetalfarm fetalfarm-worker; do
     [ -x "$BIN/$b" ] || { echo "build-image.sh: $BIN/$b missing: run cargo build --release first" >&2; exit 1; }
 done
