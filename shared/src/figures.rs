@@ -331,3 +331,84 @@ pub fn heatmap_svg(
     }
     Ok(svg)
 }
+
+/// The EnKF's convergence: for each series (a parameter), the % difference of the ensemble
+/// mean from the truth (top) and the ensemble sd of log θ in % (bottom), over the
+/// assimilation steps.
+pub fn convergence_svg(
+    title: &str,
+    steps: &[f64],
+    mean_err: &[(String, Vec<f64>)],
+    sd: &[(String, Vec<f64>)],
+) -> Result<String, String> {
+    let mut svg = String::new();
+    {
+        let root = SVGBackend::with_string(&mut svg, (1100, 900)).into_drawing_area();
+        root.fill(&WHITE).map_err(err)?;
+        let root = root.titled(title, ("sans-serif", 22)).map_err(err)?;
+        let (top, bottom) = root.split_vertically(430);
+        let x_end = steps.last().copied().unwrap_or(1.0).max(1.0);
+        let colors: Vec<RGBColor> = (0..12)
+            .map(|k| {
+                let base = PALETTE[k % PALETTE.len()];
+                if k < PALETTE.len() {
+                    base
+                } else {
+                    RGBColor(base.0 / 2, base.1 / 2, base.2 / 2)
+                }
+            })
+            .collect();
+        for (area, data, desc) in [
+            (&top, mean_err, "ensemble mean − truth (%)"),
+            (&bottom, sd, "ensemble sd of log θ (%)"),
+        ] {
+            let mut lo: f64 = 0.0;
+            let mut hi: f64 = 0.0;
+            for (_, v) in data {
+                for x in v.iter().filter(|x| x.is_finite()) {
+                    lo = lo.min(*x);
+                    hi = hi.max(*x);
+                }
+            }
+            let pad = ((hi - lo) * 0.05).max(1e-3);
+            let mut chart = ChartBuilder::on(area)
+                .margin(12)
+                .x_label_area_size(35)
+                .y_label_area_size(60)
+                .build_cartesian_2d(0.0..x_end, (lo - pad)..(hi + pad))
+                .map_err(err)?;
+            chart
+                .configure_mesh()
+                .x_desc("assimilation step")
+                .y_desc(desc)
+                .draw()
+                .map_err(err)?;
+            for (k, (label, v)) in data.iter().enumerate() {
+                let c = colors[k % colors.len()];
+                chart
+                    .draw_series(LineSeries::new(
+                        steps
+                            .iter()
+                            .copied()
+                            .zip(v.iter().copied())
+                            .filter(|(_, y)| y.is_finite()),
+                        c.stroke_width(2),
+                    ))
+                    .map_err(err)?
+                    .label(label.clone())
+                    .legend(move |(x, y)| {
+                        PathElement::new(vec![(x, y), (x + 16, y)], c.stroke_width(2))
+                    });
+            }
+            chart
+                .configure_series_labels()
+                .position(SeriesLabelPosition::UpperRight)
+                .background_style(WHITE.mix(0.8))
+                .border_style(BLACK.mix(0.3))
+                .draw()
+                .map_err(err)?;
+        }
+        root.present().map_err(err)?;
+    }
+    Ok(svg)
+}

@@ -26,10 +26,16 @@ pub enum Method {
     /// PSI, then LM from PSI's best.
     #[serde(rename = "psi+lm")]
     PsiLm,
+    /// The Ensemble Kalman Filter alone.
+    #[serde(rename = "enkf")]
+    Enkf,
+    /// The EnKF, then LM from its estimate.
+    #[serde(rename = "enkf+lm")]
+    EnkfLm,
 }
 
 impl Method {
-    pub const ALL: [Method; 2] = [Method::Psi, Method::PsiLm];
+    pub const ALL: [Method; 4] = [Method::Psi, Method::PsiLm, Method::Enkf, Method::EnkfLm];
 
     pub fn parse(s: &str) -> Option<Self> {
         Self::ALL
@@ -40,6 +46,8 @@ impl Method {
         match self {
             Self::Psi => "psi",
             Self::PsiLm => "psi+lm",
+            Self::Enkf => "enkf",
+            Self::EnkfLm => "enkf+lm",
         }
     }
     /// The methods whose results a run of this one yields (PSI+LM reports PSI's stage too).
@@ -47,6 +55,8 @@ impl Method {
         match self {
             Self::Psi => &[Method::Psi],
             Self::PsiLm => &[Method::Psi, Method::PsiLm],
+            Self::Enkf => &[Method::Enkf],
+            Self::EnkfLm => &[Method::Enkf, Method::EnkfLm],
         }
     }
     /// The label of the paper's tables, e.g. `PSI_L2+LM_L2`.
@@ -55,6 +65,8 @@ impl Method {
         match self {
             Self::Psi => format!("PSI_{m}"),
             Self::PsiLm => format!("PSI_{m}+LM_{m}"),
+            Self::Enkf => "EnKF".to_string(),
+            Self::EnkfLm => format!("EnKF+LM_{m}"),
         }
     }
 }
@@ -74,7 +86,7 @@ pub struct JobSpec {
     pub truth: Option<PathBuf>,
     /// Measured tracings (CSV in the `fetalfarm simulate` format) instead of a synthetic patient.
     pub targets: Option<PathBuf>,
-    /// `psi` or `psi+lm`.
+    /// `psi`, `psi+lm`, `enkf` or `enkf+lm`.
     pub method: String,
     /// `l2` or `fft`.
     pub metric: String,
@@ -100,6 +112,7 @@ pub struct JobSpec {
     pub bounds: BTreeMap<String, [f64; 2]>,
     pub psi: PsiConfig,
     pub lm: LmConfig,
+    pub enkf: crate::enkf::EnkfConfig,
 }
 
 impl Default for JobSpec {
@@ -122,6 +135,7 @@ impl Default for JobSpec {
             bounds: BTreeMap::new(),
             psi: PsiConfig::default(),
             lm: LmConfig::default(),
+            enkf: crate::enkf::EnkfConfig::default(),
         }
     }
 }
@@ -180,7 +194,10 @@ impl JobSpec {
             || {
                 bad(
                     "method",
-                    format!("unknown method `{}` (expected psi or psi+lm)", self.method),
+                    format!(
+                        "unknown method `{}` (expected psi, psi+lm, enkf or enkf+lm)",
+                        self.method
+                    ),
                 )
             },
             Ok,
@@ -228,6 +245,7 @@ impl JobSpec {
         }
         self.psi.check().or_else(|(f, m)| bad(f, m))?;
         self.lm.check().or_else(|(f, m)| bad(f, m))?;
+        self.enkf.check().or_else(|(f, m)| bad(f, m))?;
         let case = match &self.case {
             Some(c) => Some(ObservationSet::from_case(c).map_or_else(
                 || bad("case", format!("unknown case `{c}` (expected A, B or C)")),
@@ -381,6 +399,7 @@ impl JobSpec {
             sim,
             psi: self.psi,
             lm: self.lm,
+            enkf: self.enkf,
             objective: Arc::new(objective),
         })
     }
@@ -403,6 +422,8 @@ pub struct Job {
     pub sim: SimConfig,
     pub psi: PsiConfig,
     pub lm: LmConfig,
+    #[serde(default)]
+    pub enkf: crate::enkf::EnkfConfig,
     pub objective: Arc<Objective>,
 }
 

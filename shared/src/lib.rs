@@ -5,6 +5,7 @@
 
 pub mod bench;
 pub mod bounds;
+pub mod enkf;
 pub mod error;
 pub mod evaluator;
 pub mod fastmath;

@@ -576,7 +576,7 @@ impl<R: Real> Model<R> {
 
 /// Keeps the atrioventricular valve flows non-negative (MODEL.md §3).
 #[inline(always)]
-fn clamp_valves<R: Real>(x: &mut [R; NUM_STATES]) {
+pub fn clamp_valves<R: Real>(x: &mut [R; NUM_STATES]) {
     x[tr::Q_MITR] = x[tr::Q_MITR].max0();
     x[tr::Q_TRIC] = x[tr::Q_TRIC].max0();
 }

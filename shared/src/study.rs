@@ -32,6 +32,9 @@ pub struct RunResult {
     pub termination: String,
     /// Best objective after each iteration of the last stage.
     pub trace: Vec<f64>,
+    /// The filter's ensemble statistics over time (EnKF stages).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub enkf: Option<Box<crate::enkf::EnkfOutcome>>,
 }
 
 /// What a running study reports.
@@ -73,38 +76,69 @@ pub fn psi_result(job: &Job, g: u32, psi: &Psi, seconds: f64) -> RunResult {
             "budget".into()
         },
         trace: psi.trace.clone(),
+        enkf: None,
     }
 }
 
-/// A per-guess stage that runs as one piece (LM from PSI's best): everything it needs.
+/// A per-guess stage that runs as one piece (the EnKF, or LM from the previous stage's
+/// estimate): everything it needs besides the objective.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct GuessTask {
     pub stage: Method,
     pub guess: u32,
     /// The guess's initial point (reported as the run's start).
     pub start: ParameterSet,
-    /// Where this stage starts (the previous stage's estimate).
+    /// Where this stage starts (the previous stage's estimate, or the guess).
     pub from: ParameterSet,
     /// Forward runs and seconds of the stages before.
     pub prior_evaluations: u64,
     pub prior_seconds: f64,
     pub bounds: crate::bounds::Bounds,
     pub lm: lm::LmConfig,
+    #[serde(default)]
+    pub enkf: crate::enkf::EnkfConfig,
+    #[serde(default)]
+    pub seed: u64,
+    #[serde(default)]
+    pub sim: crate::SimConfig,
 }
 
 impl GuessTask {
-    /// The stage after PSI of guess `g`, if the job's method has one.
-    pub fn after_psi(job: &Job, psi: &RunResult) -> Option<Self> {
-        (job.method == Method::PsiLm).then(|| Self {
-            stage: Method::PsiLm,
-            guess: psi.guess,
-            start: psi.start,
-            from: psi.estimate,
-            prior_evaluations: psi.evaluations,
-            prior_seconds: psi.seconds,
+    fn new(
+        job: &Job,
+        stage: Method,
+        g: u32,
+        from: ParameterSet,
+        prior: Option<&RunResult>,
+    ) -> Self {
+        Self {
+            stage,
+            guess: g,
+            start: job.starts[g as usize],
+            from,
+            prior_evaluations: prior.map_or(0, |r| r.evaluations),
+            prior_seconds: prior.map_or(0.0, |r| r.seconds),
             bounds: job.bounds.clone(),
             lm: job.lm,
-        })
+            enkf: job.enkf,
+            seed: job.seed,
+            sim: job.sim,
+        }
+    }
+
+    /// The EnKF stage of guess `g`.
+    pub fn enkf(job: &Job, g: u32) -> Self {
+        Self::new(job, Method::Enkf, g, job.starts[g as usize], None)
+    }
+
+    /// The stage after `prev`, if the job's method has one (LM after PSI or the EnKF).
+    pub fn after(job: &Job, prev: &RunResult) -> Option<Self> {
+        let next = match (prev.method, job.method) {
+            (Method::Psi, Method::PsiLm) => Method::PsiLm,
+            (Method::Enkf, Method::EnkfLm) => Method::EnkfLm,
+            _ => return None,
+        };
+        Some(Self::new(job, next, prev.guess, prev.estimate, Some(prev)))
     }
 
     /// Runs the stage. `cancel`, when set, stops it early (the result is then not used).
@@ -115,8 +149,38 @@ impl GuessTask {
         cancel: Option<&std::sync::atomic::AtomicBool>,
     ) -> RunResult {
         let t0 = Instant::now();
-        let max = self.lm.max_iterations;
         let g = self.guess;
+        if self.stage == Method::Enkf {
+            let out = crate::enkf::run(
+                evaluator.objective(),
+                &self.sim,
+                &self.bounds,
+                &self.enkf,
+                &self.from,
+                self.seed,
+                g,
+                evaluator.parallelism(),
+                cancel,
+            );
+            let objective = evaluator.objectives(std::slice::from_ref(&out.estimate))[0];
+            return RunResult {
+                method: Method::Enkf,
+                guess: g,
+                start: self.start,
+                estimate: out.estimate,
+                objective,
+                evaluations: out.evaluations as u64 + 1,
+                seconds: t0.elapsed().as_secs_f64(),
+                iterations: self.enkf.cycles as u64,
+                termination: format!(
+                    "{} cycles assimilated (forecast {:.1} s, analysis {:.1} s)",
+                    self.enkf.cycles, out.forecast_seconds, out.analysis_seconds
+                ),
+                trace: vec![objective],
+                enkf: Some(Box::new(out)),
+            };
+        }
+        let max = self.lm.max_iterations;
         let report = |iteration: usize, best: f64| {
             progress(Progress::Lm {
                 guess: g,
@@ -144,6 +208,7 @@ impl GuessTask {
             iterations: fit.iterations as u64,
             termination: fit.termination,
             trace: fit.trace,
+            enkf: None,
         }
     }
 }
@@ -155,23 +220,27 @@ pub fn run_guess(
     evaluator: &dyn Evaluator,
     progress: &(dyn Fn(Progress) + Sync),
 ) -> Vec<RunResult> {
-    let start = job.starts[g as usize];
-    let t0 = Instant::now();
-    let mut psi = Psi::new(job.psi, &start, &job.bounds, job.seed, g);
-    while let Some(block) = psi.ask() {
-        let values = evaluator.objectives(&block);
-        psi.tell(&values);
-        progress(Progress::Psi {
-            guess: g,
-            evaluations: psi.evaluations(),
-            fraction: psi.progress(),
-            best: psi.best().1,
-        });
-    }
-    let psi_result = psi_result(job, g, &psi, t0.elapsed().as_secs_f64());
-    progress(Progress::Finished(Box::new(psi_result.clone())));
-    let mut out = vec![psi_result];
-    if let Some(task) = GuessTask::after_psi(job, &out[0]) {
+    let first = if matches!(job.method, Method::Enkf | Method::EnkfLm) {
+        GuessTask::enkf(job, g).run(evaluator, progress, None)
+    } else {
+        let start = job.starts[g as usize];
+        let t0 = Instant::now();
+        let mut psi = Psi::new(job.psi, &start, &job.bounds, job.seed, g);
+        while let Some(block) = psi.ask() {
+            let values = evaluator.objectives(&block);
+            psi.tell(&values);
+            progress(Progress::Psi {
+                guess: g,
+                evaluations: psi.evaluations(),
+                fraction: psi.progress(),
+                best: psi.best().1,
+            });
+        }
+        psi_result(job, g, &psi, t0.elapsed().as_secs_f64())
+    };
+    progress(Progress::Finished(Box::new(first.clone())));
+    let mut out = vec![first];
+    if let Some(task) = GuessTask::after(job, &out[0]) {
         let r = task.run(evaluator, progress, None);
         progress(Progress::Finished(Box::new(r.clone())));
         out.push(r);

@@ -462,6 +462,57 @@ pub fn write_study(dir: &Path, study: &Study) -> Result<(), String> {
             )?;
         }
     }
+    // The EnKF's convergence (first guess that has one).
+    if let Some((r, h)) = study
+        .runs
+        .iter()
+        .find_map(|r| r.enkf.as_ref().map(|h| (r, h)))
+    {
+        let steps: Vec<f64> = h.history.iter().map(|s| s.step as f64).collect();
+        let reference = job.truth.unwrap_or(r.estimate);
+        let mut mean_err = Vec::new();
+        let mut sd = Vec::new();
+        for &i in KEY_PARAMS.iter() {
+            let Some(j) = h.free.iter().position(|&f| f == i) else {
+                continue;
+            };
+            let t = reference.get(i);
+            mean_err.push((
+                PARAM_NAMES[i].to_string(),
+                h.history
+                    .iter()
+                    .map(|s| 100.0 * (s.mean[j] - t) / t)
+                    .collect(),
+            ));
+            sd.push((
+                PARAM_NAMES[i].to_string(),
+                h.history.iter().map(|s| 100.0 * s.sd[j]).collect(),
+            ));
+        }
+        if !mean_err.is_empty() {
+            write(
+                "enkf_convergence.svg",
+                &figures::convergence_svg(
+                    &format!(
+                        "EnKF, guess {}: key parameters over the assimilation ({} members)",
+                        r.guess, job.enkf.members
+                    ),
+                    &steps,
+                    &mean_err,
+                    &sd,
+                )?,
+            )?;
+            md.push_str("\n## EnKF convergence\n\n");
+            writeln!(
+                md,
+                "Ensemble mean against the {} and ensemble sd over the assimilation, guess {}: [enkf_convergence.svg](enkf_convergence.svg). Time split of that run: {}.\n\n![enkf](enkf_convergence.svg)",
+                if job.truth.is_some() { "truth" } else { "final estimate" },
+                r.guess,
+                r.termination
+            )
+            .unwrap();
+        }
+    }
     write("report.md", &md)?;
     Ok(())
 }

@@ -24,7 +24,7 @@ pub struct JobArgs {
     /// Measured tracings (CSV in the `simulate` format) instead of a synthetic patient.
     #[arg(long, value_name = "FILE.csv")]
     pub targets: Option<PathBuf>,
-    /// psi or psi+lm.
+    /// psi, psi+lm, enkf or enkf+lm.
     #[arg(long)]
     pub method: Option<String>,
     /// l2 or fft.
@@ -45,6 +45,12 @@ pub struct JobArgs {
     /// LM iterations (Jacobians) per guess.
     #[arg(long, value_name = "N")]
     pub lm_iterations: Option<usize>,
+    /// EnKF ensemble members.
+    #[arg(long, value_name = "N")]
+    pub enkf_members: Option<usize>,
+    /// EnKF: cycles of the target assimilated.
+    #[arg(long, value_name = "N")]
+    pub enkf_cycles: Option<usize>,
 }
 
 impl JobArgs {
@@ -83,6 +89,12 @@ impl JobArgs {
         }
         if let Some(v) = self.lm_iterations {
             s.lm.max_iterations = v;
+        }
+        if let Some(v) = self.enkf_members {
+            s.enkf.members = v;
+        }
+        if let Some(v) = self.enkf_cycles {
+            s.enkf.cycles = v;
         }
         Ok(s)
     }

@@ -270,8 +270,16 @@ impl Farm {
             return Ok(());
         }
         let t0 = Instant::now();
-        let psi_res = match self.store.result(id, g, Method::Psi).map_err(store_err)? {
+        let first_stage = job.method.stages()[0];
+        let first = match self.store.result(id, g, first_stage).map_err(store_err)? {
             Some(r) => r,
+            None if first_stage == Method::Enkf => {
+                let r = self
+                    .run_guess_task(id, hash, GuessTask::enkf(job, g))
+                    .await?;
+                self.finish_stage(id, &r)?;
+                r
+            }
             None => {
                 let mut psi = self
                     .store
@@ -310,26 +318,35 @@ impl Farm {
                 r
             }
         };
-        if let Some(task) = GuessTask::after_psi(job, &psi_res) {
-            let json = serde_json::to_vec(&task).expect("plain data");
-            let rx = self.scheduler.submit(
-                id,
-                TaskSpec::Guess {
-                    context: hash.to_string(),
-                    task_json: json,
-                },
-            );
-            let out = rx
-                .await
-                .map_err(|_| "the coordinator is shutting down".to_string())?;
-            match out.map_err(|e| task_error(e, g, task.stage))? {
-                TaskOutput::Guess(r) => self.finish_stage(id, &r)?,
-                TaskOutput::Eval(_) => {
-                    return Err("a worker answered a guess task with values".into());
-                }
-            }
+        if let Some(task) = GuessTask::after(job, &first) {
+            let r = self.run_guess_task(id, hash, task).await?;
+            self.finish_stage(id, &r)?;
         }
         Ok(())
+    }
+
+    /// A per-guess stage as one task.
+    async fn run_guess_task(
+        &self,
+        id: &str,
+        hash: &str,
+        task: GuessTask,
+    ) -> Result<RunResult, String> {
+        let json = serde_json::to_vec(&task).expect("plain data");
+        let rx = self.scheduler.submit(
+            id,
+            TaskSpec::Guess {
+                context: hash.to_string(),
+                task_json: json,
+            },
+        );
+        let out = rx
+            .await
+            .map_err(|_| "the coordinator is shutting down".to_string())?;
+        match out.map_err(|e| task_error(e, task.guess, task.stage))? {
+            TaskOutput::Guess(r) => Ok(*r),
+            TaskOutput::Eval(_) => Err("a worker answered a guess task with values".into()),
+        }
     }
 
     fn finish_stage(&self, id: &str, r: &RunResult) -> Result<(), String> {
