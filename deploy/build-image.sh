@@ -26,7 +26,7 @@ strip --strip-debug "$ctx/rootfs/usr/local/bin/"* 2>/dev/null || true
 chmod 1777 "$ctx/rootfs/data" "$ctx/rootfs/tmp"
 if [ "$BASE" = scratch ]; then
     # The shared libraries the binaries load, at their own paths.
-    for lib in $(ldd "$BIN/fetalfarm" "$BIN/fetalfarm-worker" | awk '$2 == "=>" && $3 ~ /^\// {print $3} $1 ~ /^\// {print $1}' | sort -u); do
+    for lib in $(ldd "$BIN/fetalfarm" "$BIN/fetalfarm-worker" | awk '$2 == "=>" && $3 ~ /^\// {print $3} $1 ~ /^\// && $1 !~ /:$/ {print $1}' | sort -u); do
         mkdir -p "$ctx/rootfs$(dirname "$lib")"
         cp -L "$lib" "$ctx/rootfs$lib"
     done
