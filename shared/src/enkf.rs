@@ -27,10 +27,12 @@ use crate::{ParameterSet, SimConfig, Simulator, seeds};
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, Default)]
 #[serde(rename_all = "lowercase")]
 pub enum Spread {
-    /// The paper's θⁿ = (1 + 0.05·uⁿ + 0.5·Δt·εⁿ)·θ_guess, uⁿ ~ U(0,1), εⁿ ~ N(0,1).
-    #[default]
+    /// The paper's θⁿ = (1 + 0.05·uⁿ + 0.5·Δt·εⁿ)·θ_guess, uⁿ ~ U(0,1), εⁿ ~ N(0,1): a spread
+    /// of at most 5%, for guesses 30–40% off.
     Paper,
-    /// θⁿ = θ_guess·exp(s·εⁿ), εⁿ ~ N(0,1), with s = `log_sd`.
+    /// θⁿ = θ_guess·exp(s·εⁿ), εⁿ ~ N(0,1), with s = `log_sd` (the default: a prior as wide
+    /// as the guesses' error, so the ensemble can reach the truth).
+    #[default]
     Lognormal,
 }
 
@@ -60,8 +62,8 @@ impl Default for EnkfConfig {
     fn default() -> Self {
         Self {
             members: 500,
-            spread: Spread::Paper,
-            log_sd: 0.1,
+            spread: Spread::Lognormal,
+            log_sd: 0.3,
             obs_noise: 0.01,
             tau: 1.5,
             inflation: 1.0,

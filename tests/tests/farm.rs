@@ -242,3 +242,25 @@ fn serving_beyond_loopback_without_tokens_is_refused() {
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("without tokens"), "{err}");
 }
+
+#[test]
+fn enkf_jobs_on_the_farm_match_the_library() {
+    let _g = serial();
+    let mut spec = small_job();
+    spec.method = "enkf+lm".into();
+    spec.enkf.members = 24;
+    spec.enkf.cycles = 1;
+    let want = reference(&spec);
+    let dir = tempfile::tempdir().unwrap();
+    let coord = Coordinator::start(&dir.path().join("f.db"), 0, &[]);
+    let _w = worker(&coord.url(), 1, 2, "w");
+    runtime().block_on(async {
+        let mut c = connect(&coord.url()).await;
+        let id = client::submit(&mut c, &spec).await.unwrap();
+        let st = client::watch(&mut c, &id, true).await.unwrap();
+        assert_eq!(st.state, pb::JobState::Done as i32, "{st:?}");
+        let got = farm_results(&mut c, &id).await;
+        assert_identical(&want, &got);
+        assert!(got.iter().any(|r| r.enkf.is_some()));
+    });
+}
