@@ -120,7 +120,15 @@ fn compose_two_workers_one_killed_identical_results() {
                 Err(_) => tokio::time::sleep(Duration::from_millis(200)).await,
             }
         };
-        let id = client::submit(&mut c, &spec).await.unwrap();
+        // Submitted from the host with the CLI, as a researcher would.
+        let job_file = dir.path().join("job.toml");
+        std::fs::write(&job_file, toml::to_string(&spec).unwrap()).unwrap();
+        let out = run(Command::new(bin_dir().join("fetalfarm"))
+            .args(["submit", "--coordinator", &url, "--job"])
+            .arg(&job_file)
+            .env("FETALFARM_CLIENT_TOKEN", &client_token));
+        let id = out.trim().to_string();
+        assert!(id.starts_with('j'), "job id {id:?}");
         wait_for(&mut c, &id, Duration::from_secs(120), |s| {
             s.evaluations > 0 || s.stages_done > 0
         })
