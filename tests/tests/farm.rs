@@ -264,3 +264,118 @@ fn enkf_jobs_on_the_farm_match_the_library() {
         assert!(got.iter().any(|r| r.enkf.is_some()));
     });
 }
+
+#[test]
+fn a_cancelled_job_stops_its_tasks() {
+    let _g = serial();
+    let mut spec = small_job();
+    spec.psi.budget = 4001;
+    let dir = tempfile::tempdir().unwrap();
+    let coord = Coordinator::start(&dir.path().join("f.db"), 0, &[]);
+    let _w = worker(&coord.url(), 1, 1, "w");
+    runtime().block_on(async {
+        let mut c = connect(&coord.url()).await;
+        let id = client::submit(&mut c, &spec).await.unwrap();
+        wait_for(&mut c, &id, Duration::from_secs(60), |s| {
+            s.state == pb::JobState::Running as i32
+        })
+        .await;
+        tokio::time::sleep(Duration::from_millis(500)).await;
+        let st = c
+            .cancel(pb::JobRef { job_id: id.clone() })
+            .await
+            .unwrap()
+            .into_inner();
+        assert_eq!(st.state, pb::JobState::Cancelled as i32);
+        // Nothing of the job stays queued or running.
+        let deadline = std::time::Instant::now() + Duration::from_secs(10);
+        loop {
+            if coord.metric("fetalfarm_tasks_queued") == 0.0
+                && coord.metric("fetalfarm_tasks_running") == 0.0
+            {
+                break;
+            }
+            assert!(
+                std::time::Instant::now() < deadline,
+                "tasks left after the cancel"
+            );
+            tokio::time::sleep(Duration::from_millis(100)).await;
+        }
+        let st = status(&mut c, &id).await;
+        assert_eq!(st.state, pb::JobState::Cancelled as i32);
+        assert!(st.stages_done < 4);
+    });
+}
+
+#[test]
+fn tls_carries_a_whole_job() {
+    let _g = serial();
+    use rcgen::{BasicConstraints, CertificateParams, IsCa, KeyPair};
+    let dir = tempfile::tempdir().unwrap();
+    let ca_key = KeyPair::generate().unwrap();
+    let mut ca_params = CertificateParams::new(Vec::<String>::new()).unwrap();
+    ca_params.is_ca = IsCa::Ca(BasicConstraints::Unconstrained);
+    let ca = ca_params.self_signed(&ca_key).unwrap();
+    let key = KeyPair::generate().unwrap();
+    let cert = CertificateParams::new(vec!["localhost".to_string()])
+        .unwrap()
+        .signed_by(&key, &ca, &ca_key)
+        .unwrap();
+    let (cert_p, key_p, ca_p) = (
+        dir.path().join("c.pem"),
+        dir.path().join("k.pem"),
+        dir.path().join("ca.pem"),
+    );
+    std::fs::write(&cert_p, cert.pem()).unwrap();
+    std::fs::write(&key_p, key.serialize_pem()).unwrap();
+    std::fs::write(&ca_p, ca.pem()).unwrap();
+    let coord = Coordinator::start(
+        &dir.path().join("f.db"),
+        0,
+        &[
+            "--tls-cert",
+            cert_p.to_str().unwrap(),
+            "--tls-key",
+            key_p.to_str().unwrap(),
+        ],
+    );
+    let url = format!("https://localhost:{}", coord.addr.port());
+    let _w = Proc(
+        std::process::Command::new(bin_dir().join("fetalfarm-worker"))
+            .args([
+                "--coordinator",
+                &url,
+                "--slots",
+                "1",
+                "--threads",
+                "1",
+                "--ca",
+                ca_p.to_str().unwrap(),
+            ])
+            .env("FETALFARM_WORKER_TOKEN", WORKER_TOKEN)
+            .env("RUST_LOG", "warn")
+            .spawn()
+            .unwrap(),
+    );
+    let mut spec = small_job();
+    spec.guesses = 1;
+    let want = reference(&spec);
+    runtime().block_on(async {
+        let ca_pem = std::fs::read(&ca_p).unwrap();
+        // Plain text to a TLS port fails; TLS without the CA fails; with it, the job runs.
+        let plain = format!("http://127.0.0.1:{}", coord.addr.port());
+        if let Ok(mut c) = client::connect(&plain, Some(CLIENT_TOKEN), None).await {
+            assert!(c.list(pb::ListRequest {}).await.is_err());
+        }
+        if let Ok(mut c) = client::connect(&url, Some(CLIENT_TOKEN), None).await {
+            assert!(c.list(pb::ListRequest {}).await.is_err());
+        }
+        let mut c = client::connect(&url, Some(CLIENT_TOKEN), Some(&ca_pem))
+            .await
+            .unwrap();
+        let id = client::submit(&mut c, &spec).await.unwrap();
+        let st = client::watch(&mut c, &id, true).await.unwrap();
+        assert_eq!(st.state, pb::JobState::Done as i32, "{st:?}");
+        assert_identical(&want, &farm_results(&mut c, &id).await);
+    });
+}
