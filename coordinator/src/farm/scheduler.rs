@@ -568,3 +568,108 @@ impl Scheduler {
         self.lock().workers.len()
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn eval() -> TaskSpec {
+        TaskSpec::Eval {
+            context: "h".into(),
+            params: vec![1.0; 72],
+        }
+    }
+
+    fn done() -> Result<TaskOutput, (FailureKind, String)> {
+        Ok(TaskOutput::Eval(vec![0.5]))
+    }
+
+    #[test]
+    fn a_straggler_runs_again_elsewhere_and_the_first_result_wins() {
+        let s = Scheduler::new(SchedulerConfig {
+            speculation_factor: 2.0,
+            ..SchedulerConfig::default()
+        });
+        let a = s.register("a", 1);
+        let b = s.register("b", 1);
+        // Five quick tasks set the median.
+        for _ in 0..5 {
+            let mut rx = s.submit("j", eval());
+            let t = s.try_lease(&a, 1).unwrap().pop().unwrap();
+            assert!(s.complete(&a, &t.task_id, t.attempt, done()));
+            assert!(rx.try_recv().unwrap().is_ok());
+        }
+        let mut rx = s.submit("j", eval());
+        let slow = s.try_lease(&a, 1).unwrap().pop().unwrap();
+        std::thread::sleep(Duration::from_millis(150));
+        s.tick();
+        // The same task, attempt 1, goes to the other worker (never back to `a`).
+        assert!(s.try_lease(&a, 1).unwrap().is_empty());
+        let dup = s.try_lease(&b, 1).unwrap().pop().unwrap();
+        assert_eq!(
+            (dup.task_id.as_str(), dup.attempt),
+            (slow.task_id.as_str(), 1)
+        );
+        assert!(s.complete(&b, &dup.task_id, dup.attempt, done()));
+        assert!(matches!(rx.try_recv(), Ok(Ok(TaskOutput::Eval(_)))));
+        // The loser is told to stop, and its late result is not used.
+        let cancel = s
+            .heartbeat(&a, &[(slow.task_id.clone(), slow.attempt)])
+            .unwrap();
+        assert_eq!(cancel, vec![(slow.task_id.clone(), 0)]);
+        assert!(!s.complete(&a, &slow.task_id, slow.attempt, done()));
+        assert_eq!(s.snapshot().counters.attempts_speculative, 1);
+    }
+
+    #[test]
+    fn only_infrastructure_failures_are_retried_and_a_bounded_number_of_times() {
+        let s = Scheduler::new(SchedulerConfig::default());
+        let w = s.register("w", 1);
+        let mut rx = s.submit("j", eval());
+        for k in 0..3 {
+            let t = s.try_lease(&w, 1).unwrap().pop().expect("queued again");
+            assert_eq!(t.attempt, k);
+            s.complete(
+                &w,
+                &t.task_id,
+                t.attempt,
+                Err((FailureKind::Internal, "boom".into())),
+            );
+        }
+        match rx.try_recv() {
+            Ok(Err(TaskError::Exhausted { attempts: 3, .. })) => {}
+            other => panic!("{other:?}"),
+        }
+        let mut rx = s.submit("j", eval());
+        let t = s.try_lease(&w, 1).unwrap().pop().unwrap();
+        s.complete(
+            &w,
+            &t.task_id,
+            t.attempt,
+            Err((FailureKind::InvalidInput, "bad".into())),
+        );
+        assert!(matches!(rx.try_recv(), Ok(Err(TaskError::InvalidInput(_)))));
+        assert!(
+            s.try_lease(&w, 1).unwrap().is_empty(),
+            "invalid input is not retried"
+        );
+    }
+
+    #[test]
+    fn a_lost_lease_requeues_the_task() {
+        let s = Scheduler::new(SchedulerConfig {
+            lease_ttl: Duration::from_millis(50),
+            ..SchedulerConfig::default()
+        });
+        let a = s.register("a", 1);
+        let _rx = s.submit("j", eval());
+        let t = s.try_lease(&a, 1).unwrap().pop().unwrap();
+        std::thread::sleep(Duration::from_millis(80));
+        s.tick();
+        // Worker `a` is gone; a new one gets the task as attempt 1.
+        assert!(s.try_lease(&a, 1).is_none());
+        let b = s.register("b", 1);
+        let again = s.try_lease(&b, 1).unwrap().pop().unwrap();
+        assert_eq!((again.task_id, again.attempt), (t.task_id, 1));
+    }
+}
