@@ -48,6 +48,40 @@ pub fn execute_guess(
     task.run(&ev, &|_| {}, Some(cancel))
 }
 
+/// A token from the environment variable `var`, or from the file named by `var_FILE`.
+pub fn token_from_env(var: &str) -> Result<Option<String>, String> {
+    if let Ok(t) = std::env::var(var)
+        && !t.trim().is_empty()
+    {
+        return Ok(Some(t.trim().to_string()));
+    }
+    let file_var = format!("{var}_FILE");
+    if let Ok(path) = std::env::var(&file_var) {
+        let t = std::fs::read_to_string(&path).map_err(|e| format!("{file_var}={path}: {e}"))?;
+        let t = t.trim();
+        if t.is_empty() {
+            return Err(format!("{file_var}={path}: the file is empty"));
+        }
+        return Ok(Some(t.to_string()));
+    }
+    Ok(None)
+}
+
+/// Resolves on SIGTERM or Ctrl-C.
+pub async fn shutdown_signal() {
+    #[cfg(unix)]
+    {
+        let mut term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())
+            .expect("a SIGTERM handler");
+        tokio::select! {
+            _ = term.recv() => {}
+            _ = tokio::signal::ctrl_c() => {}
+        }
+    }
+    #[cfg(not(unix))]
+    let _ = tokio::signal::ctrl_c().await;
+}
+
 /// Adds a bearer token to requests.
 #[derive(Clone)]
 pub struct Token(Option<tonic::metadata::MetadataValue<tonic::metadata::Ascii>>);

@@ -9,6 +9,7 @@ use fetalfarm_coordinator::farm::FarmConfig;
 use fetalfarm_coordinator::farm::auth::token_from_env;
 use fetalfarm_coordinator::server::{ServeConfig, start};
 use fetalfarm_proto::v1 as pb;
+use fetalfarm_worker::shutdown_signal;
 
 use super::run::JobArgs;
 
@@ -90,20 +91,6 @@ pub fn serve(a: ServeArgs) -> anyhow::Result<()> {
         running.server.await??;
         Ok(())
     })
-}
-
-async fn shutdown_signal() {
-    #[cfg(unix)]
-    {
-        let mut term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())
-            .expect("a SIGTERM handler");
-        tokio::select! {
-            _ = term.recv() => {}
-            _ = tokio::signal::ctrl_c() => {}
-        }
-    }
-    #[cfg(not(unix))]
-    let _ = tokio::signal::ctrl_c().await;
 }
 
 /// Where the coordinator is and how to reach it.

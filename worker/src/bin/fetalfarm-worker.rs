@@ -4,7 +4,7 @@ use std::path::PathBuf;
 use std::time::Duration;
 
 use clap::Parser;
-use fetalfarm_worker::{WorkerConfig, run};
+use fetalfarm_worker::{WorkerConfig, run, shutdown_signal, token_from_env};
 
 #[global_allocator]
 static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
@@ -38,21 +38,6 @@ struct Args {
     drain_timeout: u64,
 }
 
-fn token() -> anyhow::Result<Option<String>> {
-    let var = "FETALFARM_WORKER_TOKEN";
-    if let Ok(t) = std::env::var(var)
-        && !t.trim().is_empty()
-    {
-        return Ok(Some(t.trim().to_string()));
-    }
-    if let Ok(path) = std::env::var(format!("{var}_FILE")) {
-        let t = std::fs::read_to_string(&path)
-            .map_err(|e| anyhow::anyhow!("{var}_FILE={path}: {e}"))?;
-        return Ok(Some(t.trim().to_string()));
-    }
-    Ok(None)
-}
-
 #[tokio::main]
 async fn main() -> anyhow::Result<()> {
     tracing_subscriber::fmt()
@@ -71,7 +56,7 @@ async fn main() -> anyhow::Result<()> {
     if let Some(n) = a.name {
         cfg.name = n;
     }
-    cfg.token = token()?;
+    cfg.token = token_from_env("FETALFARM_WORKER_TOKEN").map_err(anyhow::Error::msg)?;
     if let Some(ca) = &a.ca {
         cfg.ca_pem = Some(std::fs::read(ca).map_err(|e| anyhow::anyhow!("{}: {e}", ca.display()))?);
     }
@@ -103,18 +88,4 @@ async fn main() -> anyhow::Result<()> {
         }
     })
     .await
-}
-
-async fn shutdown_signal() {
-    #[cfg(unix)]
-    {
-        let mut term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())
-            .expect("a SIGTERM handler");
-        tokio::select! {
-            _ = term.recv() => {}
-            _ = tokio::signal::ctrl_c() => {}
-        }
-    }
-    #[cfg(not(unix))]
-    let _ = tokio::signal::ctrl_c().await;
 }
