@@ -177,22 +177,13 @@ fn state_pb(s: JobState) -> pb::JobState {
 /// The status message of a job.
 pub fn status_of(farm: &Farm, row: &JobRow) -> pb::JobStatus {
     let results = farm.store.results(&row.id).unwrap_or_default();
-    let final_stage = *row.job.method.stages().last().expect("a stage");
-    let evaluations = results
-        .iter()
-        .filter(|r| r.method == final_stage)
-        .map(|r| r.evaluations)
-        .sum::<u64>()
-        + results
-            .iter()
-            .filter(|r| r.method == fetalfarm_shared::job::Method::Psi && final_stage != r.method)
-            .filter(|p| {
-                !results
-                    .iter()
-                    .any(|f| f.guess == p.guess && f.method == final_stage)
-            })
-            .map(|r| r.evaluations)
-            .sum::<u64>();
+    // A stage's count includes the stages before it: per guess, the latest stage's count.
+    let mut per_guess = std::collections::BTreeMap::<u32, u64>::new();
+    for r in &results {
+        let e = per_guess.entry(r.guess).or_default();
+        *e = (*e).max(r.evaluations);
+    }
+    let evaluations = per_guess.values().sum::<u64>();
     pb::JobStatus {
         job_id: row.id.clone(),
         name: row.name.clone(),
