@@ -30,7 +30,7 @@ fn simulate_writes_the_59_tracings_summary_and_plot() {
     // t in seconds since the start: the recorded cycle is the 20th.
     assert!((rows[0][0] - 19.0 * 0.43).abs() < 1e-9, "{}", rows[0][0]);
     assert!((rows[1074][0] - (19.0 * 0.43 + 1074.0 * 4e-4)).abs() < 1e-9);
-    let col = |name: &str| 1 + fetalfarm_shared::tracings::tracing_index(name).unwrap();
+    let col = |name: &str| 1 + fetalfarm_shared::model::tracings::tracing_index(name).unwrap();
     let p_aa: f64 = rows.iter().map(|r| r[col("p_AA")]).sum::<f64>() / 1075.0;
     assert!((p_aa - 44.4).abs() / 44.4 < 0.15, "mean p_AA {p_aa}");
 

@@ -2,7 +2,7 @@
 
 use criterion::{Criterion, Throughput, criterion_group, criterion_main};
 use fetalfarm_shared::bench::sample_sets;
-use fetalfarm_shared::lanes::LANES;
+use fetalfarm_shared::model::lanes::LANES;
 use fetalfarm_shared::{Integrator, SimConfig, Simulator};
 use std::hint::black_box;
 

@@ -2,8 +2,8 @@
 
 use std::time::Instant;
 
-use crate::lanes::LANES;
-use crate::{ParameterSet, SimConfig, Simulator, params::p};
+use crate::model::lanes::LANES;
+use crate::{ParameterSet, SimConfig, Simulator, model::params::p};
 
 /// What a timing of forward runs measured.
 #[derive(Debug, Clone, serde::Serialize)]

@@ -8,13 +8,13 @@ use std::sync::Arc;
 
 use serde::{Deserialize, Serialize};
 
-use crate::bounds::Bounds;
-use crate::guesses::initial_guess;
-use crate::lm::LmConfig;
-use crate::objective::{Metric, Objective, Targets};
-use crate::params::index_of;
-use crate::psi::PsiConfig;
-use crate::tracings::TRACING_NAMES;
+use crate::fit::bounds::Bounds;
+use crate::fit::guesses::initial_guess;
+use crate::fit::objective::{Metric, Objective, Targets};
+use crate::methods::lm::LmConfig;
+use crate::methods::psi::PsiConfig;
+use crate::model::params::index_of;
+use crate::model::tracings::TRACING_NAMES;
 use crate::{ObservationSet, ParameterSet, SimConfig, model};
 
 /// A calibration method.
@@ -112,7 +112,7 @@ pub struct JobSpec {
     pub bounds: BTreeMap<String, [f64; 2]>,
     pub psi: PsiConfig,
     pub lm: LmConfig,
-    pub enkf: crate::enkf::EnkfConfig,
+    pub enkf: crate::methods::enkf::EnkfConfig,
 }
 
 impl Default for JobSpec {
@@ -135,7 +135,7 @@ impl Default for JobSpec {
             bounds: BTreeMap::new(),
             psi: PsiConfig::default(),
             lm: LmConfig::default(),
-            enkf: crate::enkf::EnkfConfig::default(),
+            enkf: crate::methods::enkf::EnkfConfig::default(),
         }
     }
 }
@@ -423,7 +423,7 @@ pub struct Job {
     pub psi: PsiConfig,
     pub lm: LmConfig,
     #[serde(default)]
-    pub enkf: crate::enkf::EnkfConfig,
+    pub enkf: crate::methods::enkf::EnkfConfig,
     pub objective: Arc<Objective>,
 }
 

@@ -2,32 +2,24 @@
 //! calibrate its 72 parameters. Knows nothing of networks or databases.
 //!
 //! Units everywhere: mmHg, ml, s (flows in ml/s).
+//!
+//! - [`model`]: parameters, tracings, the kernel and its number types (f64, SIMD lanes).
+//! - [`fit`]: target tracings, objectives, bounds, initial guesses, evaluators.
+//! - [`methods`]: PSI, LM and the EnKF, and the studies that run them guess by guess.
+//! - [`report`]: files of a forward run, study statistics, report.md and figures.
+//! - [`job`]: a calibration job as the user writes it, checked field by field.
 
 pub mod bench;
-pub mod bounds;
-pub mod enkf;
 pub mod error;
-pub mod evaluator;
-pub mod fastmath;
-pub mod figures;
-pub mod guesses;
+pub mod fit;
 pub mod job;
-pub mod lanes;
-pub mod lm;
+pub mod methods;
 pub mod model;
-pub mod objective;
-pub mod observation;
-pub mod params;
-pub mod psi;
 pub mod report;
-pub mod seeds;
-pub mod study;
-pub mod study_report;
-pub mod tracings;
 
 pub use error::{ConfigError, ParamError};
+pub use fit::observation::ObservationSet;
 pub use job::farm_context;
+pub use model::params::{NAMES as PARAM_NAMES, NUM_PARAMS, ParameterSet};
+pub use model::tracings::{NUM_TRACINGS, TRACING_NAMES, Tracings, pulsatility_index};
 pub use model::{Diverged, Integrator, Model, Record, SimConfig, Simulator};
-pub use observation::ObservationSet;
-pub use params::{NAMES as PARAM_NAMES, NUM_PARAMS, ParameterSet};
-pub use tracings::{NUM_TRACINGS, TRACING_NAMES, Tracings, pulsatility_index};

@@ -1,9 +1,9 @@
 //! Calibration methods on small problems with known answers, determinism, and job checks.
 
-use fetalfarm_shared::evaluator::LocalEvaluator;
+use fetalfarm_shared::fit::evaluator::LocalEvaluator;
 use fetalfarm_shared::job::{JobSpec, Method};
-use fetalfarm_shared::params::index_of;
-use fetalfarm_shared::study::{RunResult, run_study};
+use fetalfarm_shared::methods::study::{RunResult, run_study};
+use fetalfarm_shared::model::params::index_of;
 use fetalfarm_shared::*;
 
 fn spec(case: &str, method: &str, free: &[&str]) -> JobSpec {
@@ -87,7 +87,7 @@ fn psi_lm_recovers_two_free_parameters_exactly() {
 fn psi_lm_with_fft_and_central_differences_converges() {
     let mut s = spec("B", "psi+lm", &["R_DV", "C_PLAC", "U_RO"]);
     s.metric = "fft".into();
-    s.lm.jacobian = fetalfarm_shared::lm::JacobianScheme::Central;
+    s.lm.jacobian = fetalfarm_shared::methods::lm::JacobianScheme::Central;
     s.guesses = 1;
     let runs = study(&s, 2);
     let r = runs.iter().find(|r| r.method == Method::PsiLm).unwrap();

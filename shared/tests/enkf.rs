@@ -1,9 +1,10 @@
 //! The Ensemble Kalman Filter on small problems.
 
-use fetalfarm_shared::enkf::{EnkfConfig, run};
 use fetalfarm_shared::job::{JobSpec, Method};
-use fetalfarm_shared::params::index_of;
+use fetalfarm_shared::methods::enkf::{EnkfConfig, run};
+use fetalfarm_shared::model::params::index_of;
 use fetalfarm_shared::*;
+use fetalfarm_shared::{fit::evaluator, methods::study};
 
 fn job(free: &[&str], members: usize, cycles: usize) -> fetalfarm_shared::job::Job {
     let mut s = JobSpec {
@@ -16,12 +17,15 @@ fn job(free: &[&str], members: usize, cycles: usize) -> fetalfarm_shared::job::J
     };
     s.enkf.members = members;
     s.enkf.cycles = cycles;
-    s.enkf.spread = fetalfarm_shared::enkf::Spread::Lognormal;
+    s.enkf.spread = fetalfarm_shared::methods::enkf::Spread::Lognormal;
     s.enkf.log_sd = 0.3;
     s.resolve().unwrap()
 }
 
-fn filter(job: &fetalfarm_shared::job::Job, threads: usize) -> fetalfarm_shared::enkf::EnkfOutcome {
+fn filter(
+    job: &fetalfarm_shared::job::Job,
+    threads: usize,
+) -> fetalfarm_shared::methods::enkf::EnkfOutcome {
     run(
         &job.objective,
         &job.sim,

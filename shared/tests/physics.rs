@@ -1,8 +1,8 @@
 //! The reference fetus must look like MODEL.md §5 says, and the integrators must behave.
 
+use fetalfarm_shared::model::params::p;
+use fetalfarm_shared::model::tracings::{SeriesStats, tr};
 use fetalfarm_shared::model::{blood_volume, initial_state};
-use fetalfarm_shared::params::p;
-use fetalfarm_shared::tracings::{SeriesStats, tr};
 use fetalfarm_shared::*;
 
 /// ml/s → ml/min per kg of a 3 kg fetus.

@@ -9,9 +9,9 @@ use std::time::{Duration, Instant};
 
 use fetalfarm_coordinator::client::{self, Client};
 use fetalfarm_proto::v1 as pb;
-use fetalfarm_shared::evaluator::LocalEvaluator;
+use fetalfarm_shared::fit::evaluator::LocalEvaluator;
 use fetalfarm_shared::job::JobSpec;
-use fetalfarm_shared::study::{RunResult, run_study};
+use fetalfarm_shared::methods::study::{RunResult, run_study};
 
 pub const WORKER_TOKEN: &str = "test-worker-token";
 pub const CLIENT_TOKEN: &str = "test-client-token";
@@ -300,7 +300,7 @@ pub async fn farm_results(c: &mut Client, id: &str) -> Vec<RunResult> {
         .await
         .unwrap()
         .into_inner();
-    let study: fetalfarm_shared::study_report::Study =
+    let study: fetalfarm_shared::report::study::Study =
         serde_json::from_slice(&r.study_json).unwrap();
     study.runs
 }

@@ -11,9 +11,9 @@ use std::time::Duration;
 
 use fetalfarm_proto::v1 as pb;
 use fetalfarm_proto::v1::worker_service_client::WorkerServiceClient;
-use fetalfarm_shared::evaluator::{Evaluator, LocalEvaluator};
+use fetalfarm_shared::fit::evaluator::{Evaluator, LocalEvaluator};
 use fetalfarm_shared::job::TaskContext;
-use fetalfarm_shared::study::{GuessTask, RunResult};
+use fetalfarm_shared::methods::study::{GuessTask, RunResult};
 use fetalfarm_shared::{NUM_PARAMS, ParameterSet};
 use tokio::sync::{Notify, watch};
 use tonic::codegen::InterceptedService;

@@ -5,7 +5,7 @@ use fetalfarm_coordinator::client;
 use fetalfarm_coordinator::farm::FarmConfig;
 use fetalfarm_coordinator::farm::store::Store;
 use fetalfarm_coordinator::server::{ServeConfig, start};
-use fetalfarm_shared::evaluator::LocalEvaluator;
+use fetalfarm_shared::fit::evaluator::LocalEvaluator;
 use fetalfarm_shared::job::JobSpec;
 use fetalfarm_worker::WorkerConfig;
 

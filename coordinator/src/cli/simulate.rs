@@ -2,7 +2,9 @@ use std::path::PathBuf;
 
 use anyhow::bail;
 use fetalfarm_shared::model::ConfigOrDiverged;
-use fetalfarm_shared::{Integrator, ParameterSet, Record, SimConfig, model, report};
+use fetalfarm_shared::{
+    Integrator, ParameterSet, Record, SimConfig, model, report::simulation as report,
+};
 
 #[derive(Debug, clap::Args)]
 pub struct Args {

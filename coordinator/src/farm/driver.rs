@@ -8,9 +8,9 @@ use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use fetalfarm_shared::job::{Job, JobSpec, Method};
-use fetalfarm_shared::psi::Psi;
-use fetalfarm_shared::study::{GuessTask, RunResult, psi_result};
-use fetalfarm_shared::study_report::{Study, guess_pi_spread};
+use fetalfarm_shared::methods::psi::Psi;
+use fetalfarm_shared::methods::study::{GuessTask, RunResult, psi_result};
+use fetalfarm_shared::report::study::{Study, guess_pi_spread};
 use fetalfarm_shared::{NUM_PARAMS, farm_context};
 use sha2::{Digest, Sha256};
 use tokio::sync::broadcast;

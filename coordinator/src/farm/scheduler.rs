@@ -11,7 +11,7 @@ use std::time::{Duration, Instant};
 
 use tokio::sync::{Notify, oneshot};
 
-use fetalfarm_shared::study::RunResult;
+use fetalfarm_shared::methods::study::RunResult;
 
 /// Timing and retry settings.
 #[derive(Debug, Clone, Copy)]
@@ -46,7 +46,7 @@ impl Default for SchedulerConfig {
 pub enum TaskSpec {
     /// Objective values of parameter vectors (72 values each, concatenated).
     Eval { context: String, params: Vec<f64> },
-    /// A per-guess stage (JSON of `fetalfarm_shared::study::GuessTask`).
+    /// A per-guess stage (JSON of `fetalfarm_shared::methods::study::GuessTask`).
     Guess { context: String, task_json: Vec<u8> },
 }
 

@@ -12,8 +12,8 @@ use std::sync::Mutex;
 use rusqlite::{Connection, OptionalExtension, params};
 
 use fetalfarm_shared::job::{Job, Method};
-use fetalfarm_shared::psi::Psi;
-use fetalfarm_shared::study::RunResult;
+use fetalfarm_shared::methods::psi::Psi;
+use fetalfarm_shared::methods::study::RunResult;
 
 /// State of a job.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]

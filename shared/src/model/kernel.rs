@@ -7,9 +7,9 @@
 //! except the foramen-ovale power law and three square roots.
 
 use crate::error::ConfigError;
-use crate::lanes::{LANES, Lanes, Real};
-use crate::params::{ParameterSet, p};
-use crate::tracings::{NUM_OUTPUTS, NUM_STATES, NUM_TRACINGS, TRACING_NAMES, Tracings, tr};
+use crate::model::lanes::{LANES, Lanes, Real};
+use crate::model::params::{ParameterSet, p};
+use crate::model::tracings::{NUM_OUTPUTS, NUM_STATES, NUM_TRACINGS, TRACING_NAMES, Tracings, tr};
 
 /// Cardiac cycle, s.
 pub const T_C: f64 = 0.43;

@@ -2,7 +2,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use crate::tracings::{NUM_TRACINGS, TRACING_NAMES, tr, tracing_index};
+use crate::model::tracings::{NUM_TRACINGS, TRACING_NAMES, tr, tracing_index};
 
 /// Test case B: 14 Doppler flows and the umbilical-vein pressure.
 pub const SET_B: [usize; 15] = [

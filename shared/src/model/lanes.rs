@@ -16,7 +16,7 @@ pub trait Real:
     fn abs(self) -> Self;
     /// max(self, 0), with the sign of zero of `0.0`.
     fn max0(self) -> Self;
-    /// self^e for self ≥ 0 (see [`crate::fastmath::pow_pos`]).
+    /// self^e for self ≥ 0 (see [`crate::model::fastmath::pow_pos`]).
     fn powf(self, e: Self) -> Self;
     /// 0 where `q ≤ 0 and a < b` (a closed one-way valve), else `v`.
     fn closed_valve(q: Self, a: Self, b: Self, v: Self) -> Self;
@@ -41,7 +41,7 @@ impl Real for f64 {
     }
     #[inline(always)]
     fn powf(self, e: Self) -> Self {
-        crate::fastmath::pow_pos(self, e)
+        crate::model::fastmath::pow_pos(self, e)
     }
     #[inline(always)]
     fn closed_valve(q: Self, a: Self, b: Self, v: Self) -> Self {
@@ -144,8 +144,8 @@ mod imp {
         #[inline(always)]
         fn powf(self, e: Self) -> Self {
             let (x, e) = (self.to_array(), e.to_array());
-            let lo = crate::fastmath::pow_pos2([x[0], x[1]], [e[0], e[1]]);
-            let hi = crate::fastmath::pow_pos2([x[2], x[3]], [e[2], e[3]]);
+            let lo = crate::model::fastmath::pow_pos2([x[0], x[1]], [e[0], e[1]]);
+            let hi = crate::model::fastmath::pow_pos2([x[2], x[3]], [e[2], e[3]]);
             Lanes::from_array([lo[0], lo[1], hi[0], hi[1]])
         }
         #[inline(always)]
@@ -216,7 +216,7 @@ mod imp {
         #[inline(always)]
         fn powf(self, e: Self) -> Self {
             Lanes(std::array::from_fn(|i| {
-                crate::fastmath::pow_pos(self.0[i], e.0[i])
+                crate::model::fastmath::pow_pos(self.0[i], e.0[i])
             }))
         }
         #[inline(always)]

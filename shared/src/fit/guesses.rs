@@ -4,7 +4,7 @@
 use rand::Rng;
 use serde::{Deserialize, Serialize};
 
-use crate::{NUM_PARAMS, ParameterSet, TRACING_NAMES, Tracings, pulsatility_index, seeds};
+use crate::{NUM_PARAMS, ParameterSet, TRACING_NAMES, Tracings, methods::seeds, pulsatility_index};
 
 /// Smallest and largest relative perturbation of a guess.
 pub const GUESS_RANGE: (f64, f64) = (0.30, 0.40);

@@ -12,7 +12,7 @@ use rand_distr::{Distribution, StandardNormal};
 use serde::{Deserialize, Serialize};
 
 use crate::model::ConfigOrDiverged;
-use crate::tracings::{TRACING_NAMES, tracing_index};
+use crate::model::tracings::{TRACING_NAMES, tracing_index};
 use crate::{ObservationSet, ParameterSet, SimConfig, Tracings};
 
 /// The distance between target and trial tracings.
@@ -226,7 +226,7 @@ impl Targets {
             return Ok(self);
         }
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
-        rng.set_stream(crate::seeds::NOISE);
+        rng.set_stream(crate::methods::seeds::NOISE);
         for v in self.values.iter_mut().flatten() {
             let z: f64 = StandardNormal.sample(&mut rng);
             *v *= 1.0 + level * z;

@@ -7,8 +7,8 @@
 
 use std::sync::Arc;
 
-use crate::objective::{Objective, sum_of_squares};
-use crate::{Diverged, ParameterSet, SimConfig, Simulator, Tracings, lanes::LANES};
+use crate::fit::objective::{Objective, sum_of_squares};
+use crate::{Diverged, ParameterSet, SimConfig, Simulator, Tracings, model::lanes::LANES};
 
 /// Evaluates parameter sets against one objective.
 pub trait Evaluator: Send + Sync {

@@ -5,7 +5,7 @@
 use plotters::coord::Shift;
 use plotters::prelude::*;
 
-use crate::tracings::{SeriesStats, TRACING_UNITS};
+use crate::model::tracings::{SeriesStats, TRACING_UNITS};
 use crate::{NUM_TRACINGS, TRACING_NAMES};
 
 type Area<'a> = DrawingArea<SVGBackend<'a>, Shift>;

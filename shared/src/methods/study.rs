@@ -5,10 +5,10 @@ use std::time::Instant;
 
 use serde::{Deserialize, Serialize};
 
-use crate::evaluator::Evaluator;
+use crate::fit::evaluator::Evaluator;
 use crate::job::{Job, Method};
-use crate::lm;
-use crate::psi::Psi;
+use crate::methods::lm;
+use crate::methods::psi::Psi;
 use crate::{PARAM_NAMES, ParameterSet};
 
 /// One method's result for one guess.
@@ -34,7 +34,7 @@ pub struct RunResult {
     pub trace: Vec<f64>,
     /// The filter's ensemble statistics over time (EnKF stages).
     #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub enkf: Option<Box<crate::enkf::EnkfOutcome>>,
+    pub enkf: Option<Box<crate::methods::enkf::EnkfOutcome>>,
 }
 
 /// What a running study reports.
@@ -93,10 +93,10 @@ pub struct GuessTask {
     /// Forward runs and seconds of the stages before.
     pub prior_evaluations: u64,
     pub prior_seconds: f64,
-    pub bounds: crate::bounds::Bounds,
+    pub bounds: crate::fit::bounds::Bounds,
     pub lm: lm::LmConfig,
     #[serde(default)]
-    pub enkf: crate::enkf::EnkfConfig,
+    pub enkf: crate::methods::enkf::EnkfConfig,
     #[serde(default)]
     pub seed: u64,
     #[serde(default)]
@@ -151,7 +151,7 @@ impl GuessTask {
         let t0 = Instant::now();
         let g = self.guess;
         if self.stage == Method::Enkf {
-            let out = crate::enkf::run(
+            let out = crate::methods::enkf::run(
                 evaluator.objective(),
                 &self.sim,
                 &self.bounds,
@@ -304,7 +304,7 @@ pub fn method_stats(runs: &[RunResult], truth: &ParameterSet) -> Vec<MethodStats
                     let t = truth.get(i);
                     let est: Vec<f64> = rs.iter().map(|r| r.estimate.get(i)).collect();
                     let diffs: Vec<f64> = est.iter().map(|e| 100.0 * (e - t) / t).collect();
-                    let (mean, sd) = crate::guesses::mean_sd(&est);
+                    let (mean, sd) = crate::fit::guesses::mean_sd(&est);
                     ParamStats {
                         name: PARAM_NAMES[i].to_string(),
                         truth: t,
@@ -314,7 +314,7 @@ pub fn method_stats(runs: &[RunResult], truth: &ParameterSet) -> Vec<MethodStats
                     }
                 })
                 .collect();
-            let key = crate::params::KEY_PARAMS;
+            let key = crate::model::params::KEY_PARAMS;
             let (kmax, kname) = key
                 .iter()
                 .map(|&i| (params[i].xbar.abs(), PARAM_NAMES[i]))

@@ -10,8 +10,8 @@
 use rand::Rng;
 use serde::{Deserialize, Serialize};
 
-use crate::bounds::{Bounds, from_log, to_log};
-use crate::{ParameterSet, seeds};
+use crate::fit::bounds::{Bounds, from_log, to_log};
+use crate::{ParameterSet, methods::seeds};
 
 /// Settings of a PSI search.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]

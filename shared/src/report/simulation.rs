@@ -8,7 +8,7 @@ use std::path::Path;
 
 use plotters::prelude::*;
 
-use crate::tracings::{SeriesStats, TRACING_UNITS};
+use crate::model::tracings::{SeriesStats, TRACING_UNITS};
 use crate::{NUM_TRACINGS, TRACING_NAMES, Tracings, pulsatility_index};
 
 /// Summary of one tracing over the recorded samples.

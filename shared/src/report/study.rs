@@ -6,14 +6,14 @@ use std::path::Path;
 
 use serde::Serialize;
 
-use crate::evaluator::map_runs;
-use crate::figures;
-use crate::guesses::{PiSpread, pi_spread};
+use crate::fit::evaluator::map_runs;
+use crate::fit::guesses::{PiSpread, pi_spread};
+use crate::fit::observation::SET_B;
 use crate::job::{Job, Method};
-use crate::observation::SET_B;
-use crate::params::KEY_PARAMS;
-use crate::report::write_atomic;
-use crate::study::{MethodStats, RunResult, method_stats, min_variance_pick};
+use crate::methods::study::{MethodStats, RunResult, method_stats, min_variance_pick};
+use crate::model::params::KEY_PARAMS;
+use crate::report::figures;
+use crate::report::simulation::write_atomic;
 use crate::{
     NUM_PARAMS, NUM_TRACINGS, PARAM_NAMES, ParameterSet, Simulator, TRACING_NAMES,
     pulsatility_index,
@@ -123,7 +123,7 @@ fn fmt(v: f64) -> String {
 }
 
 /// The paper's Tables 3–4 layout for the key parameters plus the Average row.
-pub fn key_table(stats: &[MethodStats], metric: crate::objective::Metric) -> String {
+pub fn key_table(stats: &[MethodStats], metric: crate::fit::objective::Metric) -> String {
     let mut s = String::from("| Parameter |");
     for m in stats {
         write!(s, " {} x̄ | σ |", m.method.label(metric)).unwrap();

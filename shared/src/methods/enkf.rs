@@ -17,11 +17,11 @@ use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, StandardNormal};
 use serde::{Deserialize, Serialize};
 
-use crate::bounds::Bounds;
+use crate::fit::bounds::Bounds;
+use crate::fit::objective::Objective;
+use crate::model::tracings::{NUM_OUTPUTS, NUM_STATES};
 use crate::model::{ActivationTable, Model, euler_step, heun_step, initial_state};
-use crate::objective::Objective;
-use crate::tracings::{NUM_OUTPUTS, NUM_STATES};
-use crate::{ParameterSet, SimConfig, Simulator, seeds};
+use crate::{ParameterSet, SimConfig, Simulator, methods::seeds};
 
 /// How the initial ensemble is spread around the guess.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, Default)]
@@ -209,7 +209,7 @@ pub fn run(
     })
     .expect("validated settings");
     let sets: Vec<ParameterSet> = theta.iter().map(|t| full(t)).collect();
-    let spun = crate::evaluator::map_runs(&simulator, &sets, threads, &|t| t.final_state);
+    let spun = crate::fit::evaluator::map_runs(&simulator, &sets, threads, &|t| t.final_state);
     let guess_state = simulator
         .run(start)
         .map(|t| t.final_state)

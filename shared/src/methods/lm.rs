@@ -15,9 +15,9 @@ use levenberg_marquardt::{LeastSquaresProblem, LevenbergMarquardt};
 use nalgebra::{DMatrix, DVector, Dyn, Owned};
 use serde::{Deserialize, Serialize};
 
-use crate::bounds::{Bounds, from_log, to_log};
-use crate::evaluator::Evaluator;
-use crate::objective::sum_of_squares;
+use crate::fit::bounds::{Bounds, from_log, to_log};
+use crate::fit::evaluator::Evaluator;
+use crate::fit::objective::sum_of_squares;
 use crate::{NUM_PARAMS, ParameterSet};
 
 /// How the Jacobian is estimated.

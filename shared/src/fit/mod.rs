@@ -1,0 +1,8 @@
+//! What a calibration fits: the target tracings, the objective that compares a trial with
+//! them, the search space and initial guesses, and the evaluators that run trials in batches.
+
+pub mod bounds;
+pub mod evaluator;
+pub mod guesses;
+pub mod objective;
+pub mod observation;

@@ -1,0 +1,8 @@
+//! The calibration methods (PSI, Levenberg–Marquardt, the Ensemble Kalman Filter), their
+//! seeded random streams, and the studies that run them guess by guess.
+
+pub mod enkf;
+pub mod lm;
+pub mod psi;
+pub mod seeds;
+pub mod study;
