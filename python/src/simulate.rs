@@ -1,0 +1,200 @@
+//! Forward runs: `simulate`, `simulate_batch`, `reference` and the names.
+
+use fetalfarm_shared::fit::evaluator::{LocalEvaluator, map_runs};
+use fetalfarm_shared::model::params::{KEY_PARAMS, UNITS};
+use fetalfarm_shared::model::tracings::TRACING_UNITS;
+use fetalfarm_shared::model::{DEFAULT_CYCLES, DEFAULT_DT};
+use fetalfarm_shared::{
+    Integrator, PARAM_NAMES, ParameterSet, Record, SimConfig, Simulator, TRACING_NAMES,
+};
+use pyo3::prelude::*;
+use pyo3::types::{PyDict, PyList, PyTuple};
+
+use crate::{convert, errors};
+
+/// The run settings, checked, naming the field at fault.
+fn simulator(
+    py: Python<'_>,
+    cycles: i64,
+    dt: f64,
+    integrator: &str,
+    all_cycles: bool,
+) -> PyResult<Simulator> {
+    let cycles = u32::try_from(cycles).map_err(|_| {
+        errors::raise(
+            py,
+            "ConfigError",
+            format!("cycles must be at least 1, got {cycles}"),
+            Some("cycles"),
+        )
+    })?;
+    let integrator = match integrator.to_ascii_lowercase().as_str() {
+        "euler" => Integrator::Euler,
+        "heun" => Integrator::Heun,
+        other => {
+            return Err(errors::raise(
+                py,
+                "ConfigError",
+                format!("unknown integrator `{other}` (expected euler or heun)"),
+                Some("integrator"),
+            ));
+        }
+    };
+    let config = SimConfig {
+        cycles,
+        dt,
+        integrator,
+        record: if all_cycles {
+            Record::AllCycles
+        } else {
+            Record::LastCycle
+        },
+    };
+    Simulator::new(config).map_err(|e| errors::config(py, &e))
+}
+
+/// One forward run of the model.
+///
+/// `params` is None (the reference fetus), a dict of parameter values (names left out keep
+/// their reference values), the 72 values in `PARAMETERS` order, or the path of a parameter
+/// file (TOML, as for `fetalfarm simulate --params`); keyword arguments named after
+/// parameters override single values, e.g. `simulate(R_PLAC=6.8)`.
+///
+/// Returns a dict of float64 numpy arrays: `t` (s since the start of the run) and the 59
+/// tracings of `TRACINGS`, sampled every `dt` over the last cycle (every cycle with
+/// `all_cycles=True`). The numbers are bit-identical to `fetalfarm simulate`'s CSV. The run
+/// releases the GIL. Raises `ParameterError`, `ConfigError` (naming the field) or
+/// `DivergedError` (naming the variable that left its bounds).
+#[pyfunction]
+#[pyo3(signature = (params=None, cycles=DEFAULT_CYCLES as i64, dt=DEFAULT_DT, *, integrator="euler", all_cycles=false, **overrides))]
+fn simulate<'py>(
+    py: Python<'py>,
+    params: Option<&Bound<'py, PyAny>>,
+    cycles: i64,
+    dt: f64,
+    integrator: &str,
+    all_cycles: bool,
+    overrides: Option<&Bound<'py, PyDict>>,
+) -> PyResult<Bound<'py, PyDict>> {
+    let p = convert::params(py, params, overrides, "")?;
+    let sim = simulator(py, cycles, dt, integrator, all_cycles)?;
+    let t = py
+        .detach(|| sim.run(&p))
+        .map_err(|d| errors::diverged(py, &d, ""))?;
+    convert::tracings_dict(py, &t)
+}
+
+/// Many forward runs with one set of run settings, four at a time in SIMD lanes, on
+/// `threads` threads (default: all cores), without the GIL.
+///
+/// Each item of `params_list` is what `simulate` takes as `params` (None, a dict, 72 values
+/// or a file). Returns a list of dicts like `simulate`'s, in order; each result is
+/// bit-identical to `simulate` of its item. A run that diverges raises `DivergedError`
+/// naming its index, or gives None in its place with `errors="none"`.
+#[pyfunction]
+#[pyo3(signature = (params_list, cycles=DEFAULT_CYCLES as i64, dt=DEFAULT_DT, *, integrator="euler", all_cycles=false, threads=None, errors="raise"))]
+#[allow(clippy::too_many_arguments)]
+fn simulate_batch<'py>(
+    py: Python<'py>,
+    params_list: &Bound<'py, PyAny>,
+    cycles: i64,
+    dt: f64,
+    integrator: &str,
+    all_cycles: bool,
+    threads: Option<usize>,
+    errors: &str,
+) -> PyResult<Bound<'py, PyList>> {
+    let raise_on_divergence = match errors {
+        "raise" => true,
+        "none" => false,
+        other => {
+            return Err(errors::raise(
+                py,
+                "ConfigError",
+                format!("errors must be \"raise\" or \"none\", got `{other}`"),
+                Some("errors"),
+            ));
+        }
+    };
+    if threads == Some(0) {
+        return Err(errors::raise(
+            py,
+            "ConfigError",
+            "threads must be at least 1",
+            Some("threads"),
+        ));
+    }
+    let mut sets: Vec<ParameterSet> = Vec::new();
+    for (i, item) in params_list.try_iter()?.enumerate() {
+        sets.push(convert::params(
+            py,
+            Some(&item?),
+            None,
+            &format!("params[{i}]"),
+        )?);
+    }
+    let sim = simulator(py, cycles, dt, integrator, all_cycles)?;
+    let threads = threads.unwrap_or_else(LocalEvaluator::default_threads);
+    let runs = py.detach(|| map_runs(&sim, &sets, threads, &|t| t.clone()));
+    let out = PyList::empty(py);
+    for (i, r) in runs.iter().enumerate() {
+        match r {
+            Ok(t) => out.append(convert::tracings_dict(py, t)?)?,
+            Err(d) if raise_on_divergence => {
+                return Err(errors::diverged(py, d, &format!("params[{i}]: ")));
+            }
+            Err(_) => out.append(py.None())?,
+        }
+    }
+    Ok(out)
+}
+
+/// The reference fetus: the 72 parameters as a dict `{name: value}` (units in
+/// `PARAMETER_UNITS`).
+#[pyfunction]
+fn reference(py: Python<'_>) -> PyResult<Bound<'_, PyDict>> {
+    convert::params_dict(py, &ParameterSet::reference())
+}
+
+/// A parameter set (as `simulate` takes it) as parameter-file TOML; errors name the
+/// parameter under `field`.
+#[pyfunction]
+#[pyo3(signature = (params, field=""))]
+fn params_toml(py: Python<'_>, params: &Bound<'_, PyAny>, field: &str) -> PyResult<String> {
+    convert::params_toml(py, params, field)
+}
+
+/// Measured tracings given as `{"t": times, name: series, …}` as the CSV of the `targets`
+/// field.
+#[pyfunction]
+fn targets_csv(py: Python<'_>, tracings: &Bound<'_, PyAny>) -> PyResult<String> {
+    convert::targets_csv(py, tracings)
+}
+
+pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    let py = m.py();
+    m.add_function(wrap_pyfunction!(simulate, m)?)?;
+    m.add_function(wrap_pyfunction!(simulate_batch, m)?)?;
+    m.add_function(wrap_pyfunction!(reference, m)?)?;
+    m.add_function(wrap_pyfunction!(params_toml, m)?)?;
+    m.add_function(wrap_pyfunction!(targets_csv, m)?)?;
+    m.add("PARAMETERS", PyTuple::new(py, PARAM_NAMES)?)?;
+    m.add("TRACINGS", PyTuple::new(py, TRACING_NAMES)?)?;
+    m.add(
+        "KEY_PARAMETERS",
+        PyTuple::new(py, KEY_PARAMS.iter().map(|&i| PARAM_NAMES[i]))?,
+    )?;
+    let units = PyDict::new(py);
+    for (n, u) in PARAM_NAMES.iter().zip(UNITS) {
+        units.set_item(*n, u)?;
+    }
+    m.add("PARAMETER_UNITS", units)?;
+    let units = PyDict::new(py);
+    for (n, u) in TRACING_NAMES.iter().zip(TRACING_UNITS) {
+        units.set_item(*n, u)?;
+    }
+    m.add("TRACING_UNITS", units)?;
+    m.add("DEFAULT_CYCLES", DEFAULT_CYCLES)?;
+    m.add("DEFAULT_DT", DEFAULT_DT)?;
+    Ok(())
+}
