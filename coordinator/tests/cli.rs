@@ -120,4 +120,15 @@ fn bench_json_reports_the_figures() {
     let ms = v["ms_per_run"].as_f64().unwrap();
     let rps = v["runs_per_s"].as_f64().unwrap();
     assert!(ms > 0.0 && (ms * rps - 1000.0).abs() < 1e-6);
+    let kernels = ["avx512", "avx2", "sse2", "portable"];
+    assert!(kernels.contains(&v["kernel"].as_str().unwrap()), "{v}");
+    assert!(v["latency_ms"].as_f64().unwrap() > 0.0);
+    assert!(v["jacobian_ms"].as_f64().unwrap() > 0.0);
+    // A kernel this machine cannot run, or no kernel at all, is refused by name.
+    let o = fetalfarm()
+        .args(["bench", "--runs", "8", "--kernel", "avx9000", "--json"])
+        .output()
+        .unwrap();
+    assert!(!o.status.success());
+    assert!(String::from_utf8_lossy(&o.stderr).contains("--kernel"));
 }

@@ -1,9 +1,11 @@
-//! A default forward run (20 cycles, 21 500 Euler steps, the 59 tracings of the last cycle).
+//! A default forward run (20 cycles, 21 500 Euler steps, the 59 tracings of the last cycle)
+//! on every SIMD kernel this machine has, and the exact 72-column Jacobian of case B.
 
 use criterion::{Criterion, Throughput, criterion_group, criterion_main};
-use fetalfarm_shared::bench::sample_sets;
-use fetalfarm_shared::model::lanes::LANES;
-use fetalfarm_shared::{Integrator, SimConfig, Simulator};
+use fetalfarm_shared::bench::{case_b_problem, sample_sets};
+use fetalfarm_shared::fit::jacobian::jacobian_on;
+use fetalfarm_shared::model::simd::Kernel;
+use fetalfarm_shared::{Integrator, NUM_PARAMS, SimConfig, Simulator};
 use std::hint::black_box;
 
 // As in the binaries (see docs/MODEL.md, "Making it fast").
@@ -28,16 +30,31 @@ fn forward(c: &mut Criterion) {
         b.iter(|| heun.run(black_box(&sets[0])).unwrap())
     });
     g.throughput(Throughput::Elements(64));
-    g.bench_function("euler_batch_64", |b| {
-        b.iter(|| {
-            for batch in sets.chunks(LANES) {
-                black_box(sim.run_batch(black_box(batch)));
-            }
-        })
-    });
+    for kernel in Kernel::supported() {
+        let sim = sim.clone().with_kernel(kernel).unwrap();
+        g.bench_function(format!("euler_batch_64_{kernel}"), |b| {
+            b.iter(|| black_box(sim.run_batch(black_box(&sets))))
+        });
+    }
     g.finish();
-    println!("(batches step {LANES} runs together in SIMD lanes)");
 }
 
-criterion_group!(benches, forward);
+fn jacobian(c: &mut Criterion) {
+    let (objective, point) = case_b_problem();
+    let free: Vec<usize> = (0..NUM_PARAMS).collect();
+    let mut g = c.benchmark_group("jacobian");
+    g.sample_size(10);
+    for kernel in Kernel::supported() {
+        let sim = Simulator::new(SimConfig::default())
+            .unwrap()
+            .with_kernel(kernel)
+            .unwrap();
+        g.bench_function(format!("exact_72_one_thread_{kernel}"), |b| {
+            b.iter(|| jacobian_on(&objective, &sim, black_box(&point), &free, 1).unwrap())
+        });
+    }
+    g.finish();
+}
+
+criterion_group!(benches, forward, jacobian);
 criterion_main!(benches);

@@ -2,12 +2,18 @@
 
 use std::time::Instant;
 
-use crate::model::lanes::LANES;
-use crate::{ParameterSet, SimConfig, Simulator, model::params::p};
+use crate::fit::jacobian::jacobian_on;
+use crate::fit::objective::{Metric, Objective, Targets};
+use crate::model::simd::Kernel;
+use crate::{ObservationSet, ParameterSet, SimConfig, Simulator, model::params::p};
 
 /// What a timing of forward runs measured.
 #[derive(Debug, Clone, serde::Serialize)]
 pub struct BenchReport {
+    /// The SIMD kernel the batches ran on.
+    pub kernel: Kernel,
+    /// Runs stepped together in one batch on that kernel.
+    pub batch: usize,
     /// Forward runs timed.
     pub runs: usize,
     /// Threads that shared them.
@@ -23,6 +29,13 @@ pub struct BenchReport {
     /// Time of one run on its own (not batched with others), ms: what a single
     /// `fetalfarm simulate` waits for.
     pub latency_ms: f64,
+    /// One exact 72-column Jacobian of case B's residual vector (dual passes on `threads`
+    /// threads), ms; the median of `jacobian_repeats`.
+    pub jacobian_ms: f64,
+    pub jacobian_repeats: usize,
+    /// `jacobian_ms / ms_per_run`: the Jacobian's cost in forward runs (the 9-point stencil
+    /// costs 576).
+    pub jacobian_runs: f64,
 }
 
 /// `n` distinct parameter sets near the reference (the umbilical resistance varied by up
@@ -42,11 +55,20 @@ pub fn sample_sets(n: usize) -> Vec<ParameterSet> {
 
 /// Times `runs` default forward runs (20 cycles, last cycle recorded) spread over
 /// `threads` threads, each stepping its share in SIMD batches as calibration does; then
-/// times `latency_runs` lone runs on one thread.
-pub fn bench(runs: usize, threads: usize, latency_runs: usize) -> BenchReport {
+/// times `latency_runs` lone runs on one thread, then `jacobian_repeats` exact Jacobians.
+pub fn bench(
+    kernel: Kernel,
+    runs: usize,
+    threads: usize,
+    latency_runs: usize,
+    jacobian_repeats: usize,
+) -> Result<BenchReport, crate::ConfigError> {
     let threads = threads.max(1);
     let runs = runs.max(threads);
-    let sim = Simulator::new(SimConfig::default()).expect("the default configuration is valid");
+    let sim = Simulator::new(SimConfig::default())
+        .expect("the default configuration is valid")
+        .with_kernel(kernel)?;
+    let lanes = sim.batch_lanes();
     let sets = sample_sets(runs);
     // Warm up (page in code and buffers).
     std::hint::black_box(sim.run_batch(&sets[..threads.min(sets.len())]));
@@ -57,7 +79,7 @@ pub fn bench(runs: usize, threads: usize, latency_runs: usize) -> BenchReport {
             let sim = &sim;
             s.spawn(move || {
                 // A batch at a time, so that results are dropped as they come.
-                for batch in chunk.chunks(LANES) {
+                for batch in chunk.chunks(lanes) {
                     for r in sim.run_batch(batch) {
                         std::hint::black_box(r.expect("reference-like runs converge"));
                     }
@@ -72,13 +94,51 @@ pub fn bench(runs: usize, threads: usize, latency_runs: usize) -> BenchReport {
         std::hint::black_box(sim.run(ps).expect("reference-like runs converge"));
     }
     let latency = start.elapsed().as_secs_f64() / latency_runs as f64;
-    BenchReport {
+    let jacobian_repeats = jacobian_repeats.max(1);
+    let (objective, point) = case_b_problem();
+    let free: Vec<usize> = (0..crate::NUM_PARAMS).collect();
+    let mut times: Vec<f64> = (0..jacobian_repeats)
+        .map(|_| {
+            let start = Instant::now();
+            std::hint::black_box(
+                jacobian_on(&objective, &sim, &point, &free, threads)
+                    .expect("a reference-like run converges"),
+            );
+            start.elapsed().as_secs_f64() * 1e3
+        })
+        .collect();
+    times.sort_by(f64::total_cmp);
+    let jacobian_ms = times[times.len() / 2];
+    let ms_per_run = seconds * 1e3 / runs as f64;
+    Ok(BenchReport {
+        kernel: sim.kernel(),
+        batch: lanes,
         runs,
         threads,
         steps_per_run: sim.total_steps(),
         seconds,
-        ms_per_run: seconds * 1e3 / runs as f64,
+        ms_per_run,
         runs_per_s: runs as f64 / seconds,
         latency_ms: latency * 1e3,
+        jacobian_ms,
+        jacobian_repeats,
+        jacobian_runs: jacobian_ms / ms_per_run,
+    })
+}
+
+/// Case B's residual vector (the reference fetus seen through its 15 tracings, L2) and a
+/// trial point 5% off the truth in every parameter (alternately up and down), where the
+/// Jacobian of an LM iteration would be taken.
+pub fn case_b_problem() -> (Objective, ParameterSet) {
+    let set = ObservationSet::from_case("B").expect("case B exists");
+    let targets = Targets::synthetic(&ParameterSet::reference(), &set, &SimConfig::default())
+        .expect("the reference fetus converges");
+    let mut point = ParameterSet::reference();
+    for i in 0..crate::NUM_PARAMS {
+        let f = if i % 2 == 0 { 1.05 } else { 0.95 };
+        point
+            .set(i, point.get(i) * f)
+            .expect("a positive value stays positive");
     }
+    (Objective::new(targets, Metric::L2), point)
 }

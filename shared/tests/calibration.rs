@@ -97,6 +97,27 @@ fn psi_lm_with_fft_and_central_differences_converges() {
 }
 
 #[test]
+fn psi_lm_with_the_exact_jacobian_recovers_four_parameters() {
+    let free = ["R_PLAC", "C_PLAC", "R_DV", "E_sysL"];
+    let mut s = spec("B", "psi+lm", &free);
+    s.psi.budget = 81; // a short global stage: LM must do the work
+    s.lm.jacobian = fetalfarm_shared::methods::lm::JacobianScheme::Exact;
+    s.guesses = 1;
+    let runs = study(&s, 2);
+    let r = runs.iter().find(|r| r.method == Method::PsiLm).unwrap();
+    for n in free {
+        assert!(rel_error(r, n) < 1e-4, "{n}: {:e}", rel_error(r, n));
+    }
+    // One dual pass (4 ≤ 8 tangents) per Jacobian, counted as one run.
+    assert!(
+        r.evaluations < 81 + 2 * r.iterations + 60,
+        "{} runs for {} Jacobians",
+        r.evaluations,
+        r.iterations
+    );
+}
+
+#[test]
 fn same_seed_gives_bit_identical_results_on_one_or_two_threads() {
     let mut s = spec("C", "psi+lm", &["R_BR", "R_PLAC", "C_PLAC", "E_diaR"]);
     s.lm.max_iterations = 4;

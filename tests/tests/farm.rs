@@ -244,6 +244,36 @@ fn serving_beyond_loopback_without_tokens_is_refused() {
 }
 
 #[test]
+fn exact_jacobian_lm_on_the_farm_matches_the_library() {
+    let _g = serial();
+    let mut spec = small_job();
+    spec.lm.jacobian = fetalfarm_shared::methods::lm::JacobianScheme::Exact;
+    // Ten free parameters: two dual passes per Jacobian.
+    spec.free = Some(
+        [
+            "R_BR", "R_PLAC", "C_PLAC", "E_sysL", "R_DV", "K_DV", "C_BR", "U_LO", "E_diaR", "R_MCA",
+        ]
+        .iter()
+        .map(|s| s.to_string())
+        .collect(),
+    );
+    let want = reference(&spec);
+    let dir = tempfile::tempdir().unwrap();
+    let coord = Coordinator::start(&dir.path().join("f.db"), 0, &[]);
+    // Two threads on the worker: the two dual passes of a Jacobian run side by side.
+    let _w = worker(&coord.url(), 1, 2, "w");
+    runtime().block_on(async {
+        let mut c = connect(&coord.url()).await;
+        let id = client::submit(&mut c, &spec).await.unwrap();
+        let st = client::watch(&mut c, &id, true).await.unwrap();
+        assert_eq!(st.state, pb::JobState::Done as i32, "{st:?}");
+        let got = farm_results(&mut c, &id).await;
+        assert_identical(&want, &got);
+        assert!(got.iter().any(|r| r.iterations > 0));
+    });
+}
+
+#[test]
 fn enkf_jobs_on_the_farm_match_the_library() {
     let _g = serial();
     let mut spec = small_job();

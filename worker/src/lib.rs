@@ -22,7 +22,7 @@ use tonic::transport::{Channel, ClientTlsConfig, Endpoint};
 
 /// Objective values of the parameter vectors `params` (72 values each).
 pub fn execute_eval(ctx: &TaskContext, params: &[f64], threads: usize) -> Result<Vec<f64>, String> {
-    if params.is_empty() || params.len() % NUM_PARAMS != 0 {
+    if params.is_empty() || !params.len().is_multiple_of(NUM_PARAMS) {
         return Err(format!(
             "{} values is not a whole number of 72-parameter vectors",
             params.len()

@@ -1,4 +1,5 @@
 use fetalfarm_shared::bench::bench;
+use fetalfarm_shared::model::simd::Kernel;
 
 #[derive(Debug, clap::Args)]
 pub struct Args {
@@ -8,6 +9,12 @@ pub struct Args {
     /// Threads sharing the runs (throughput); 1 times single-threaded speed.
     #[arg(long, default_value_t = 1)]
     threads: usize,
+    /// SIMD kernel: avx512, avx2, sse2 or portable (default: the widest this machine has).
+    #[arg(long)]
+    kernel: Option<String>,
+    /// Exact Jacobians to time (the median is reported).
+    #[arg(long, default_value_t = 3)]
+    jacobians: usize,
     /// Prints one JSON object instead of text.
     #[arg(long)]
     json: bool,
@@ -16,7 +23,20 @@ pub struct Args {
 pub fn run(a: Args) -> anyhow::Result<()> {
     anyhow::ensure!(a.runs > 0, "--runs must be at least 1");
     anyhow::ensure!(a.threads > 0, "--threads must be at least 1");
-    let r = bench(a.runs, a.threads, a.runs.min(200));
+    let kernel = match &a.kernel {
+        None => Kernel::best(),
+        Some(k) => Kernel::parse(k).ok_or_else(|| {
+            anyhow::anyhow!("--kernel: `{k}` is not one of avx512, avx2, sse2, portable")
+        })?,
+    };
+    let r = bench(
+        kernel,
+        a.runs,
+        a.threads,
+        a.runs.min(200),
+        a.jacobians.max(1),
+    )
+    .map_err(|e| anyhow::anyhow!("--kernel: {e}"))?;
     if a.json {
         println!("{}", serde_json::to_string(&r)?);
     } else {
@@ -33,6 +53,10 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             r.ms_per_run, r.runs_per_s
         );
         println!("  one run alone (latency): {:.3} ms", r.latency_ms);
+        println!(
+            "  kernel {} ({} runs per batch); exact 72-column Jacobian of case B: {:.2} ms ({:.1} runs)",
+            r.kernel, r.batch, r.jacobian_ms, r.jacobian_runs
+        );
     }
     Ok(())
 }

@@ -7,8 +7,9 @@
 
 use std::sync::Arc;
 
+use crate::fit::jacobian::{Jacobian, jacobian_on};
 use crate::fit::objective::{Objective, sum_of_squares};
-use crate::{Diverged, ParameterSet, SimConfig, Simulator, Tracings, model::lanes::LANES};
+use crate::{Diverged, ParameterSet, SimConfig, Simulator, Tracings};
 
 /// Evaluates parameter sets against one objective.
 pub trait Evaluator: Send + Sync {
@@ -26,6 +27,11 @@ pub trait Evaluator: Send + Sync {
             .collect()
     }
 
+    /// The exact Jacobian of the residuals at `point` with respect to the logarithms of the
+    /// parameters `free` (dual-number passes, [`crate::fit::jacobian`]); `None` when the run
+    /// at `point` diverges.
+    fn jacobian(&self, point: &ParameterSet, free: &[usize]) -> Option<Jacobian>;
+
     /// Forward runs this evaluator can do at once (a hint for batch sizes).
     fn parallelism(&self) -> usize;
 }
@@ -37,19 +43,20 @@ pub fn map_runs<T: Send>(
     threads: usize,
     f: &(dyn Fn(&Tracings) -> T + Sync),
 ) -> Vec<Result<T, Diverged>> {
+    let lanes = sim.batch_lanes();
     let run_chunk = |chunk: &[ParameterSet]| -> Vec<Result<T, Diverged>> {
         let mut out = Vec::with_capacity(chunk.len());
-        for batch in chunk.chunks(LANES) {
+        for batch in chunk.chunks(lanes) {
             out.extend(sim.run_batch(batch).into_iter().map(|r| r.map(|t| f(&t))));
         }
         out
     };
-    let threads = threads.max(1).min(sets.len().div_ceil(LANES)).max(1);
+    let threads = threads.max(1).min(sets.len().div_ceil(lanes)).max(1);
     if threads == 1 {
         return run_chunk(sets);
     }
     // Contiguous shares, whole SIMD batches each, so that the cut is fixed by the sizes only.
-    let per = sets.len().div_ceil(LANES).div_ceil(threads) * LANES;
+    let per = sets.len().div_ceil(lanes).div_ceil(threads) * lanes;
     std::thread::scope(|s| {
         let handles: Vec<_> = sets
             .chunks(per)
@@ -108,6 +115,10 @@ impl Evaluator for LocalEvaluator {
             .into_iter()
             .map(|r| r.unwrap_or(f64::INFINITY))
             .collect()
+    }
+
+    fn jacobian(&self, point: &ParameterSet, free: &[usize]) -> Option<Jacobian> {
+        jacobian_on(&self.objective, &self.sim, point, free, self.threads).ok()
     }
 
     fn parallelism(&self) -> usize {

@@ -4,5 +4,6 @@
 pub mod bounds;
 pub mod evaluator;
 pub mod guesses;
+pub mod jacobian;
 pub mod objective;
 pub mod observation;

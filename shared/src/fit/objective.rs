@@ -11,8 +11,8 @@ use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, StandardNormal};
 use serde::{Deserialize, Serialize};
 
-use crate::model::ConfigOrDiverged;
 use crate::model::tracings::{TRACING_NAMES, tracing_index};
+use crate::model::{ConfigOrDiverged, DualTrace};
 use crate::{ObservationSet, ParameterSet, SimConfig, Tracings};
 
 /// The distance between target and trial tracings.
@@ -367,6 +367,45 @@ impl Objective {
         r
     }
 
+    /// The tracings the residuals read, in the order of their terms.
+    pub fn tracings(&self) -> Vec<usize> {
+        self.terms.iter().map(|t| t.tracing).collect()
+    }
+
+    /// Residuals of a dual pass (bit for bit [`Self::residuals`] of the same run) and their
+    /// derivatives along its `K` tangent slots. `trace` must record [`Self::tracings`].
+    pub fn residuals_with_tangents<const K: usize>(
+        &self,
+        trace: &DualTrace<K>,
+    ) -> (Vec<f64>, Vec<[f64; K]>) {
+        let mut r = Vec::with_capacity(self.residual_count);
+        let mut dr = Vec::with_capacity(self.residual_count);
+        for term in &self.terms {
+            let row = trace
+                .tracings
+                .iter()
+                .position(|&i| i == term.tracing)
+                .expect("the pass records every tracing of the objective");
+            let (cycle, tangents) = (&trace.values[row], &trace.tangents[row]);
+            match self.metric {
+                Metric::L2 => {
+                    for (&k, &y) in term.samples.iter().zip(&term.target) {
+                        r.push((cycle[k] - y) * term.weight);
+                        dr.push(tangents[k].map(|d| d * term.weight));
+                    }
+                }
+                Metric::Fft => {
+                    let (amp, damp) = harmonic_amplitudes_with_tangents(cycle, tangents);
+                    for ((a, da), y) in amp.iter().zip(&damp).zip(&term.target) {
+                        r.push((a - y) * term.weight);
+                        dr.push(da.map(|d| d * term.weight));
+                    }
+                }
+            }
+        }
+        (r, dr)
+    }
+
     /// Sum of squared residuals.
     pub fn value(&self, t: &Tracings) -> f64 {
         sum_of_squares(&self.residuals(t))
@@ -398,6 +437,40 @@ pub fn harmonic_amplitudes(cycle: &[f64]) -> [f64; FFT_COMPONENTS] {
         *o = if k == 0 { mag } else { 2.0 * mag };
     }
     out
+}
+
+/// [`harmonic_amplitudes`] (the same values, bit for bit) and their tangents.
+fn harmonic_amplitudes_with_tangents<const K: usize>(
+    cycle: &[f64],
+    tangents: &[[f64; K]],
+) -> ([f64; FFT_COMPONENTS], [[f64; K]; FFT_COMPONENTS]) {
+    let n = cycle.len();
+    let tw = twiddles(n);
+    let mut out = [0.0; FFT_COMPONENTS];
+    let mut dout = [[0.0; K]; FFT_COMPONENTS];
+    for k in 0..FFT_COMPONENTS {
+        let (mut re, mut im) = (0.0, 0.0);
+        let (mut dre, mut dim) = ([0.0; K], [0.0; K]);
+        for (j, (&x, dx)) in cycle.iter().zip(tangents).enumerate() {
+            let (c, s) = tw[(k * j) % n];
+            re += x * c;
+            im += x * s;
+            for l in 0..K {
+                dre[l] += dx[l] * c;
+                dim[l] += dx[l] * s;
+            }
+        }
+        let norm = (re * re + im * im).sqrt();
+        let mag = norm / n as f64;
+        let f = if k == 0 { 1.0 } else { 2.0 };
+        out[k] = if k == 0 { mag } else { 2.0 * mag };
+        if norm > 0.0 {
+            for l in 0..K {
+                dout[k][l] = f * (re * dre[l] + im * dim[l]) / (norm * n as f64);
+            }
+        }
+    }
+    (out, dout)
 }
 
 /// cos and sin of −2π·m/n for m < n, computed once per n.

@@ -1,7 +1,9 @@
 //! Levenberg–Marquardt local search (the paper's §2.4.2) with the `levenberg-marquardt`
 //! crate (a port of MINPACK's `lmder`), in log-parameters held inside the bounds.
 //!
-//! The Jacobian is the paper's smoothed 9-point central stencil: for each parameter the
+//! The Jacobian is exact (forward-mode dual numbers through the model kernel,
+//! `fit::jacobian`: ⌈n/8⌉ dual passes for n free parameters), or the paper's smoothed 9-point
+//! central stencil (the default): for each parameter the
 //! residuals at offsets −4h…+4h (8 extra runs), smoothed across the offsets by a Gaussian
 //! kernel (¼, ½, ¼), the extreme points dropped, and the slope taken by least squares from
 //! the remaining seven; or plain central differences (2 runs per parameter). All the runs of
@@ -27,6 +29,9 @@ pub enum JacobianScheme {
     /// The paper's smoothed 9-point stencil (8 runs per parameter).
     #[default]
     Stencil9,
+    /// Exact, by dual numbers (the derivative of the discrete scheme; one pass per 8
+    /// parameters). Not the default yet: see docs/RESULTS.md, "Exact Jacobians".
+    Exact,
     /// Central differences (2 runs per parameter).
     Central,
 }
@@ -36,7 +41,7 @@ pub enum JacobianScheme {
 #[serde(default, deny_unknown_fields)]
 pub struct LmConfig {
     pub jacobian: JacobianScheme,
-    /// Stencil step h in log-parameter units (1e-3: 0.1%).
+    /// Stencil step h in log-parameter units (1e-3: 0.1%); unused by `exact`.
     pub step: f64,
     /// Jacobians at most (each is one LM iteration).
     pub max_iterations: usize,
@@ -164,6 +169,21 @@ impl Problem<'_> {
     }
 }
 
+impl Problem<'_> {
+    /// The exact Jacobian at the clamped point `u`: ∂r/∂ln p of the free parameters is
+    /// ∂r/∂u (a parameter at a bound gets its one-sided derivative into the box, the only
+    /// side LM's clamped steps can move it).
+    fn exact_jacobian(&self, u: &[f64]) -> Option<DMatrix<f64>> {
+        let point = self.point(u);
+        let j = self.evaluator.jacobian(&point, &self.free)?;
+        // Each pass of 8 tangents counts as one forward run.
+        self.evaluations
+            .set(self.evaluations.get() + self.free.len().div_ceil(crate::fit::jacobian::CHUNK));
+        let n = self.free.len();
+        Some(DMatrix::from_fn(self.m, n, |row, col| j.columns[col][row]))
+    }
+}
+
 impl LeastSquaresProblem<f64, Dyn, Dyn> for Problem<'_> {
     type ResidualStorage = Owned<f64, Dyn>;
     type JacobianStorage = Owned<f64, Dyn, Dyn>;
@@ -208,11 +228,15 @@ impl LeastSquaresProblem<f64, Dyn, Dyn> for Problem<'_> {
         }
         self.iterations.set(it + 1);
         let u = self.full(self.u.as_slice());
+        if self.config.jacobian == JacobianScheme::Exact {
+            return self.exact_jacobian(&u);
+        }
         let h = self.config.step;
         let n = self.free.len();
         let offsets: &[i32] = match self.config.jacobian {
             JacobianScheme::Stencil9 => &[-4, -3, -2, -1, 1, 2, 3, 4],
             JacobianScheme::Central => &[-1, 1],
+            JacobianScheme::Exact => unreachable!("handled above"),
         };
         let mut points = Vec::with_capacity(n * offsets.len());
         for &i in &self.free {
@@ -241,6 +265,7 @@ impl LeastSquaresProblem<f64, Dyn, Dyn> for Problem<'_> {
                             0.0
                         }
                     }
+                    JacobianScheme::Exact => unreachable!("handled above"),
                     JacobianScheme::Stencil9 => {
                         // Values at offsets −4…4 (index 4 is the centre).
                         let mut f = [0.0; 9];

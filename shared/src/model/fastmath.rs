@@ -133,6 +133,28 @@ pub fn pow_pos(x: f64, e: f64) -> f64 {
     }
 }
 
+/// ln x for a normal x > 0 by the same table reduction as [`pow_pos`] (the tangent of the
+/// foramen-ovale law with respect to its exponent needs it). Relative error about 1e-16;
+/// plain IEEE operations, so the same bits everywhere.
+#[inline(never)]
+pub fn ln_pos(x: f64) -> f64 {
+    let t = &TABLES;
+    let bits = x.to_bits();
+    let k = ((bits >> 52) & 0x7ff) as i64 - 1023;
+    let i = ((bits >> (52 - 7)) & (N as u64 - 1)) as usize;
+    let m = f64::from_bits((bits & 0x000f_ffff_ffff_ffff) | 0x3ff0_0000_0000_0000);
+    let r = m * t.inv_c[i] - 1.0;
+    let r2 = r * r;
+    let p_hi = (-1.0 / 2.0) + r * (1.0 / 3.0);
+    let p_mid = (-1.0 / 4.0) + r * (1.0 / 5.0);
+    let p_lo = (-1.0 / 6.0) + r * (1.0 / 7.0);
+    let poly = p_hi + r2 * (p_mid + r2 * p_lo);
+    let kf = k as f64;
+    let ln_hi = kf * LN2_HI + t.neg_ln_inv_c_hi[i];
+    let ln_lo = kf * LN2_LO + t.neg_ln_inv_c_lo[i] + (r + r2 * poly);
+    ln_hi + ln_lo
+}
+
 /// [`pow_pos`] of two pairs at once in an SSE2 register, with exactly the same
 /// operations lane by lane, hence bit for bit the same results (tested).
 ///
@@ -238,6 +260,19 @@ mod tests {
         assert_eq!(pow_pos(4.0, 0.5), 2.0);
     }
 
+    #[test]
+    fn ln_matches_std() {
+        for i in 1..100_000 {
+            let x = i as f64 * 7.3e-4;
+            let want = x.ln();
+            let got = ln_pos(x);
+            assert!(
+                (got - want).abs() <= 4e-16 * want.abs().max(1.0),
+                "ln {x}: {got} vs {want}"
+            );
+        }
+    }
+
     #[cfg(target_arch = "x86_64")]
     #[test]
     fn paired_pow_is_bit_identical_to_scalar() {
@@ -275,6 +310,255 @@ mod tests {
                 "{x2}^{}",
                 e[1]
             );
+        }
+    }
+}
+
+/// [`pow_pos`] of eight lanes in an AVX-512 register: exactly the same floating-point
+/// operations lane by lane (hence the same bits, tested); the integer steps and table
+/// look-ups are done with AVX-512 integer instructions and gathers.
+///
+/// # Safety
+/// The CPU must have AVX-512F and AVX-512DQ.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx512dq")]
+pub unsafe fn pow_pos_x8(
+    x: std::arch::x86_64::__m512d,
+    e: std::arch::x86_64::__m512d,
+) -> std::arch::x86_64::__m512d {
+    use std::arch::x86_64::*;
+    let t = &TABLES;
+    let c = |v: f64| _mm512_set1_pd(v);
+    let ci = |v: i64| _mm512_set1_epi64(v);
+    let bits = _mm512_castpd_si512(x);
+    let kbits = _mm512_and_si512(_mm512_srli_epi64::<52>(bits), ci(0x7ff));
+    // Exact: |k| < 2^11.
+    let kf = _mm512_cvtepi64_pd(_mm512_sub_epi64(kbits, ci(1023)));
+    let i = _mm512_and_si512(_mm512_srli_epi64::<{ 52 - 7 }>(bits), ci(N as i64 - 1));
+    let m = _mm512_castsi512_pd(_mm512_or_si512(
+        _mm512_and_si512(bits, ci(0x000f_ffff_ffff_ffff)),
+        ci(0x3ff0_0000_0000_0000),
+    ));
+    // SAFETY: every index is below N, the length of the tables.
+    let (inv_c, ln_hi_i, ln_lo_i) = unsafe {
+        (
+            _mm512_i64gather_pd::<8>(i, t.inv_c.as_ptr()),
+            _mm512_i64gather_pd::<8>(i, t.neg_ln_inv_c_hi.as_ptr()),
+            _mm512_i64gather_pd::<8>(i, t.neg_ln_inv_c_lo.as_ptr()),
+        )
+    };
+    let (add, sub, mul) = (_mm512_add_pd, _mm512_sub_pd, _mm512_mul_pd);
+    let r = sub(mul(m, inv_c), c(1.0));
+    let r2 = mul(r, r);
+    let p_hi = add(c(-1.0 / 2.0), mul(r, c(1.0 / 3.0)));
+    let p_mid = add(c(-1.0 / 4.0), mul(r, c(1.0 / 5.0)));
+    let p_lo = add(c(-1.0 / 6.0), mul(r, c(1.0 / 7.0)));
+    let poly = add(p_hi, mul(r2, add(p_mid, mul(r2, p_lo))));
+    let ln_hi = add(mul(kf, c(LN2_HI)), ln_hi_i);
+    let ln_lo = add(add(mul(kf, c(LN2_LO)), ln_lo_i), add(r, mul(r2, poly)));
+    let y = mul(e, add(ln_hi, ln_lo));
+    // vminpd/vmaxpd return the second operand on NaN, as f64::min/max do in `pow_pos`.
+    let y = _mm512_max_pd(_mm512_min_pd(y, c(709.0)), c(-745.0));
+    let shifted = add(mul(y, c(N as f64 / std::f64::consts::LN_2)), c(ROUND_MAGIC));
+    let nf = sub(shifted, c(ROUND_MAGIC));
+    let n = _mm512_sub_epi64(
+        _mm512_castpd_si512(shifted),
+        ci(ROUND_MAGIC.to_bits() as i64),
+    );
+    let s = sub(
+        sub(y, mul(nf, c(LN2_HI / N as f64))),
+        mul(nf, c(LN2_LO / N as f64)),
+    );
+    let j = _mm512_and_si512(n, ci(N as i64 - 1));
+    let q = _mm512_srai_epi64::<7>(n);
+    let s2 = mul(s, s);
+    let inner = add(
+        add(c(0.5), mul(s, c(1.0 / 6.0))),
+        mul(s2, add(c(1.0 / 24.0), mul(s, c(1.0 / 120.0)))),
+    );
+    let e_s = add(c(1.0), add(s, mul(s2, inner)));
+    let scale = _mm512_castsi512_pd(_mm512_slli_epi64::<52>(_mm512_add_epi64(
+        _mm512_max_epi64(q, ci(-1022)),
+        ci(1023),
+    )));
+    // SAFETY: j < N.
+    let exp2 = unsafe { _mm512_i64gather_pd::<8>(j, t.exp2_j.as_ptr()) };
+    let out = mul(mul(exp2, e_s), scale);
+    let zero = _mm512_cmp_pd_mask::<_CMP_LT_OQ>(x, c(f64::MIN_POSITIVE))
+        | _mm512_cmplt_epi64_mask(q, ci(-1022));
+    _mm512_maskz_mov_pd(!zero, out)
+}
+
+/// [`pow_pos`] of four lanes in an AVX2 register, with the same floating-point operations
+/// lane by lane (the same bits, tested). AVX2 has no 64-bit arithmetic shift, maximum or
+/// integer-to-double conversion: they are done exactly by offsets and the 2^52 trick.
+///
+/// # Safety
+/// The CPU must have AVX2.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+pub unsafe fn pow_pos_x4(
+    x: std::arch::x86_64::__m256d,
+    e: std::arch::x86_64::__m256d,
+) -> std::arch::x86_64::__m256d {
+    use std::arch::x86_64::*;
+    let t = &TABLES;
+    let c = |v: f64| _mm256_set1_pd(v);
+    let ci = |v: i64| _mm256_set1_epi64x(v);
+    let bits = _mm256_castpd_si256(x);
+    let kbits = _mm256_and_si256(_mm256_srli_epi64::<52>(bits), ci(0x7ff));
+    // kbits as a double, exactly (kbits < 2^11 sits in the mantissa of 2^52), minus 1023:
+    // the same value as the scalar `(kbits − 1023) as f64`.
+    let two52 = 4_503_599_627_370_496.0;
+    let kf = _mm256_sub_pd(
+        _mm256_sub_pd(
+            _mm256_castsi256_pd(_mm256_or_si256(kbits, ci(0x4330_0000_0000_0000))),
+            c(two52),
+        ),
+        c(1023.0),
+    );
+    let i = _mm256_and_si256(_mm256_srli_epi64::<{ 52 - 7 }>(bits), ci(N as i64 - 1));
+    let m = _mm256_castsi256_pd(_mm256_or_si256(
+        _mm256_and_si256(bits, ci(0x000f_ffff_ffff_ffff)),
+        ci(0x3ff0_0000_0000_0000),
+    ));
+    // SAFETY: every index is below N, the length of the tables.
+    let (inv_c, ln_hi_i, ln_lo_i) = unsafe {
+        (
+            _mm256_i64gather_pd::<8>(t.inv_c.as_ptr(), i),
+            _mm256_i64gather_pd::<8>(t.neg_ln_inv_c_hi.as_ptr(), i),
+            _mm256_i64gather_pd::<8>(t.neg_ln_inv_c_lo.as_ptr(), i),
+        )
+    };
+    let (add, sub, mul) = (_mm256_add_pd, _mm256_sub_pd, _mm256_mul_pd);
+    let r = sub(mul(m, inv_c), c(1.0));
+    let r2 = mul(r, r);
+    let p_hi = add(c(-1.0 / 2.0), mul(r, c(1.0 / 3.0)));
+    let p_mid = add(c(-1.0 / 4.0), mul(r, c(1.0 / 5.0)));
+    let p_lo = add(c(-1.0 / 6.0), mul(r, c(1.0 / 7.0)));
+    let poly = add(p_hi, mul(r2, add(p_mid, mul(r2, p_lo))));
+    let ln_hi = add(mul(kf, c(LN2_HI)), ln_hi_i);
+    let ln_lo = add(add(mul(kf, c(LN2_LO)), ln_lo_i), add(r, mul(r2, poly)));
+    let y = mul(e, add(ln_hi, ln_lo));
+    let y = _mm256_max_pd(_mm256_min_pd(y, c(709.0)), c(-745.0));
+    let shifted = add(mul(y, c(N as f64 / std::f64::consts::LN_2)), c(ROUND_MAGIC));
+    let nf = sub(shifted, c(ROUND_MAGIC));
+    let n = _mm256_sub_epi64(
+        _mm256_castpd_si256(shifted),
+        ci(ROUND_MAGIC.to_bits() as i64),
+    );
+    let s = sub(
+        sub(y, mul(nf, c(LN2_HI / N as f64))),
+        mul(nf, c(LN2_LO / N as f64)),
+    );
+    let j = _mm256_and_si256(n, ci(N as i64 - 1));
+    // n >> 7 (arithmetic) for |n| < 2^30: shift n + 2^30 logically, take 2^23 off.
+    let q = _mm256_sub_epi64(
+        _mm256_srli_epi64::<7>(_mm256_add_epi64(n, ci(1 << 30))),
+        ci(1 << 23),
+    );
+    let s2 = mul(s, s);
+    let inner = add(
+        add(c(0.5), mul(s, c(1.0 / 6.0))),
+        mul(s2, add(c(1.0 / 24.0), mul(s, c(1.0 / 120.0)))),
+    );
+    let e_s = add(c(1.0), add(s, mul(s2, inner)));
+    let below = _mm256_cmpgt_epi64(ci(-1022), q); // q < −1022
+    let qc = _mm256_blendv_epi8(q, ci(-1022), below);
+    let scale = _mm256_castsi256_pd(_mm256_slli_epi64::<52>(_mm256_add_epi64(qc, ci(1023))));
+    // SAFETY: j < N.
+    let exp2 = unsafe { _mm256_i64gather_pd::<8>(t.exp2_j.as_ptr(), j) };
+    let out = mul(mul(exp2, e_s), scale);
+    let zero = _mm256_or_pd(
+        _mm256_cmp_pd::<_CMP_LT_OQ>(x, c(f64::MIN_POSITIVE)),
+        _mm256_castsi256_pd(below),
+    );
+    _mm256_andnot_pd(zero, out)
+}
+
+#[cfg(all(test, target_arch = "x86_64"))]
+mod wide_tests {
+    use super::*;
+    use std::arch::x86_64::*;
+
+    fn inputs() -> Vec<(f64, f64)> {
+        let mut state = 0x2545_f491_4f6c_dd1du64;
+        let mut next = move || {
+            state ^= state << 13;
+            state ^= state >> 7;
+            state ^= state << 17;
+            state
+        };
+        let mut v: Vec<(f64, f64)> = [
+            0.0,
+            1.0,
+            4.0,
+            1e-310,
+            1e-300,
+            1e300,
+            f64::MIN_POSITIVE,
+            0.37,
+        ]
+        .iter()
+        .map(|&x| (x, 1.6))
+        .collect();
+        for _ in 0..100_000 {
+            let x = 10f64.powf(-12.0 + 18.0 * (next() >> 11) as f64 / (1u64 << 53) as f64);
+            let e = 0.5 + 2.0 * (next() >> 11) as f64 / (1u64 << 53) as f64;
+            v.push((x, e));
+        }
+        v
+    }
+
+    #[test]
+    fn avx512_pow_is_bit_identical_to_scalar() {
+        if !(is_x86_feature_detected!("avx512f") && is_x86_feature_detected!("avx512dq")) {
+            return; // nothing to compare on this machine
+        }
+        for chunk in inputs().chunks_exact(8) {
+            let x: [f64; 8] = std::array::from_fn(|l| chunk[l].0);
+            let e: [f64; 8] = std::array::from_fn(|l| chunk[l].1);
+            let mut o = [0.0; 8];
+            // SAFETY: AVX-512F/DQ detected above.
+            unsafe {
+                let r = pow_pos_x8(_mm512_loadu_pd(x.as_ptr()), _mm512_loadu_pd(e.as_ptr()));
+                _mm512_storeu_pd(o.as_mut_ptr(), r);
+            }
+            for l in 0..8 {
+                assert_eq!(
+                    o[l].to_bits(),
+                    pow_pos(x[l], e[l]).to_bits(),
+                    "{}^{}",
+                    x[l],
+                    e[l]
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn avx2_pow_is_bit_identical_to_scalar() {
+        if !is_x86_feature_detected!("avx2") {
+            return;
+        }
+        for chunk in inputs().chunks_exact(4) {
+            let x: [f64; 4] = std::array::from_fn(|l| chunk[l].0);
+            let e: [f64; 4] = std::array::from_fn(|l| chunk[l].1);
+            let mut o = [0.0; 4];
+            // SAFETY: AVX2 detected above.
+            unsafe {
+                let r = pow_pos_x4(_mm256_loadu_pd(x.as_ptr()), _mm256_loadu_pd(e.as_ptr()));
+                _mm256_storeu_pd(o.as_mut_ptr(), r);
+            }
+            for l in 0..4 {
+                assert_eq!(
+                    o[l].to_bits(),
+                    pow_pos(x[l], e[l]).to_bits(),
+                    "{}^{}",
+                    x[l],
+                    e[l]
+                );
+            }
         }
     }
 }

@@ -7,9 +7,12 @@
 //! except the foramen-ovale power law and three square roots.
 
 use crate::error::ConfigError;
+use crate::model::dual::Dual;
 use crate::model::lanes::{LANES, Lanes, Real};
 use crate::model::params::{ParameterSet, p};
+use crate::model::simd::Kernel;
 use crate::model::tracings::{NUM_OUTPUTS, NUM_STATES, NUM_TRACINGS, TRACING_NAMES, Tracings, tr};
+use crate::model::wide::LaneVec;
 
 /// Cardiac cycle, s.
 pub const T_C: f64 = 0.43;
@@ -334,6 +337,21 @@ impl Model<Lanes> {
     pub fn new_lanes(params: &[ParameterSet; LANES], dt: f64) -> Self {
         Self::build(
             |i| Lanes::from_array(std::array::from_fn(|l| params[l].get(i))),
+            dt,
+        )
+    }
+}
+
+impl<const K: usize> Model<Dual<K>> {
+    /// Parameter `seeds[s].0` carries tangent `seeds[s].1` in slot `s` (at most `K` seeds);
+    /// every other parameter is a constant.
+    pub fn new_dual(params: &ParameterSet, seeds: &[(usize, f64)], dt: f64) -> Self {
+        assert!(seeds.len() <= K, "at most {K} tangents per pass");
+        Self::build(
+            |i| match seeds.iter().position(|&(j, _)| j == i) {
+                Some(s) => Dual::seeded(params.get(i), s, seeds[s].1),
+                None => Dual::constant(params.get(i)),
+            },
             dt,
         )
     }
@@ -744,30 +762,93 @@ impl Sink<f64> for ScalarSink<'_> {
     }
 }
 
-/// Samples of `LANES` runs, one tracing-major buffer per lane.
+/// Samples of a batch of runs, one tracing-major buffer per lane.
 struct LaneSink<'a> {
-    data: [&'a mut [f64]; LANES],
+    data: Vec<&'a mut [f64]>,
     samples: usize,
 }
 
-impl Sink<Lanes> for LaneSink<'_> {
+impl<W: LaneVec> Sink<W> for LaneSink<'_> {
     #[inline(always)]
-    fn state(&mut self, s: usize, x: &[Lanes; NUM_STATES]) {
-        for (i, v) in x.iter().enumerate() {
-            let v = v.to_array();
-            for l in 0..LANES {
+    fn state(&mut self, s: usize, x: &[W; NUM_STATES]) {
+        let mut v = [0.0; MAX_WIDTH];
+        for (i, x) in x.iter().enumerate() {
+            x.store(&mut v);
+            for l in 0..W::WIDTH {
                 self.data[l][i * self.samples + s] = v[l];
             }
         }
     }
     #[inline(always)]
-    fn outputs(&mut self, s: usize, y: &[Lanes; NUM_OUTPUTS]) {
-        for (i, v) in y.iter().enumerate() {
-            let v = v.to_array();
-            for l in 0..LANES {
+    fn outputs(&mut self, s: usize, y: &[W; NUM_OUTPUTS]) {
+        let mut v = [0.0; MAX_WIDTH];
+        for (i, y) in y.iter().enumerate() {
+            y.store(&mut v);
+            for l in 0..W::WIDTH {
                 self.data[l][(NUM_STATES + i) * self.samples + s] = v[l];
             }
         }
+    }
+}
+
+/// The widest batch of any kernel.
+const MAX_WIDTH: usize = 8;
+
+/// The recorded cycle of some tracings of a dual pass: values and tangents.
+#[derive(Debug, Clone)]
+pub struct DualTrace<const K: usize> {
+    /// The tracings recorded (indices into the 59).
+    pub tracings: Vec<usize>,
+    /// Samples per tracing (one cycle).
+    pub samples: usize,
+    /// `values[j][k]`: sample `k` of tracing `tracings[j]`, bit for bit the forward run's.
+    pub values: Vec<Vec<f64>>,
+    /// `tangents[j][k][s]`: its derivative along tangent slot `s`.
+    pub tangents: Vec<Vec<[f64; K]>>,
+}
+
+/// Where a dual pass writes the tracings it records.
+struct DualSink<'a, const K: usize> {
+    /// (tracing, row of `trace`).
+    states: Vec<(usize, usize)>,
+    outputs: Vec<(usize, usize)>,
+    first_sample: usize,
+    trace: &'a mut DualTrace<K>,
+}
+
+impl<const K: usize> Sink<Dual<K>> for DualSink<'_, K> {
+    #[inline(always)]
+    fn state(&mut self, s: usize, x: &[Dual<K>; NUM_STATES]) {
+        if s < self.first_sample {
+            return;
+        }
+        let k = s - self.first_sample;
+        for &(i, row) in &self.states {
+            self.trace.values[row][k] = x[i].v;
+            self.trace.tangents[row][k] = x[i].t;
+        }
+    }
+    #[inline(always)]
+    fn outputs(&mut self, s: usize, y: &[Dual<K>; NUM_OUTPUTS]) {
+        if s < self.first_sample {
+            return;
+        }
+        let k = s - self.first_sample;
+        for &(i, row) in &self.outputs {
+            self.trace.values[row][k] = y[i - NUM_STATES].v;
+            self.trace.tangents[row][k] = y[i - NUM_STATES].t;
+        }
+    }
+}
+
+impl<const K: usize> Bounded for Dual<K> {
+    #[inline(always)]
+    fn check_chunk(x: &mut [Self; NUM_STATES], _retired: &mut u32) -> bool {
+        let mut ok = true;
+        for i in 0..NUM_STATES {
+            ok &= x[i].v.abs() <= BOUNDS[i];
+        }
+        ok
     }
 }
 
@@ -777,6 +858,7 @@ impl Sink<Lanes> for LaneSink<'_> {
 pub struct Simulator {
     config: SimConfig,
     act: ActivationTable,
+    kernel: Kernel,
 }
 
 impl Simulator {
@@ -786,7 +868,32 @@ impl Simulator {
         Ok(Self {
             config,
             act: ActivationTable::new(config.dt, n),
+            kernel: Kernel::best(),
         })
+    }
+
+    /// The same simulator on kernel `kernel` (results are bit-identical on every kernel);
+    /// an error when this machine cannot run it.
+    pub fn with_kernel(mut self, kernel: Kernel) -> Result<Self, ConfigError> {
+        if !kernel.is_supported() {
+            return Err(ConfigError::Kernel(kernel.name()));
+        }
+        self.kernel = kernel;
+        Ok(self)
+    }
+
+    /// The kernel batches and dual passes run on.
+    pub fn kernel(&self) -> Kernel {
+        self.kernel
+    }
+
+    /// Runs stepped together in one batch on this simulator's kernel (a batch of this size,
+    /// or a multiple, wastes no lane).
+    pub fn batch_lanes(&self) -> usize {
+        match self.kernel {
+            Kernel::Avx512 | Kernel::Avx2 => 8,
+            Kernel::Sse2 | Kernel::Portable => LANES,
+        }
     }
 
     pub fn config(&self) -> &SimConfig {
@@ -855,44 +962,178 @@ impl Simulator {
         ))
     }
 
-    /// Runs many parameter sets from the fixed initial state, `LANES` at a time in SIMD
-    /// lanes. Results are bit-identical to [`Self::run`] of each set.
+    /// A forward run of `params` in dual numbers from the fixed initial state: parameter
+    /// `seeds[s].0` carries tangent `seeds[s].1` in slot `s` (e.g. its value, for
+    /// derivatives with respect to its logarithm). Records the last cycle of `tracings`
+    /// with their exact derivatives (of the discrete scheme) along the seeds. A diverged run
+    /// is reported as [`Self::run`] reports it.
+    pub fn run_dual<const K: usize>(
+        &self,
+        params: &ParameterSet,
+        seeds: &[(usize, f64)],
+        tracings: &[usize],
+    ) -> Result<DualTrace<K>, Diverged> {
+        #[cfg(target_arch = "x86_64")]
+        {
+            if self.kernel == crate::model::simd::Kernel::Avx512 {
+                // SAFETY: the AVX-512 kernel is active only where the CPU has AVX-512F.
+                return unsafe { self.run_dual_avx512(params, seeds, tracings) };
+            }
+            if self.kernel == crate::model::simd::Kernel::Avx2 {
+                // SAFETY: the AVX2 kernel is active only where the CPU has AVX2.
+                return unsafe { self.run_dual_avx2(params, seeds, tracings) };
+            }
+        }
+        self.run_dual_generic(params, seeds, tracings)
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx512f,avx512dq,avx512vl,avx2")]
+    unsafe fn run_dual_avx512<const K: usize>(
+        &self,
+        params: &ParameterSet,
+        seeds: &[(usize, f64)],
+        tracings: &[usize],
+    ) -> Result<DualTrace<K>, Diverged> {
+        self.run_dual_generic(params, seeds, tracings)
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    unsafe fn run_dual_avx2<const K: usize>(
+        &self,
+        params: &ParameterSet,
+        seeds: &[(usize, f64)],
+        tracings: &[usize],
+    ) -> Result<DualTrace<K>, Diverged> {
+        self.run_dual_generic(params, seeds, tracings)
+    }
+
+    #[inline(always)]
+    fn run_dual_generic<const K: usize>(
+        &self,
+        params: &ParameterSet,
+        seeds: &[(usize, f64)],
+        tracings: &[usize],
+    ) -> Result<DualTrace<K>, Diverged> {
+        let model = Model::<Dual<K>>::new_dual(params, seeds, self.config.dt);
+        let n = self.act.steps_per_cycle();
+        let samples = self.recorded_cycles() * n;
+        let mut trace = DualTrace {
+            tracings: tracings.to_vec(),
+            samples: n,
+            values: vec![vec![0.0; n]; tracings.len()],
+            tangents: vec![vec![[0.0; K]; n]; tracings.len()],
+        };
+        let (mut states, mut outputs) = (Vec::new(), Vec::new());
+        for (row, &i) in tracings.iter().enumerate() {
+            if i < NUM_STATES {
+                states.push((i, row));
+            } else {
+                outputs.push((i, row));
+            }
+        }
+        let mut sink = DualSink {
+            states,
+            outputs,
+            first_sample: samples - n,
+            trace: &mut trace,
+        };
+        let x0 = initial_state();
+        let mut x: [Dual<K>; NUM_STATES] = std::array::from_fn(|i| Dual::constant(x0[i]));
+        let act = &self.act.table[..];
+        let mut unused = 0;
+        let result = match self.config.integrator {
+            Integrator::Euler => self.integrate(
+                &mut x,
+                &mut sink,
+                &EulerStepper { model: &model, act },
+                &mut unused,
+            ),
+            Integrator::Heun => self.integrate(
+                &mut x,
+                &mut sink,
+                &HeunStepper { model: &model, act },
+                &mut unused,
+            ),
+        };
+        result.map_err(|(saved, first_step, phases)| {
+            let saved: State = std::array::from_fn(|i| saved[i].v);
+            self.locate_divergence(params, saved, first_step, phases)
+        })?;
+        Ok(trace)
+    }
+
+    /// Runs many parameter sets from the fixed initial state, a batch at a time in SIMD
+    /// lanes ([`Self::batch_lanes`] per batch on this simulator's kernel). Results are
+    /// bit-identical to [`Self::run`] of each set, on every kernel.
     pub fn run_batch(&self, params: &[ParameterSet]) -> Vec<Result<Tracings, Diverged>> {
+        match self.kernel {
+            #[cfg(target_arch = "x86_64")]
+            // SAFETY: a simulator holds a kernel only once `is_supported` has detected it.
+            Kernel::Avx512 => unsafe { self.run_batch_avx512(params) },
+            #[cfg(target_arch = "x86_64")]
+            // SAFETY: as above.
+            Kernel::Avx2 => unsafe { self.run_batch_avx2(params) },
+            _ => self.run_batch_with::<Lanes>(params),
+        }
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx512f,avx512dq,avx512vl,avx2")]
+    unsafe fn run_batch_avx512(&self, params: &[ParameterSet]) -> Vec<Result<Tracings, Diverged>> {
+        self.run_batch_with::<crate::model::wide::Avx512x8>(params)
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    unsafe fn run_batch_avx2(&self, params: &[ParameterSet]) -> Vec<Result<Tracings, Diverged>> {
+        self.run_batch_with::<crate::model::wide::Avx2x8>(params)
+    }
+
+    #[inline(always)]
+    fn run_batch_with<W: LaneVec + Bounded>(
+        &self,
+        params: &[ParameterSet],
+    ) -> Vec<Result<Tracings, Diverged>> {
         let mut out = Vec::with_capacity(params.len());
-        for chunk in params.chunks(LANES) {
+        for chunk in params.chunks(W::WIDTH) {
             if chunk.len() < 2 {
                 out.extend(chunk.iter().map(|p| self.run(p)));
                 continue;
             }
             // Pad a short chunk with copies of its first set; the copies are dropped.
-            let sets: [ParameterSet; LANES] =
-                std::array::from_fn(|l| chunk.get(l).copied().unwrap_or(chunk[0]));
-            let results = self.run_lanes(&sets);
+            let sets: Vec<ParameterSet> = (0..W::WIDTH)
+                .map(|l| chunk.get(l).copied().unwrap_or(chunk[0]))
+                .collect();
+            let results = self.run_lanes::<W>(&sets);
             out.extend(results.into_iter().take(chunk.len()));
         }
         out
     }
 
-    /// `LANES` runs stepped together. A lane that leaves the bounds is retired (the others
-    /// go on undisturbed) and run again alone, which names its exact step; its result is the
-    /// same as alone.
-    fn run_lanes(&self, params: &[ParameterSet; LANES]) -> Vec<Result<Tracings, Diverged>> {
+    /// `W::WIDTH` runs stepped together. A lane that leaves the bounds is retired (the
+    /// others go on undisturbed) and run again alone, which names its exact step; its result
+    /// is the same as alone.
+    #[inline(always)]
+    fn run_lanes<W: LaneVec + Bounded>(
+        &self,
+        params: &[ParameterSet],
+    ) -> Vec<Result<Tracings, Diverged>> {
+        debug_assert_eq!(params.len(), W::WIDTH);
         let n = self.act.steps_per_cycle();
         let first_cycle = self.config.cycles as usize - self.recorded_cycles();
         let samples = self.recorded_cycles() * n;
-        let mut bufs: Vec<Vec<f64>> = (0..LANES)
+        let mut bufs: Vec<Vec<f64>> = (0..W::WIDTH)
             .map(|_| vec![0.0; samples * NUM_TRACINGS])
             .collect();
         let x0 = initial_state();
-        let model = Model::new_lanes(params, self.config.dt);
-        let mut x: [Lanes; NUM_STATES] = std::array::from_fn(|i| Lanes::splat(x0[i]));
+        let model = Model::<W>::build(|i| W::from_fn(|l| params[l].get(i)), self.config.dt);
+        let mut x: [W; NUM_STATES] = std::array::from_fn(|i| W::splat(x0[i]));
         let mut retired = 0u32;
         {
-            let mut lanes = bufs.iter_mut();
             let mut sink = LaneSink {
-                data: std::array::from_fn(|_| {
-                    lanes.next().expect("one buffer per lane").as_mut_slice()
-                }),
+                data: bufs.iter_mut().map(|b| b.as_mut_slice()).collect(),
                 samples,
             };
             let act = &self.act.table[..];
@@ -912,12 +1153,20 @@ impl Simulator {
             };
             debug_assert!(result.is_ok(), "a batch retires lanes instead of stopping");
         }
-        (0..LANES)
+        let finals: Vec<[f64; MAX_WIDTH]> = x
+            .iter()
+            .map(|v| {
+                let mut a = [0.0; MAX_WIDTH];
+                v.store(&mut a);
+                a
+            })
+            .collect();
+        (0..W::WIDTH)
             .map(|l| {
                 if retired & (1 << l) != 0 {
                     self.run(&params[l])
                 } else {
-                    let xf: State = std::array::from_fn(|i| x[i].to_array()[l]);
+                    let xf: State = std::array::from_fn(|i| finals[i][l]);
                     Ok(Tracings::new(
                         self.config.dt,
                         first_cycle * n,
@@ -1024,42 +1273,63 @@ impl Bounded for f64 {
     }
 }
 
-impl Bounded for Lanes {
-    #[inline(always)]
-    fn check_chunk(x: &mut [Lanes; NUM_STATES], retired: &mut u32) -> bool {
-        let mut ok = true;
-        for i in 0..NUM_STATES {
-            for l in 0..LANES {
-                ok &= x[i].to_array()[l].abs() <= BOUNDS[i];
+macro_rules! lanes_bounded {
+    ($($t:ty),*) => {$(
+        impl Bounded for $t {
+            #[inline(always)]
+            fn check_chunk(x: &mut [Self; NUM_STATES], retired: &mut u32) -> bool {
+                check_lanes(x, retired)
             }
         }
-        if !ok {
-            Self::retire(x, retired);
+    )*};
+}
+lanes_bounded!(Lanes);
+#[cfg(target_arch = "x86_64")]
+lanes_bounded!(crate::model::wide::Avx512x8, crate::model::wide::Avx2x8);
+
+/// A batch never stops: its lanes out of bounds are retired (see [`Bounded`]).
+#[inline(always)]
+fn check_lanes<W: LaneVec>(x: &mut [W; NUM_STATES], retired: &mut u32) -> bool {
+    let mut ok = true;
+    let mut v = [0.0; MAX_WIDTH];
+    for i in 0..NUM_STATES {
+        x[i].store(&mut v);
+        for l in 0..W::WIDTH {
+            ok &= v[l].abs() <= BOUNDS[i];
         }
-        true
     }
+    if !ok {
+        retire(x, retired);
+    }
+    true
 }
 
-impl Lanes {
-    #[cold]
-    fn retire(x: &mut [Lanes; NUM_STATES], retired: &mut u32) {
-        let x0 = initial_state();
-        let arrays: Vec<[f64; LANES]> = x.iter().map(|v| v.to_array()).collect();
-        for l in 0..LANES {
-            let lane: State = std::array::from_fn(|i| arrays[i][l]);
-            if !in_bounds(&lane) {
-                *retired |= 1 << l;
+#[cold]
+#[inline(never)]
+fn retire<W: LaneVec>(x: &mut [W; NUM_STATES], retired: &mut u32) {
+    let x0 = initial_state();
+    let arrays: Vec<[f64; MAX_WIDTH]> = x
+        .iter()
+        .map(|v| {
+            let mut a = [0.0; MAX_WIDTH];
+            v.store(&mut a);
+            a
+        })
+        .collect();
+    for l in 0..W::WIDTH {
+        let lane: State = std::array::from_fn(|i| arrays[i][l]);
+        if !in_bounds(&lane) {
+            *retired |= 1 << l;
+        }
+    }
+    for (i, v) in x.iter_mut().enumerate() {
+        let mut a = arrays[i];
+        for l in 0..W::WIDTH {
+            if *retired & (1 << l) != 0 {
+                a[l] = x0[i];
             }
         }
-        for (i, v) in x.iter_mut().enumerate() {
-            let mut a = arrays[i];
-            for l in 0..LANES {
-                if *retired & (1 << l) != 0 {
-                    a[l] = x0[i];
-                }
-            }
-            *v = Lanes::from_array(a);
-        }
+        *v = W::from_fn(|l| a[l]);
     }
 }
 
