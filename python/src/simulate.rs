@@ -84,8 +84,8 @@ fn simulate<'py>(
     convert::tracings_dict(py, &t)
 }
 
-/// Many forward runs with one set of run settings, four at a time in SIMD lanes, on
-/// `threads` threads (default: all cores), without the GIL.
+/// Many forward runs with one set of run settings, a batch at a time in SIMD lanes (4 or 8
+/// runs, by the kernel), on `threads` threads (default: all cores), without the GIL.
 ///
 /// Each item of `params_list` is what `simulate` takes as `params` (None, a dict, 72 values
 /// or a file). Returns a list of dicts like `simulate`'s, in order; each result is
