@@ -1,4 +1,4 @@
-//! Starting a coordinator: the gRPC services, health, metrics, tokens and TLS.
+//! Starting a coordinator: the gRPC services, health, the web page, metrics, tokens and TLS.
 
 use std::future::Future;
 use std::net::SocketAddr;
@@ -14,7 +14,8 @@ use tonic::transport::{Identity, Server, ServerTlsConfig};
 use crate::farm::auth::BearerAuth;
 use crate::farm::service::{Clients, Workers};
 use crate::farm::store::Store;
-use crate::farm::{Farm, FarmConfig, metrics};
+use crate::farm::{Farm, FarmConfig};
+use crate::web;
 
 /// Largest gRPC message accepted, bytes.
 pub const MAX_MESSAGE: usize = 32 << 20;
@@ -28,8 +29,12 @@ pub struct ServeConfig {
     pub client_token: Option<String>,
     /// PEM certificate chain and key for TLS.
     pub tls: Option<(Vec<u8>, Vec<u8>)>,
-    /// Address of the Prometheus endpoint (`/metrics`).
+    /// Address of the Prometheus endpoint (`/metrics` and `/healthz` only).
     pub metrics: Option<SocketAddr>,
+    /// Address of the web page (with its API, `/metrics` and `/healthz`).
+    pub http: Option<SocketAddr>,
+    /// The token the web page asks for (`fetalfarm serve`: the client token).
+    pub http_token: Option<String>,
     pub farm: FarmConfig,
 }
 
@@ -37,6 +42,7 @@ pub struct ServeConfig {
 pub struct Running {
     pub addr: SocketAddr,
     pub metrics_addr: Option<SocketAddr>,
+    pub http_addr: Option<SocketAddr>,
     pub farm: Arc<Farm>,
     pub server: tokio::task::JoinHandle<Result<(), tonic::transport::Error>>,
 }
@@ -54,6 +60,14 @@ pub async fn start(
             cfg.listen
         );
     }
+    if let Some(h) = cfg.http
+        && !h.ip().is_loopback()
+        && cfg.http_token.is_none()
+    {
+        anyhow::bail!(
+            "refusing to serve the web page on {h} without a client token: set FETALFARM_CLIENT_TOKEN (or use a loopback address)"
+        );
+    }
     let store = Store::open(&cfg.db)
         .with_context(|| format!("opening the job store {}", cfg.db.display()))?;
     let farm = Farm::start(store, cfg.farm);
@@ -61,13 +75,43 @@ pub async fn start(
         .await
         .with_context(|| format!("binding {}", cfg.listen))?;
     let addr = listener.local_addr()?;
+    // The HTTP listeners stop with the gRPC server.
+    let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
+    let stopped = move || {
+        let mut rx = stop_rx.clone();
+        async move {
+            let _ = rx.wait_for(|v| *v).await;
+        }
+    };
+    let shutdown = async move {
+        shutdown.await;
+        let _ = stop_tx.send(true);
+    };
     let metrics_addr = match cfg.metrics {
         Some(m) => {
             let l = TcpListener::bind(m)
                 .await
                 .with_context(|| format!("binding the metrics address {m}"))?;
             let a = l.local_addr()?;
-            tokio::spawn(metrics::serve(l, farm.clone()));
+            tokio::spawn(web::serve(l, web::metrics_router(farm.clone()), stopped()));
+            Some(a)
+        }
+        None => None,
+    };
+    let http_addr = match cfg.http {
+        Some(h) => {
+            let l = TcpListener::bind(h)
+                .await
+                .with_context(|| format!("binding the web address {h}"))?;
+            let a = l.local_addr()?;
+            let router = web::router(
+                farm.clone(),
+                web::WebConfig {
+                    client_token: cfg.http_token.clone(),
+                },
+            );
+            tokio::spawn(web::serve(l, router, stopped()));
+            tracing::info!(%a, "web page serving");
             Some(a)
         }
         None => None,
@@ -112,6 +156,7 @@ pub async fn start(
     Ok(Running {
         addr,
         metrics_addr,
+        http_addr,
         farm,
         server,
     })

@@ -121,3 +121,42 @@ fn bench_json_reports_the_figures() {
     let rps = v["runs_per_s"].as_f64().unwrap();
     assert!(ms > 0.0 && (ms * rps - 1000.0).abs() < 1e-6);
 }
+
+#[test]
+fn the_web_page_off_loopback_needs_a_client_token() {
+    let dir = tempfile::tempdir().unwrap();
+    for args in [
+        vec![
+            "run",
+            "--case",
+            "C",
+            "--guesses",
+            "1",
+            "--http",
+            "0.0.0.0:0",
+            "--out",
+        ],
+        vec![
+            "serve",
+            "--listen",
+            "127.0.0.1:0",
+            "--http",
+            "0.0.0.0:0",
+            "--db",
+        ],
+    ] {
+        let o = fetalfarm()
+            .args(&args)
+            .arg(dir.path().join("x"))
+            .env_remove("FETALFARM_CLIENT_TOKEN")
+            .env_remove("FETALFARM_CLIENT_TOKEN_FILE")
+            .output()
+            .unwrap();
+        assert!(!o.status.success(), "{args:?}");
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(
+            err.contains("refusing to serve the web page on 0.0.0.0:0 without a client token"),
+            "{args:?}: {err}"
+        );
+    }
+}

@@ -22,9 +22,13 @@ pub struct ServeArgs {
     /// every unfinished job.
     #[arg(long, value_name = "PATH", default_value = "fetalfarm.db")]
     db: PathBuf,
-    /// Prometheus metrics address (`/metrics`).
+    /// Prometheus metrics address (`/metrics` and `/healthz` only).
     #[arg(long, value_name = "ADDR")]
     metrics: Option<SocketAddr>,
+    /// Web page address: the jobs, each job's progress, fits and files, the workers, the
+    /// JSON API behind them, `/metrics` and `/healthz`. Asks for the client token.
+    #[arg(long, value_name = "ADDR")]
+    http: Option<SocketAddr>,
     /// TLS certificate chain (PEM); with --tls-key.
     #[arg(long, value_name = "FILE.pem", requires = "tls_key")]
     tls_cert: Option<PathBuf>,
@@ -73,13 +77,16 @@ pub fn serve(a: ServeArgs) -> anyhow::Result<()> {
         )),
         _ => None,
     };
+    let client_token = token_from_env("FETALFARM_CLIENT_TOKEN").map_err(anyhow::Error::msg)?;
     let cfg = ServeConfig {
         listen: a.listen,
         db: a.db,
         worker_token: token_from_env("FETALFARM_WORKER_TOKEN").map_err(anyhow::Error::msg)?,
-        client_token: token_from_env("FETALFARM_CLIENT_TOKEN").map_err(anyhow::Error::msg)?,
+        http_token: client_token.clone(),
+        client_token,
         tls,
         metrics: a.metrics,
+        http: a.http,
         farm,
     };
     tokio::runtime::Runtime::new()?.block_on(async move {
@@ -87,6 +94,9 @@ pub fn serve(a: ServeArgs) -> anyhow::Result<()> {
         eprintln!("fetalfarm coordinator on {}", running.addr);
         if let Some(m) = running.metrics_addr {
             eprintln!("metrics on http://{m}/metrics");
+        }
+        if let Some(h) = running.http_addr {
+            eprintln!("web page on http://{h}/");
         }
         running.server.await??;
         Ok(())

@@ -107,6 +107,11 @@ pub struct Args {
     /// Local threads (default: all cores; results do not depend on it).
     #[arg(long)]
     threads: Option<usize>,
+    /// Serve the web page of the job here while it runs (loopback: open; elsewhere: asks for
+    /// FETALFARM_CLIENT_TOKEN). Afterwards, `fetalfarm serve --db DIR/fetalfarm.db --http
+    /// ADDR` shows it again.
+    #[arg(long, value_name = "ADDR")]
+    http: Option<std::net::SocketAddr>,
     /// Output directory (created if need be). Its `fetalfarm.db` keeps the job: run the same
     /// command again after a crash and it resumes where it stopped.
     #[arg(long, value_name = "DIR")]
@@ -142,6 +147,11 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     // Refuse a bad job before anything starts, naming the field.
     let job = spec.resolve()?;
     let threads = spec.threads.unwrap_or_else(LocalEvaluator::default_threads);
+    let http_token = match a.http {
+        Some(_) => fetalfarm_coordinator::farm::auth::token_from_env("FETALFARM_CLIENT_TOKEN")
+            .map_err(anyhow::Error::msg)?,
+        None => None,
+    };
     std::fs::create_dir_all(&a.out)?;
     let db = a.out.join("fetalfarm.db");
     let request = client::submit_request(&spec)?;
@@ -176,6 +186,8 @@ pub fn run(a: Args) -> anyhow::Result<()> {
                 client_token: Some(token.clone()),
                 tls: None,
                 metrics: None,
+                http: a.http,
+                http_token,
                 farm: farm_cfg,
             },
             {
@@ -186,6 +198,9 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             },
         )
         .await?;
+        if let Some(h) = server.http_addr {
+            eprintln!("web page on http://{h}/");
+        }
         let url = format!("http://{}", server.addr);
         let mut wcfg = WorkerConfig::new(&url, threads);
         wcfg.threads = threads;

@@ -1,134 +1,149 @@
-//! Prometheus metrics in the text exposition format, on a plain HTTP endpoint.
+//! Prometheus metrics, encoded by `prometheus-client` (OpenMetrics text).
 //!
-//! One GET route and a fixed body: a few lines over a TCP listener serve it, with no web
-//! framework to carry.
+//! Most figures already live in the scheduler and the store, so they are read at scrape time
+//! by a [`Collector`] rather than mirrored into separate metric objects; the task latency is
+//! a real histogram the scheduler observes.
 
-use std::fmt::Write as _;
 use std::sync::Arc;
 
-use tokio::io::{AsyncReadExt, AsyncWriteExt};
-use tokio::net::TcpListener;
+use prometheus_client::collector::Collector;
+use prometheus_client::encoding::{DescriptorEncoder, EncodeMetric};
+use prometheus_client::metrics::counter::ConstCounter;
+use prometheus_client::metrics::gauge::ConstGauge;
+use prometheus_client::registry::Registry;
 
 use super::Farm;
 use super::store::JobState;
 
-/// The metrics text.
-pub fn render(farm: &Farm) -> String {
-    let snap = farm.scheduler.snapshot();
-    let mut s = String::new();
-    let mut gauge = |name: &str, help: &str, v: f64| {
-        writeln!(s, "# HELP {name} {help}\n# TYPE {name} gauge\n{name} {v}").unwrap();
-    };
-    let jobs = farm.store.jobs().unwrap_or_default();
-    for st in [
-        JobState::Queued,
-        JobState::Running,
-        JobState::Done,
-        JobState::Failed,
-        JobState::Cancelled,
-    ] {
-        let n = jobs.iter().filter(|j| j.state == st).count();
-        gauge(
-            &format!("fetalfarm_jobs_{}", st.as_str()),
-            "Jobs in this state.",
-            n as f64,
-        );
+/// The content type of [`render`]'s text.
+pub const CONTENT_TYPE: &str = "application/openmetrics-text; version=1.0.0; charset=utf-8";
+
+/// Reads the farm's figures on each scrape.
+struct FarmCollector(Arc<Farm>);
+
+impl std::fmt::Debug for FarmCollector {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str("FarmCollector")
     }
-    gauge(
-        "fetalfarm_tasks_queued",
-        "Tasks waiting for a worker.",
-        snap.queued as f64,
-    );
-    gauge(
-        "fetalfarm_tasks_running",
-        "Tasks leased to a worker.",
-        snap.running as f64,
-    );
-    gauge(
-        "fetalfarm_workers_alive",
-        "Workers seen within a lease time.",
-        snap.workers.len() as f64,
-    );
-    let c = &snap.counters;
-    let mut counter = |name: &str, help: &str, v: f64| {
-        writeln!(s, "# HELP {name} {help}\n# TYPE {name} counter\n{name} {v}").unwrap();
-    };
-    counter(
-        "fetalfarm_tasks_submitted_total",
-        "Tasks submitted.",
-        c.tasks_submitted as f64,
-    );
-    counter(
-        "fetalfarm_tasks_done_total",
-        "Tasks completed.",
-        c.tasks_done as f64,
-    );
-    counter(
-        "fetalfarm_tasks_failed_total",
-        "Tasks failed for good.",
-        c.tasks_failed as f64,
-    );
-    counter(
-        "fetalfarm_attempts_retried_total",
-        "Attempts started again after an infrastructure failure.",
-        c.attempts_retried as f64,
-    );
-    counter(
-        "fetalfarm_attempts_speculative_total",
-        "Straggler attempts started again elsewhere.",
-        c.attempts_speculative as f64,
-    );
-    counter(
-        "fetalfarm_evaluations_total",
-        "Forward runs completed by workers.",
-        c.evaluations as f64,
-    );
-    counter(
-        "fetalfarm_task_latency_seconds_sum",
-        "Sum of task run times.",
-        c.latency_sum,
-    );
-    counter(
-        "fetalfarm_task_latency_seconds_count",
-        "Completed tasks timed.",
-        c.latency_count as f64,
-    );
-    writeln!(s, "# HELP fetalfarm_worker_last_seen_seconds Seconds since a worker was last heard from.\n# TYPE fetalfarm_worker_last_seen_seconds gauge").unwrap();
-    for (id, name, slots, ago) in &snap.workers {
-        writeln!(s, "fetalfarm_worker_last_seen_seconds{{worker=\"{id}\",name=\"{name}\",slots=\"{slots}\"}} {ago:.3}").unwrap();
-    }
-    s
 }
 
-/// Serves `GET /metrics` on `listener` until the process ends.
-pub async fn serve(listener: TcpListener, farm: Arc<Farm>) {
-    loop {
-        let Ok((mut sock, _)) = listener.accept().await else {
-            continue;
-        };
-        let farm = farm.clone();
-        tokio::spawn(async move {
-            let mut buf = [0u8; 2048];
-            let n =
-                match tokio::time::timeout(std::time::Duration::from_secs(5), sock.read(&mut buf))
-                    .await
-                {
-                    Ok(Ok(n)) => n,
-                    _ => return,
-                };
-            let head = String::from_utf8_lossy(&buf[..n]);
-            let (status, body) = if head.starts_with("GET /metrics") {
-                ("200 OK", render(&farm))
-            } else if head.starts_with("GET /healthz") {
-                ("200 OK", "ok\n".to_string())
-            } else {
-                ("404 Not Found", "not found\n".to_string())
-            };
-            let resp = format!(
-                "HTTP/1.1 {status}\r\ncontent-type: text/plain; version=0.0.4\r\ncontent-length: {}\r\nconnection: close\r\n\r\n{body}",
-                body.len()
-            );
-            let _ = sock.write_all(resp.as_bytes()).await;
-        });
+/// A gauge of a count.
+fn gauge(enc: &mut DescriptorEncoder<'_>, name: &str, help: &str, v: usize) -> std::fmt::Result {
+    let v = i64::try_from(v).unwrap_or(i64::MAX);
+    let g = ConstGauge::new(v);
+    g.encode(enc.encode_descriptor(name, help, None, g.metric_type())?)
+}
+
+/// A counter; the exposition adds `_total` to `name`.
+fn counter(enc: &mut DescriptorEncoder<'_>, name: &str, help: &str, v: u64) -> std::fmt::Result {
+    let c = ConstCounter::new(v);
+    c.encode(enc.encode_descriptor(name, help, None, c.metric_type())?)
+}
+
+impl Collector for FarmCollector {
+    fn encode(&self, mut enc: DescriptorEncoder<'_>) -> std::fmt::Result {
+        let farm = &self.0;
+        let snap = farm.scheduler.snapshot();
+        let jobs = farm.store.jobs().unwrap_or_default();
+        for st in [
+            JobState::Queued,
+            JobState::Running,
+            JobState::Done,
+            JobState::Failed,
+            JobState::Cancelled,
+        ] {
+            let n = jobs.iter().filter(|j| j.state == st).count();
+            gauge(
+                &mut enc,
+                &format!("fetalfarm_jobs_{}", st.as_str()),
+                "Jobs in this state.",
+                n,
+            )?;
+        }
+        gauge(
+            &mut enc,
+            "fetalfarm_tasks_queued",
+            "Tasks waiting for a worker.",
+            snap.queued,
+        )?;
+        gauge(
+            &mut enc,
+            "fetalfarm_tasks_running",
+            "Tasks leased to a worker.",
+            snap.running,
+        )?;
+        gauge(
+            &mut enc,
+            "fetalfarm_workers_alive",
+            "Workers seen within a lease time.",
+            snap.workers.len(),
+        )?;
+        let c = &snap.counters;
+        for (name, help, v) in [
+            (
+                "fetalfarm_tasks_submitted",
+                "Tasks submitted.",
+                c.tasks_submitted,
+            ),
+            ("fetalfarm_tasks_done", "Tasks completed.", c.tasks_done),
+            (
+                "fetalfarm_tasks_failed",
+                "Tasks failed for good.",
+                c.tasks_failed,
+            ),
+            (
+                "fetalfarm_attempts_retried",
+                "Attempts started again after an infrastructure failure.",
+                c.attempts_retried,
+            ),
+            (
+                "fetalfarm_attempts_speculative",
+                "Straggler attempts started again elsewhere.",
+                c.attempts_speculative,
+            ),
+            (
+                "fetalfarm_evaluations",
+                "Forward runs completed by workers.",
+                c.evaluations,
+            ),
+        ] {
+            counter(&mut enc, name, help, v)?;
+        }
+        let g = ConstGauge::new(0.0);
+        let mut family = enc.encode_descriptor(
+            "fetalfarm_worker_last_seen_seconds",
+            "Seconds since a worker was last heard from.",
+            None,
+            g.metric_type(),
+        )?;
+        for (id, name, slots, ago) in &snap.workers {
+            let labels = [
+                ("worker", id.clone()),
+                ("name", name.clone()),
+                ("slots", slots.to_string()),
+            ];
+            ConstGauge::new(*ago).encode(family.encode_family(&labels)?)?;
+        }
+        Ok(())
     }
+}
+
+/// The registry of a farm: the collector above and the scheduler's latency histogram.
+pub fn registry(farm: Arc<Farm>) -> Registry {
+    let mut r = Registry::default();
+    r.register(
+        "fetalfarm_task_latency_seconds",
+        "Run time of completed tasks",
+        farm.scheduler.latency.clone(),
+    );
+    r.register_collector(Box::new(FarmCollector(farm)));
+    r
+}
+
+/// The metrics text of `registry`.
+pub fn render(registry: &Registry) -> String {
+    let mut s = String::new();
+    prometheus_client::encoding::text::encode(&mut s, registry)
+        .expect("writing to a String cannot fail");
+    s
 }

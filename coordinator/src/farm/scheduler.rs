@@ -9,6 +9,7 @@ use std::collections::{HashMap, HashSet, VecDeque};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
+use prometheus_client::metrics::histogram::{Histogram, exponential_buckets};
 use tokio::sync::{Notify, oneshot};
 
 use fetalfarm_shared::methods::study::RunResult;
@@ -130,6 +131,25 @@ struct WorkerInfo {
     name: String,
     slots: u32,
     last_seen: Instant,
+    registered: Instant,
+    tasks_done: u64,
+    evaluations: u64,
+}
+
+/// One live worker, for the operators' page.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct WorkerView {
+    pub id: String,
+    pub name: String,
+    pub slots: u32,
+    /// Attempts it is running now.
+    pub running: usize,
+    /// Tasks it completed (results used or not) and their forward runs, since it registered.
+    pub tasks_done: u64,
+    pub evaluations: u64,
+    /// Seconds since it was last heard from, and since it registered.
+    pub last_seen_seconds: f64,
+    pub up_seconds: f64,
 }
 
 /// Counters for the metrics endpoint.
@@ -172,6 +192,13 @@ pub struct Scheduler {
     inner: Mutex<Inner>,
     work: Notify,
     pub config: SchedulerConfig,
+    /// Run times of completed tasks, s (exported as `fetalfarm_task_latency_seconds`).
+    pub latency: Histogram,
+}
+
+/// Upper bounds of the task latency histogram's buckets, s: 5 ms to about 80 s.
+pub fn latency_buckets() -> impl Iterator<Item = f64> {
+    exponential_buckets(0.005, 2.0, 15)
 }
 
 impl Scheduler {
@@ -189,6 +216,7 @@ impl Scheduler {
             }),
             work: Notify::new(),
             config,
+            latency: Histogram::new(latency_buckets()),
         })
     }
 
@@ -239,6 +267,9 @@ impl Scheduler {
                 name: name.to_string(),
                 slots,
                 last_seen: Instant::now(),
+                registered: Instant::now(),
+                tasks_done: 0,
+                evaluations: 0,
             },
         );
         g.no_workers_since = None;
@@ -362,6 +393,7 @@ impl Scheduler {
                     (_, TaskOutput::Guess(r)) => r.evaluations,
                     _ => 0,
                 };
+                self.latency.observe(elapsed);
                 let others: Vec<(String, u32)> = e
                     .running
                     .iter()
@@ -381,6 +413,10 @@ impl Scheduler {
                 d.push_back(elapsed);
                 if d.len() > 200 {
                     d.pop_front();
+                }
+                if let Some(w) = g.workers.get_mut(worker) {
+                    w.tasks_done += 1;
+                    w.evaluations += evaluations;
                 }
                 let c = &mut g.counters;
                 c.tasks_done += 1;
@@ -562,6 +598,34 @@ impl Scheduler {
                 .collect(),
             counters: g.counters.clone(),
         }
+    }
+
+    /// The live workers with what they run and have run, by id.
+    pub fn workers(&self) -> Vec<WorkerView> {
+        let g = self.lock();
+        let now = Instant::now();
+        let mut running: HashMap<&str, usize> = HashMap::new();
+        for e in g.tasks.values() {
+            for r in &e.running {
+                *running.entry(r.worker.as_str()).or_default() += 1;
+            }
+        }
+        let mut v: Vec<WorkerView> = g
+            .workers
+            .iter()
+            .map(|(id, w)| WorkerView {
+                id: id.clone(),
+                name: w.name.clone(),
+                slots: w.slots,
+                running: running.get(id.as_str()).copied().unwrap_or(0),
+                tasks_done: w.tasks_done,
+                evaluations: w.evaluations,
+                last_seen_seconds: now.duration_since(w.last_seen).as_secs_f64(),
+                up_seconds: now.duration_since(w.registered).as_secs_f64(),
+            })
+            .collect();
+        v.sort_by(|a, b| a.id.cmp(&b.id));
+        v
     }
 
     pub fn live_workers(&self) -> usize {

@@ -1,0 +1,211 @@
+//! Who is asking: a bearer header, or a session cookie set by logging in with the token.
+//!
+//! Sessions are random 128-bit ids kept in memory (a restarted coordinator asks for the
+//! token again); the cookie is `HttpOnly` and `SameSite=Strict`, and requests that change
+//! something with a cookie must also carry `X-Requested-With: fetalfarm`, which a page on
+//! another site cannot add without the browser asking first.
+
+use std::collections::HashMap;
+use std::sync::Mutex;
+use std::time::{Duration, Instant};
+
+use axum::Json;
+use axum::extract::State;
+use axum::http::{HeaderMap, HeaderValue, StatusCode, header};
+use axum::response::{IntoResponse, Response};
+use rand::RngCore;
+
+use super::App;
+use super::api::ApiError;
+use crate::farm::auth::{AuthError, Principal, client_principal};
+
+/// The session cookie's name.
+pub const COOKIE: &str = "fetalfarm_session";
+/// How long a login lasts.
+pub const SESSION_TTL: Duration = Duration::from_secs(12 * 3600);
+/// Most sessions kept at once (the oldest go first).
+const MAX_SESSIONS: usize = 10_000;
+
+pub struct Sessions {
+    client_token: Option<String>,
+    live: Mutex<HashMap<String, (Principal, Instant)>>,
+}
+
+/// How a request was authenticated.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Via {
+    Bearer,
+    Cookie,
+    /// No token is set on this coordinator.
+    Open,
+}
+
+fn cookie_value<'a>(headers: &'a HeaderMap, name: &str) -> Option<&'a str> {
+    headers
+        .get_all(header::COOKIE)
+        .iter()
+        .filter_map(|v| v.to_str().ok())
+        .flat_map(|v| v.split(';'))
+        .find_map(|kv| {
+            let (k, v) = kv.trim().split_once('=')?;
+            (k == name).then_some(v)
+        })
+}
+
+impl Sessions {
+    pub fn new(client_token: Option<String>) -> Self {
+        Self {
+            client_token,
+            live: Mutex::new(HashMap::new()),
+        }
+    }
+
+    pub fn open(&self) -> bool {
+        self.client_token.is_none()
+    }
+
+    fn lock(&self) -> std::sync::MutexGuard<'_, HashMap<String, (Principal, Instant)>> {
+        self.live.lock().expect("no panics while sessions are held")
+    }
+
+    /// The principal of a request, or why not.
+    pub fn who(&self, headers: &HeaderMap) -> Result<(Principal, Via), ApiError> {
+        let refuse = |e: AuthError| ApiError::new(StatusCode::UNAUTHORIZED, e.to_string());
+        if let Some(v) = headers.get(header::AUTHORIZATION) {
+            let t = v.to_str().ok().and_then(|v| v.strip_prefix("Bearer "));
+            let Some(t) = t else {
+                return Err(ApiError::new(
+                    StatusCode::UNAUTHORIZED,
+                    "authorization: expected `Bearer <token>`",
+                ));
+            };
+            return client_principal(self.client_token.as_deref(), Some(t))
+                .map(|p| (p, Via::Bearer))
+                .map_err(refuse);
+        }
+        if self.open() {
+            return client_principal(None, None)
+                .map(|p| (p, Via::Open))
+                .map_err(refuse);
+        }
+        if let Some(id) = cookie_value(headers, COOKIE) {
+            let mut g = self.lock();
+            match g.get(id) {
+                Some((p, t)) if t.elapsed() < SESSION_TTL => return Ok((p.clone(), Via::Cookie)),
+                Some(_) => {
+                    g.remove(id);
+                }
+                None => {}
+            }
+            return Err(ApiError::new(
+                StatusCode::UNAUTHORIZED,
+                "session expired: log in again",
+            ));
+        }
+        Err(refuse(AuthError::Missing))
+    }
+
+    /// Like [`who`](Self::who), for requests that change something: a cookie alone is not
+    /// enough without the `X-Requested-With: fetalfarm` header.
+    pub fn who_for_change(&self, headers: &HeaderMap) -> Result<Principal, ApiError> {
+        let (p, via) = self.who(headers)?;
+        if via == Via::Cookie
+            && headers
+                .get("x-requested-with")
+                .and_then(|v| v.to_str().ok())
+                != Some("fetalfarm")
+        {
+            return Err(ApiError::new(
+                StatusCode::FORBIDDEN,
+                "x-requested-with: `fetalfarm` is required with a session cookie",
+            ));
+        }
+        Ok(p)
+    }
+
+    fn create(&self, p: Principal) -> String {
+        let mut b = [0u8; 16];
+        rand::rng().fill_bytes(&mut b);
+        let id = hex::encode(b);
+        let mut g = self.lock();
+        g.retain(|_, (_, t)| t.elapsed() < SESSION_TTL);
+        if g.len() >= MAX_SESSIONS
+            && let Some(oldest) = g
+                .iter()
+                .min_by_key(|(_, (_, t))| *t)
+                .map(|(k, _)| k.clone())
+        {
+            g.remove(&oldest);
+        }
+        g.insert(id.clone(), (p, Instant::now()));
+        id
+    }
+}
+
+#[derive(serde::Deserialize)]
+pub struct Login {
+    token: String,
+}
+
+/// `POST /api/login` `{"token": "…"}`: checks the token, sets the session cookie.
+pub async fn login(State(app): State<App>, body: Option<Json<Login>>) -> Response {
+    let Some(Json(l)) = body else {
+        return ApiError::new(
+            StatusCode::BAD_REQUEST,
+            "token: expected a JSON body {\"token\": \"…\"}",
+        )
+        .into_response();
+    };
+    if l.token.len() > 4096 {
+        return ApiError::new(StatusCode::BAD_REQUEST, "token: too long").into_response();
+    }
+    let s = &app.sessions;
+    let p = match client_principal(s.client_token.as_deref(), Some(&l.token)) {
+        Ok(p) => p,
+        Err(e) => return ApiError::new(StatusCode::UNAUTHORIZED, e.to_string()).into_response(),
+    };
+    let id = s.create(p.clone());
+    let cookie = format!(
+        "{COOKIE}={id}; Path=/; HttpOnly; SameSite=Strict; Max-Age={}",
+        SESSION_TTL.as_secs()
+    );
+    let mut r = Json(p).into_response();
+    if let Ok(v) = HeaderValue::from_str(&cookie) {
+        r.headers_mut().insert(header::SET_COOKIE, v);
+    }
+    r
+}
+
+/// `POST /api/logout`: forgets the session.
+pub async fn logout(State(app): State<App>, headers: HeaderMap) -> Response {
+    if let Some(id) = cookie_value(&headers, COOKIE) {
+        app.sessions.lock().remove(id);
+    }
+    let mut r = StatusCode::NO_CONTENT.into_response();
+    r.headers_mut().insert(
+        header::SET_COOKIE,
+        HeaderValue::from_static(
+            "fetalfarm_session=; Path=/; HttpOnly; SameSite=Strict; Max-Age=0",
+        ),
+    );
+    r
+}
+
+#[derive(serde::Serialize)]
+struct WhoAmI {
+    user: String,
+    role: crate::farm::auth::Role,
+    /// Whether this coordinator asks for a token at all.
+    token_required: bool,
+}
+
+/// `GET /api/whoami`.
+pub async fn whoami(State(app): State<App>, headers: HeaderMap) -> Result<Response, ApiError> {
+    let (p, _) = app.sessions.who(&headers)?;
+    Ok(Json(WhoAmI {
+        user: p.user,
+        role: p.role,
+        token_required: !app.sessions.open(),
+    })
+    .into_response())
+}
