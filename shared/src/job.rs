@@ -11,10 +11,11 @@ use serde::{Deserialize, Serialize};
 use crate::fit::bounds::Bounds;
 use crate::fit::guesses::initial_guess;
 use crate::fit::objective::{Metric, Objective, Targets};
+use crate::fit::prior::PriorSpec;
 use crate::methods::lm::LmConfig;
 use crate::methods::psi::PsiConfig;
 use crate::model::params::index_of;
-use crate::model::tracings::TRACING_NAMES;
+use crate::model::tracings::{TRACING_NAMES, tracing_index};
 use crate::{ObservationSet, ParameterSet, SimConfig, model};
 
 /// A calibration method.
@@ -107,7 +108,17 @@ pub struct JobSpec {
     pub cycles: u32,
     /// Time step, s.
     pub dt: f64,
+    /// Observation noise: the sd of each tracing's measurement error relative to its largest
+    /// |value| (0.02: 2%). Residuals are divided by it, so the objective is −2·log-likelihood
+    /// and the posterior has a scale. Default: `noise` when targets are made noisy, else none
+    /// (plain least squares as in the paper).
+    pub sigma: Option<f64>,
+    /// `prior = "default"` or `"none"`, or a `[prior]` table (see `fit::prior`). Left out: the
+    /// default prior when the job has a σ, none otherwise.
+    pub prior: Option<PriorSpec>,
     // Tables last (TOML writes them after the plain values).
+    /// Per-tracing σ, `NAME = 0.05`, overriding `sigma` for that tracing.
+    pub sigma_tracing: BTreeMap<String, f64>,
     /// Per-parameter bounds, `NAME = [lo, hi]`, overriding `bounds_factor`.
     pub bounds: BTreeMap<String, [f64; 2]>,
     pub psi: PsiConfig,
@@ -132,6 +143,9 @@ impl Default for JobSpec {
             free: None,
             cycles: model::DEFAULT_CYCLES,
             dt: model::DEFAULT_DT,
+            sigma: None,
+            prior: None,
+            sigma_tracing: BTreeMap::new(),
             bounds: BTreeMap::new(),
             psi: PsiConfig::default(),
             lm: LmConfig::default(),
@@ -156,6 +170,77 @@ fn bad<T>(field: impl Into<String>, message: impl Into<String>) -> Result<T, Job
 }
 
 impl JobSpec {
+    /// The free parameter indices, ascending (all 72 when `free` is left out).
+    fn free_indices(&self) -> Result<Vec<usize>, JobError> {
+        let Some(names) = &self.free else {
+            return Ok((0..crate::NUM_PARAMS).collect());
+        };
+        if names.is_empty() {
+            return bad("free", "name at least one parameter");
+        }
+        let mut free = Vec::new();
+        for name in names {
+            let Some(i) = index_of(name) else {
+                return bad("free", format!("unknown parameter `{name}`"));
+            };
+            if !free.contains(&i) {
+                free.push(i);
+            }
+        }
+        free.sort_unstable();
+        Ok(free)
+    }
+
+    /// σ of every observed tracing (`targets.observed` order), or `None` without a noise
+    /// model. A σ must be a relative level in (0, 1].
+    fn noise_levels(&self, targets: &Targets) -> Result<Option<Vec<f64>>, JobError> {
+        let check = |field: &str, v: f64| {
+            if v.is_finite() && v > 0.0 && v <= 1.0 {
+                Ok(v)
+            } else {
+                bad(
+                    field,
+                    format!("must be a relative noise level in (0, 1], got {v}"),
+                )
+            }
+        };
+        let default = match self.sigma {
+            Some(v) => Some(check("sigma", v)?),
+            None if self.noise > 0.0 => Some(self.noise),
+            None => None,
+        };
+        let mut per = BTreeMap::new();
+        for (name, &v) in &self.sigma_tracing {
+            let field = format!("sigma_tracing.{name}");
+            let Some(i) = tracing_index(name) else {
+                return bad(field, format!("unknown tracing `{name}`"));
+            };
+            if !targets.observed.contains(&i) {
+                return bad(field, format!("{name} is not observed in this job"));
+            }
+            per.insert(i, check(&field, v)?);
+        }
+        if default.is_none() && per.is_empty() {
+            return Ok(None);
+        }
+        targets
+            .observed
+            .iter()
+            .map(|i| match (per.get(i), default) {
+                (Some(&v), _) => Ok(v),
+                (None, Some(v)) => Ok(v),
+                (None, None) => bad(
+                    "sigma",
+                    format!(
+                        "{} has no σ: give `sigma` for the tracings not in sigma_tracing",
+                        TRACING_NAMES[*i]
+                    ),
+                ),
+            })
+            .collect::<Result<Vec<_>, _>>()
+            .map(Some)
+    }
+
     /// Parses a job file (TOML). Paths in it are relative to the file's directory.
     pub fn from_toml_file(path: &Path) -> Result<Self, JobError> {
         let text = std::fs::read_to_string(path).map_err(|e| JobError {
@@ -318,16 +403,43 @@ impl JobSpec {
             (Some(c), _) => c.label(),
             (None, _) => format!("custom({})", targets.observed.len()),
         };
-        let objective = Objective::new(targets, metric);
-        if objective.residual_count() == 0 {
+        let sigma = self.noise_levels(&targets)?;
+        // Synthetic patients: guesses around the truth, as in the paper; measured targets:
+        // around the reference fetus (or the given truth). With a prior: around its median.
+        let free = self.free_indices()?;
+        let prior_spec = match (&self.prior, &sigma) {
+            (Some(p), _) => Some(p.clone()),
+            (None, Some(_)) => Some(PriorSpec::Named("default".into())),
+            (None, None) => None,
+        };
+        let prior = match prior_spec {
+            Some(p) => p
+                .resolve(&ParameterSet::reference(), &free)
+                .or_else(|(f, m)| bad(f, m))?,
+            None => None,
+        };
+        if prior.is_some() && sigma.is_none() {
+            return bad(
+                "prior",
+                "a prior needs the noise level `sigma` to be weighed against the data \
+                 (give sigma, or prior = \"none\")",
+            );
+        }
+        let mut centre = truth.unwrap_or_else(ParameterSet::reference);
+        if let Some(p) = &prior {
+            for &i in &free {
+                centre
+                    .set(i, p.mu[i].exp())
+                    .or_else(|e| bad("prior", e.to_string()))?;
+            }
+        }
+        let objective = Objective::bayesian(targets, metric, sigma, prior);
+        if objective.data_residual_count() == 0 {
             return bad(
                 "targets",
                 "the observed tracings are zero throughout: nothing to fit",
             );
         }
-        // Synthetic patients: guesses around the truth, as in the paper; measured targets:
-        // around the reference fetus (or the given truth).
-        let centre = truth.unwrap_or_else(ParameterSet::reference);
         let mut bounds = Bounds::around(&centre, self.bounds_factor);
         for (name, [lo, hi]) in &self.bounds {
             let field = format!("bounds.{name}");
@@ -340,22 +452,7 @@ impl JobSpec {
             bounds.lo[i] = *lo;
             bounds.hi[i] = *hi;
         }
-        if let Some(names) = &self.free {
-            if names.is_empty() {
-                return bad("free", "name at least one parameter");
-            }
-            let mut free = Vec::new();
-            for name in names {
-                let Some(i) = index_of(name) else {
-                    return bad("free", format!("unknown parameter `{name}`"));
-                };
-                if !free.contains(&i) {
-                    free.push(i);
-                }
-            }
-            free.sort_unstable();
-            bounds.free = free;
-        }
+        bounds.free = free;
         let starts: Vec<ParameterSet> = (0..self.guesses)
             .map(|g| initial_guess(&centre, self.seed, g, &bounds.free))
             .collect();
@@ -392,7 +489,7 @@ impl JobSpec {
             truth: if targets_path.is_some() {
                 truth
             } else {
-                Some(centre)
+                Some(truth.unwrap_or_else(ParameterSet::reference))
             },
             starts,
             bounds,

@@ -1,6 +1,7 @@
 //! Subcommands of `fetalfarm`.
 
 mod bench;
+mod design;
 mod farm;
 mod health;
 mod run;
@@ -39,6 +40,9 @@ pub enum Command {
     Simulate(simulate::Args),
     /// Times forward runs.
     Bench(bench::Args),
+    /// Ranks the tracings not observed by how much each would shrink the posterior of the
+    /// 12 key parameters: which Doppler site to add next.
+    Design(design::Args),
 }
 
 pub fn run(cli: Cli) -> anyhow::Result<()> {
@@ -53,5 +57,6 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Health(a) => health::run(a),
         Command::Simulate(a) => simulate::run(a),
         Command::Bench(a) => bench::run(a),
+        Command::Design(a) => design::run(a),
     }
 }

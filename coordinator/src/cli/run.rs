@@ -39,6 +39,14 @@ pub struct JobArgs {
     /// Relative noise added to the targets.
     #[arg(long)]
     pub noise: Option<f64>,
+    /// Observation noise σ of every tracing, relative to its largest |value| (0.02: 2%).
+    /// Makes the objective a negative log-likelihood and turns on the default prior.
+    #[arg(long, value_name = "S")]
+    pub sigma: Option<f64>,
+    /// The prior: `default` (log-normal around the reference fetus, sd 0.5 log units) or
+    /// `none` (plain least squares); a `[prior]` table in the job file sets it per parameter.
+    #[arg(long, value_name = "default|none")]
+    pub prior: Option<String>,
     /// PSI forward runs per guess.
     #[arg(long, value_name = "RUNS")]
     pub psi_budget: Option<usize>,
@@ -83,6 +91,12 @@ impl JobArgs {
         }
         if let Some(v) = self.noise {
             s.noise = v;
+        }
+        if let Some(v) = self.sigma {
+            s.sigma = Some(v);
+        }
+        if let Some(v) = &self.prior {
+            s.prior = Some(fetalfarm_shared::fit::prior::PriorSpec::Named(v.clone()));
         }
         if let Some(v) = self.psi_budget {
             s.psi.budget = v;

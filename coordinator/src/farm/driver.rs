@@ -181,8 +181,10 @@ impl Farm {
             .map(|w| w.2 as usize)
             .sum::<usize>()
             .max(1);
+        let local = std::thread::available_parallelism().map_or(1, |n| n.get());
         Ok(Study {
             pi_spread: guess_pi_spread(&row.job, 1),
+            posteriors: fetalfarm_shared::methods::posterior::of_runs(&row.job, &runs, local),
             job: row.job.clone(),
             runs,
             wall_seconds: self.seconds(row),

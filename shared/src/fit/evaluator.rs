@@ -98,7 +98,15 @@ impl Evaluator for LocalEvaluator {
         let obj = &self.objective;
         map_runs(&self.sim, batch, self.threads, &|t| obj.residuals(t))
             .into_iter()
-            .map(Result::ok)
+            .zip(batch)
+            .map(|(r, ps)| {
+                r.ok().map(|mut r| {
+                    if let Some(p) = &obj.prior {
+                        p.append_residuals(ps, &mut r);
+                    }
+                    r
+                })
+            })
             .collect()
     }
 
@@ -106,7 +114,16 @@ impl Evaluator for LocalEvaluator {
         let obj = &self.objective;
         map_runs(&self.sim, batch, self.threads, &|t| obj.value(t))
             .into_iter()
-            .map(|r| r.unwrap_or(f64::INFINITY))
+            .zip(batch)
+            .map(|(r, ps)| match (r, &obj.prior) {
+                (Ok(v), None) => v,
+                (Ok(v), Some(p)) => {
+                    let mut pr = Vec::with_capacity(p.len());
+                    p.append_residuals(ps, &mut pr);
+                    v + sum_of_squares(&pr)
+                }
+                (Err(_), _) => f64::INFINITY,
+            })
             .collect()
     }
 

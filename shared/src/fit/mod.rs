@@ -6,3 +6,5 @@ pub mod evaluator;
 pub mod guesses;
 pub mod objective;
 pub mod observation;
+pub mod patients;
+pub mod prior;

@@ -11,6 +11,7 @@ use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, StandardNormal};
 use serde::{Deserialize, Serialize};
 
+use crate::fit::prior::Prior;
 use crate::model::ConfigOrDiverged;
 use crate::model::tracings::{TRACING_NAMES, tracing_index};
 use crate::{ObservationSet, ParameterSet, SimConfig, Tracings};
@@ -216,8 +217,9 @@ impl Targets {
         })
     }
 
-    /// Multiplies every target sample by (1 + level·z), z standard normal from a ChaCha8
-    /// stream seeded by `seed`: relative measurement noise, reproducible.
+    /// Adds white noise to every target sample: level·peak·z, z standard normal from a
+    /// ChaCha8 stream seeded by `seed`, peak the tracing's largest |value| over its cycle
+    /// (the noise model that `sigma` describes). Reproducible.
     pub fn with_noise(mut self, level: f64, seed: u64) -> Result<Self, TargetError> {
         if !(level.is_finite() && level >= 0.0) {
             return Err(TargetError::Noise(level));
@@ -227,9 +229,12 @@ impl Targets {
         }
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         rng.set_stream(crate::methods::seeds::NOISE);
-        for v in self.values.iter_mut().flatten() {
-            let z: f64 = StandardNormal.sample(&mut rng);
-            *v *= 1.0 + level * z;
+        for cycle in self.values.iter_mut() {
+            let peak = cycle.iter().fold(0.0f64, |m, v| m.max(v.abs()));
+            for v in cycle.iter_mut() {
+                let z: f64 = StandardNormal.sample(&mut rng);
+                *v += level * peak * z;
+            }
         }
         Ok(self)
     }
@@ -278,24 +283,50 @@ struct Term {
     samples: Vec<usize>,
     /// L2: target samples; FFT: target amplitudes.
     target: Vec<f64>,
-    /// 1/(scale·√count): each tracing's squares sum to a mean squared relative error.
+    /// Without a noise level: 1/(scale·√count), each tracing's squares sum to a mean squared
+    /// relative error. With σ: 1/(σ·scale) (L2), so the squares sum to −2·log-likelihood.
     weight: f64,
+    /// FFT with σ: the weight of the mean (k = 0), whose noise sd is half a harmonic's.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    dc_weight: Option<f64>,
 }
 
-/// A calibration objective: targets and metric, as residuals.
+/// A calibration objective: targets and metric, as residuals; with a noise level σ per
+/// tracing and a prior, the residuals' sum of squares is −2·log-posterior (up to a constant).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Objective {
     pub metric: Metric,
     pub targets: Targets,
     terms: Vec<Term>,
     residual_count: usize,
+    /// Noise sd of each observed tracing (as `targets.observed`), relative to its largest
+    /// |value|; `None`: no noise model (plain least squares, every tracing weighing alike).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub sigma: Option<Vec<f64>>,
+    /// The prior, whose residuals follow the data's.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub prior: Option<Prior>,
 }
 
 impl Objective {
+    /// Plain least squares: no noise level, no prior.
     pub fn new(targets: Targets, metric: Metric) -> Self {
+        Self::bayesian(targets, metric, None, None)
+    }
+
+    /// With the noise sd `sigma[j]` of tracing `targets.observed[j]` (relative to its
+    /// largest |value|) and a prior.
+    pub fn bayesian(
+        targets: Targets,
+        metric: Metric,
+        sigma: Option<Vec<f64>>,
+        prior: Option<Prior>,
+    ) -> Self {
+        let n_samples = targets.samples.max(1) as f64;
         let mut terms = Vec::new();
         for (j, &tracing) in targets.observed.iter().enumerate() {
             let cycle = &targets.values[j];
+            let s = sigma.as_ref().map(|s| s[j]);
             let term = match metric {
                 Metric::L2 => {
                     let peak = cycle.iter().fold(0.0f64, |m, v| m.max(v.abs()));
@@ -307,12 +338,16 @@ impl Objective {
                         continue; // a tracing that is zero throughout carries no shape
                     }
                     let target = samples.iter().map(|&k| cycle[k]).collect();
-                    let weight = 1.0 / (peak * (samples.len() as f64).sqrt());
+                    let weight = match s {
+                        Some(s) => 1.0 / (s * peak),
+                        None => 1.0 / (peak * (samples.len() as f64).sqrt()),
+                    };
                     Term {
                         tracing,
                         samples,
                         target,
                         weight,
+                        dc_weight: None,
                     }
                 }
                 Metric::Fft => {
@@ -321,11 +356,22 @@ impl Objective {
                     if peak == 0.0 {
                         continue;
                     }
+                    // White noise of sd σ·scale on n samples: the mean's sd is σ·scale/√n,
+                    // a harmonic amplitude's σ·scale·√(2/n).
+                    let scale = cycle.iter().fold(0.0f64, |m, v| m.max(v.abs()));
+                    let (weight, dc_weight) = match s {
+                        Some(s) => (
+                            (n_samples / 2.0).sqrt() / (s * scale),
+                            Some(n_samples.sqrt() / (s * scale)),
+                        ),
+                        None => (1.0 / (peak * (FFT_COMPONENTS as f64).sqrt()), None),
+                    };
                     Term {
                         tracing,
                         samples: Vec::new(),
                         target: amp.to_vec(),
-                        weight: 1.0 / (peak * (FFT_COMPONENTS as f64).sqrt()),
+                        weight,
+                        dc_weight,
                     }
                 }
             };
@@ -337,15 +383,44 @@ impl Objective {
             targets,
             terms,
             residual_count,
+            sigma,
+            prior,
         }
     }
 
-    /// Length of the residual vector.
+    /// Length of the residual vector (the data's, then the prior's).
     pub fn residual_count(&self) -> usize {
+        self.residual_count + self.prior.as_ref().map_or(0, Prior::len)
+    }
+
+    /// Length of the data part of the residual vector.
+    pub fn data_residual_count(&self) -> usize {
         self.residual_count
     }
 
-    /// Residuals of a trial run (its recorded cycle against the targets).
+    /// Which rows of the data residuals each compared tracing fills: (tracing, rows).
+    pub fn term_rows(&self) -> Vec<(usize, std::ops::Range<usize>)> {
+        let mut at = 0;
+        self.terms
+            .iter()
+            .map(|t| {
+                let r = at..at + t.target.len();
+                at = r.end;
+                (t.tracing, r)
+            })
+            .collect()
+    }
+
+    /// Residuals of parameters `ps` whose run gave `t`: the data's, then the prior's.
+    pub fn residuals_at(&self, ps: &ParameterSet, t: &Tracings) -> Vec<f64> {
+        let mut r = self.residuals(t);
+        if let Some(p) = &self.prior {
+            p.append_residuals(ps, &mut r);
+        }
+        r
+    }
+
+    /// Data residuals of a trial run (its recorded cycle against the targets).
     pub fn residuals(&self, t: &Tracings) -> Vec<f64> {
         let mut r = Vec::with_capacity(self.residual_count);
         for term in &self.terms {
@@ -358,8 +433,12 @@ impl Objective {
                 }
                 Metric::Fft => {
                     let amp = harmonic_amplitudes(cycle);
-                    for (a, y) in amp.iter().zip(&term.target) {
-                        r.push((a - y) * term.weight);
+                    for (k, (a, y)) in amp.iter().zip(&term.target).enumerate() {
+                        let w = match (k, term.dc_weight) {
+                            (0, Some(w)) => w,
+                            _ => term.weight,
+                        };
+                        r.push((a - y) * w);
                     }
                 }
             }
@@ -367,9 +446,20 @@ impl Objective {
         r
     }
 
-    /// Sum of squared residuals.
+    /// Sum of squared data residuals.
     pub fn value(&self, t: &Tracings) -> f64 {
         sum_of_squares(&self.residuals(t))
+    }
+
+    /// Sum of squared residuals, the prior's included.
+    pub fn value_at(&self, ps: &ParameterSet, t: &Tracings) -> f64 {
+        let mut v = self.value(t);
+        if let Some(p) = &self.prior {
+            let mut r = Vec::with_capacity(p.len());
+            p.append_residuals(ps, &mut r);
+            v += sum_of_squares(&r);
+        }
+        v
     }
 }
 

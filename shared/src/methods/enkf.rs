@@ -43,10 +43,10 @@ pub struct EnkfConfig {
     /// Ensemble members N.
     pub members: usize,
     pub spread: Spread,
-    /// s of the log-normal spread.
+    /// s of the log-normal spread (a job with a prior uses the prior's sd instead).
     pub log_sd: f64,
     /// Relative observation noise σ_obs: D = diag((σ_obs·scale)²), scale = the largest |value|
-    /// of each observed tracing over its cycle.
+    /// of each observed tracing over its cycle. A job with `sigma` uses its σ instead.
     pub obs_noise: f64,
     /// Safeguard τ > 1 on the integration-error noise.
     pub tau: f64,
@@ -185,8 +185,10 @@ pub fn run(
                             base * (1.0 + 0.05 * u + 0.5 * dt * e)
                         }
                         Spread::Lognormal => {
+                            // The prior's spread when the job has one.
+                            let sd = objective.prior.as_ref().map_or(config.log_sd, |p| p.sd[i]);
                             let e: f64 = StandardNormal.sample(&mut rng);
-                            base * (config.log_sd * e).exp()
+                            base * (sd * e).exp()
                         }
                     };
                     v.max(f64::MIN_POSITIVE).ln().clamp(lo[i], hi[i])
@@ -237,7 +239,12 @@ pub fn run(
         .iter()
         .map(|c| c.iter().fold(0.0f64, |a, v| a.max(v.abs())).max(1e-9))
         .collect();
-    let obs_sd: Vec<f64> = scale.iter().map(|s| config.obs_noise * s).collect();
+    // The job's noise level σ per tracing when it has one, else `obs_noise`.
+    let obs_sd: Vec<f64> = scale
+        .iter()
+        .enumerate()
+        .map(|(q, s)| objective.sigma.as_ref().map_or(config.obs_noise, |v| v[q]) * s)
+        .collect();
     // One random stream per member, so that draws do not depend on threads.
     let mut member_rngs: Vec<ChaCha8Rng> = (0..n_members)
         .map(|k| seeds::rng(seed, seeds::ENKF + ((g as u64) << 20) + 1 + k as u64))

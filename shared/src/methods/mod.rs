@@ -1,8 +1,10 @@
 //! The calibration methods (PSI, Levenberg–Marquardt, the Ensemble Kalman Filter), their
 //! seeded random streams, and the studies that run them guess by guess.
 
+pub mod design;
 pub mod enkf;
 pub mod lm;
+pub mod posterior;
 pub mod psi;
 pub mod seeds;
 pub mod study;

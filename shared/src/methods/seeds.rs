@@ -20,3 +20,5 @@ pub fn rng(seed: u64, stream: u64) -> ChaCha8Rng {
     r.set_stream(stream);
     r
 }
+/// Streams of synthetic patients: `PATIENT + seed`.
+pub const PATIENT: u64 = 4 << 32;

@@ -412,3 +412,87 @@ pub fn convergence_svg(
     }
     Ok(svg)
 }
+
+/// Estimates ± 95% intervals against the truth: per parameter (x), the estimate divided by
+/// the truth (dot) and its interval (bar), log scale, the truth the line at 1; intervals
+/// that miss the truth in red.
+pub fn intervals_svg(
+    title: &str,
+    names: &[String],
+    ratio: &[(f64, f64, f64)],
+) -> Result<String, String> {
+    let mut svg = String::new();
+    {
+        let width = (300 + 22 * names.len()).clamp(700, 1800) as u32;
+        let root = SVGBackend::with_string(&mut svg, (width, 600)).into_drawing_area();
+        root.fill(&WHITE).map_err(err)?;
+        let (mut lo, mut hi) = (0.5f64, 2.0f64);
+        for &(e, a, b) in ratio {
+            for v in [e, a, b] {
+                if v.is_finite() && v > 0.0 {
+                    lo = lo.min(v);
+                    hi = hi.max(v);
+                }
+            }
+        }
+        let (lo, hi) = ((lo / 1.2).max(1e-3), (hi * 1.2).min(1e3));
+        let n = names.len() as f64;
+        let mut chart = ChartBuilder::on(&root)
+            .caption(title, ("sans-serif", 22))
+            .margin(15)
+            .x_label_area_size(80)
+            .y_label_area_size(60)
+            .build_cartesian_2d(0.0..n, (lo..hi).log_scale())
+            .map_err(err)?;
+        let owned: Vec<String> = names.to_vec();
+        chart
+            .configure_mesh()
+            .x_labels(names.len() * 2 + 1)
+            .x_label_formatter(&|x| {
+                let k = x.floor() as usize;
+                if (x - x.floor() - 0.5).abs() < 1e-6 && k < owned.len() {
+                    owned[k].clone()
+                } else {
+                    String::new()
+                }
+            })
+            .x_label_style(
+                ("sans-serif", 11)
+                    .into_font()
+                    .transform(FontTransform::Rotate90),
+            )
+            .y_desc("estimate / truth, with the 95% interval")
+            .disable_x_mesh()
+            .draw()
+            .map_err(err)?;
+        chart
+            .draw_series(LineSeries::new(
+                [(0.0, 1.0), (n, 1.0)],
+                BLACK.stroke_width(1),
+            ))
+            .map_err(err)?;
+        for (k, &(e, a, b)) in ratio.iter().enumerate() {
+            let x = k as f64 + 0.5;
+            let c = if a <= 1.0 && 1.0 <= b {
+                PALETTE[0]
+            } else {
+                PALETTE[1]
+            };
+            let (a, b) = (a.clamp(lo, hi), b.clamp(lo, hi));
+            chart
+                .draw_series(LineSeries::new([(x, a), (x, b)], c.stroke_width(2)))
+                .map_err(err)?;
+            if e.is_finite() && e > 0.0 {
+                chart
+                    .draw_series(std::iter::once(Circle::new(
+                        (x, e.clamp(lo, hi)),
+                        3,
+                        c.filled(),
+                    )))
+                    .map_err(err)?;
+            }
+        }
+        root.present().map_err(err)?;
+    }
+    Ok(svg)
+}

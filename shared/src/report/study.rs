@@ -1,6 +1,7 @@
 //! The files of a finished study: `report.md` (tables like the paper's, figures linked),
 //! `results.json`, CSVs and SVG figures.
 
+use std::collections::BTreeMap;
 use std::fmt::Write as _;
 use std::path::Path;
 
@@ -10,6 +11,7 @@ use crate::fit::evaluator::map_runs;
 use crate::fit::guesses::{PiSpread, pi_spread};
 use crate::fit::observation::SET_B;
 use crate::job::{Job, Method};
+use crate::methods::posterior::Posterior;
 use crate::methods::study::{MethodStats, RunResult, method_stats, min_variance_pick};
 use crate::model::params::KEY_PARAMS;
 use crate::report::figures;
@@ -28,6 +30,9 @@ pub struct Study {
     pub pi_spread: Vec<PiSpread>,
     pub wall_seconds: f64,
     pub threads: usize,
+    /// The Laplace posterior at each run's estimate (as `runs`).
+    #[serde(default)]
+    pub posteriors: Vec<Option<Posterior>>,
 }
 
 /// The PI sites of Table 1: the observed ones among the 15 Doppler sites of set B (all 15
@@ -68,6 +73,40 @@ struct RunJson<'a> {
     iterations: u64,
     termination: &'a str,
     trace: &'a [f64],
+    /// Laplace posterior: 95% interval (parameter units) and sd of log θ per free parameter.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    interval95: Option<BTreeMap<&'a str, [f64; 2]>>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    sd_log: Option<BTreeMap<&'a str, f64>>,
+    /// The EnKF ensemble's own final sd of log θ.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    ensemble_sd_log: Option<BTreeMap<&'a str, f64>>,
+    /// Per free parameter: posterior/prior sd ratio and verdict; the weakest directions.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    identifiability: Option<serde_json::Value>,
+    /// How many free parameters' intervals hold the truth (synthetic patients).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    coverage: Option<[usize; 2]>,
+}
+
+/// Per method: the fraction of (guess, free parameter) pairs whose 95% interval holds the
+/// truth, the hits and the total.
+pub fn coverage_by_method(study: &Study) -> Vec<(Method, f64, usize, usize)> {
+    let Some(truth) = study.job.truth else {
+        return Vec::new();
+    };
+    let mut by: BTreeMap<Method, (usize, usize)> = BTreeMap::new();
+    for (r, p) in study.runs.iter().zip(&study.posteriors) {
+        if let Some(p) = p {
+            let (h, n) = p.coverage(&truth);
+            let e = by.entry(r.method).or_default();
+            e.0 += h;
+            e.1 += n;
+        }
+    }
+    by.into_iter()
+        .map(|(m, (h, n))| (m, h as f64 / n.max(1) as f64, h, n))
+        .collect()
 }
 
 /// `results.json`.
@@ -77,7 +116,9 @@ pub fn results_json(study: &Study) -> String {
     let runs: Vec<RunJson> = study
         .runs
         .iter()
-        .map(|r| RunJson {
+        .enumerate()
+        .map(|(k, r)| (r, study.posteriors.get(k).and_then(Option::as_ref)))
+        .map(|(r, post)| RunJson {
             method: r.method.name(),
             guess: r.guess,
             start: &r.start,
@@ -88,7 +129,53 @@ pub fn results_json(study: &Study) -> String {
             iterations: r.iterations,
             termination: &r.termination,
             trace: &r.trace,
+            interval95: post.map(|p| {
+                p.params
+                    .iter()
+                    .map(|q| (q.name.as_str(), q.interval95))
+                    .collect()
+            }),
+            sd_log: post.map(|p| {
+                p.params
+                    .iter()
+                    .map(|q| (q.name.as_str(), q.sd_log))
+                    .collect()
+            }),
+            ensemble_sd_log: post.and_then(|p| {
+                p.params
+                    .iter()
+                    .map(|q| q.ensemble_sd_log.map(|v| (q.name.as_str(), v)))
+                    .collect()
+            }),
+            identifiability: post.map(|p| {
+                serde_json::json!({
+                    "params": p.params.iter().map(|q| (q.name.clone(), serde_json::json!({
+                        "ratio": q.ratio,
+                        "prior_sd_log": q.prior_sd_log,
+                        "verdict": q.verdict,
+                    }))).collect::<serde_json::Map<_, _>>(),
+                    "weakest": p.weakest.iter().map(|d| serde_json::json!({
+                        "sd_log": d.sd_log,
+                        "components": d.components,
+                        "describe": d.describe(),
+                    })).collect::<Vec<_>>(),
+                    "data_chi2": p.data_chi2,
+                    "data_n": p.data_n,
+                    "residual_variance": p.residual_variance,
+                })
+            }),
+            coverage: match (post, job.truth) {
+                (Some(p), Some(t)) => {
+                    let (h, n) = p.coverage(&t);
+                    Some([h, n])
+                }
+                _ => None,
+            },
         })
+        .collect();
+    let coverage: Vec<serde_json::Value> = coverage_by_method(study)
+        .into_iter()
+        .map(|(m, f, h, n)| serde_json::json!({"method": m.name(), "fraction": f, "hits": h, "total": n}))
         .collect();
     let v = serde_json::json!({
         "job": {
@@ -103,6 +190,11 @@ pub fn results_json(study: &Study) -> String {
             "dt": job.sim.dt,
             "psi": job.psi,
             "lm": job.lm,
+            "sigma": job.objective.sigma,
+            "prior": job.objective.prior.as_ref().map(|p| serde_json::json!({
+                "median": p.median(),
+                "sd_log": p.sd,
+            })),
         },
         "truth": job.truth,
         "wall_seconds": study.wall_seconds,
@@ -110,6 +202,7 @@ pub fn results_json(study: &Study) -> String {
         "pi_spread": study.pi_spread,
         "runs": runs,
         "stats": stats,
+        "coverage95": coverage,
     });
     serde_json::to_string_pretty(&v).expect("plain data serialises")
 }
@@ -412,6 +505,41 @@ pub fn write_study(dir: &Path, study: &Study) -> Result<(), String> {
         md.push_str("## Figures\n\n- [fit.svg](fit.svg): fitted against target tracings (Fig. 3)\n- [sensitivity.svg](sensitivity.svg): PI sensitivity at the best estimate (Fig. 7)\n\n![fit](fit.svg)\n");
     }
 
+    if let Some(best) = best
+        && let Some(Some(post)) = study
+            .runs
+            .iter()
+            .position(|r| std::ptr::eq(r, best))
+            .map(|k| study.posteriors.get(k).cloned().flatten())
+    {
+        md.push_str(&posterior_section(study, best, &post));
+        if let Some(truth) = job.truth {
+            let names: Vec<String> = post.params.iter().map(|p| p.name.clone()).collect();
+            let ratio: Vec<(f64, f64, f64)> = post
+                .params
+                .iter()
+                .map(|p| {
+                    let t = truth.get(crate::model::params::index_of(&p.name).expect("own"));
+                    (p.estimate / t, p.interval95[0] / t, p.interval95[1] / t)
+                })
+                .collect();
+            write(
+                "intervals.svg",
+                &figures::intervals_svg(
+                    &format!(
+                        "Case {}: {} estimate of guess {} ± 95% interval, against the truth",
+                        job.observed_label,
+                        final_method.name(),
+                        best.guess
+                    ),
+                    &names,
+                    &ratio,
+                )?,
+            )?;
+            md.push_str("![intervals](intervals.svg)\n\n");
+        }
+    }
+
     // Fig. 3: the best final estimate against the target.
     if let Some(best) = best {
         let runs = map_runs(&sim, &[best.estimate], 1, &|t| t.clone());
@@ -515,6 +643,172 @@ pub fn write_study(dir: &Path, study: &Study) -> Result<(), String> {
     }
     write("report.md", &md)?;
     Ok(())
+}
+
+/// report.md's posterior section for the best run: noise model, intervals beside x̄ and σ,
+/// coverage, identifiability verdicts and the weakest directions.
+fn posterior_section(study: &Study, best: &RunResult, post: &Posterior) -> String {
+    let job = &study.job;
+    let mut md = String::from("\n## Posterior (Laplace approximation) and identifiability\n\n");
+    match (&job.objective.sigma, &job.objective.prior) {
+        (Some(sig), prior) => {
+            let (lo, hi) = sig
+                .iter()
+                .fold((f64::INFINITY, 0.0f64), |(a, b), v| (a.min(*v), b.max(*v)));
+            let s = if lo == hi {
+                format!("{lo}")
+            } else {
+                format!("{lo}–{hi}")
+            };
+            writeln!(md, "Noise model: white noise of sd σ = {s} of each tracing's largest |value|; the objective is −2·log-likelihood{}.", match prior {
+                Some(p) => format!(" plus a log-normal prior (sd {} log units, median the reference fetus unless set), i.e. −2·log-posterior", fmt_sd(&p.sd)),
+                None => " (no prior)".into(),
+            }).unwrap();
+        }
+        (None, _) => {
+            md.push_str("No noise level σ was given: plain least squares, and the posterior takes the residuals' variance from the fit (s² = ‖r‖²/(n − p)). Intervals are then only as honest as that estimate; give `sigma` for a likelihood and a prior.\n");
+        }
+    }
+    writeln!(
+        md,
+        "\nAt the estimate of guess {} ({}): data χ² = {:.4e} over n = {} residuals (χ²/n = {:.3}: ≈ 1 when σ is right and the fit reaches the noise). Posterior from the Gauss–Newton Hessian JᵀJ + prior precision in log-parameters, J by central differences ({} runs); interval = exp(log θ̂ ± 1.96·sd).\n",
+        best.guess,
+        best.method.name(),
+        post.data_chi2,
+        post.data_n,
+        post.data_chi2 / post.data_n.max(1) as f64,
+        post.evaluations
+    )
+    .unwrap();
+    let stats = job.truth.map(|t| method_stats(&study.runs, &t));
+    let mstats = stats
+        .as_ref()
+        .and_then(|s| s.iter().find(|m| m.method == best.method));
+    md.push_str("| Parameter | estimate | 95% interval | sd (log) |");
+    if mstats.is_some() {
+        md.push_str(" truth | in interval | x̄ | σ |");
+    }
+    if post.params.iter().any(|p| p.ensemble_sd_log.is_some()) {
+        md.push_str(" EnKF ensemble sd (log) |");
+    }
+    md.push_str(" posterior/prior sd | verdict |\n|---|---:|---|---:|");
+    if mstats.is_some() {
+        md.push_str("---:|:---:|---:|---:|");
+    }
+    if post.params.iter().any(|p| p.ensemble_sd_log.is_some()) {
+        md.push_str("---:|");
+    }
+    md.push_str("---:|---|\n");
+    let shown: Vec<&crate::methods::posterior::ParamPosterior> = post
+        .params
+        .iter()
+        .filter(|p| {
+            KEY_PARAMS
+                .iter()
+                .any(|&k| PARAM_NAMES[k] == p.name.as_str())
+        })
+        .collect();
+    for p in &shown {
+        let i = crate::model::params::index_of(&p.name).expect("own names");
+        write!(
+            md,
+            "| {} | {:.4} | [{:.4}, {:.4}] | {:.3} |",
+            p.name, p.estimate, p.interval95[0], p.interval95[1], p.sd_log
+        )
+        .unwrap();
+        if let (Some(m), Some(t)) = (mstats, job.truth) {
+            let tv = t.get(i);
+            write!(
+                md,
+                " {:.4} | {} | {} | {} |",
+                tv,
+                if p.interval95[0] <= tv && tv <= p.interval95[1] {
+                    "yes"
+                } else {
+                    "**no**"
+                },
+                fmt(m.params[i].xbar),
+                fmt(m.params[i].sigma)
+            )
+            .unwrap();
+        }
+        if let Some(e) = p.ensemble_sd_log {
+            write!(md, " {e:.3} |").unwrap();
+        }
+        writeln!(md, " {:.2} | {} |", p.ratio, p.verdict.label()).unwrap();
+    }
+    writeln!(md, "\nThe 12 key parameters shown; all free parameters' intervals are in results.json (`interval95`, `sd_log`, `identifiability`). x̄ and σ are over the {} guesses of this method.\n", job.starts.len()).unwrap();
+    let cov = coverage_by_method(study);
+    if !cov.is_empty() {
+        md.push_str("Coverage of the 95% intervals (free parameters × guesses whose interval holds the truth):\n\n");
+        for (m, f, h, n) in &cov {
+            writeln!(md, "- {}: {h}/{n} = {:.1}%", m.label(job.metric), 100.0 * f).unwrap();
+        }
+        md.push('\n');
+    }
+    use crate::methods::posterior::Verdict;
+    let list = |v: Verdict| -> Vec<&str> {
+        post.params
+            .iter()
+            .filter(|p| p.verdict == v)
+            .map(|p| p.name.as_str())
+            .collect()
+    };
+    let not = list(Verdict::NotIdentified);
+    let weak = list(Verdict::WeaklyIdentified);
+    let ok = list(Verdict::Identified);
+    writeln!(md, "Identifiability (posterior sd / prior sd: < {} identified, < {} weakly identified, else not identified; against sd {} when the job has no prior):\n",
+        crate::methods::posterior::IDENTIFIED, crate::methods::posterior::NOT_IDENTIFIED, crate::fit::prior::DEFAULT_SD_LOG).unwrap();
+    writeln!(
+        md,
+        "- **Not identified by these tracings ({}):** {}",
+        not.len(),
+        if not.is_empty() {
+            "none".into()
+        } else {
+            not.join(", ")
+        }
+    )
+    .unwrap();
+    writeln!(
+        md,
+        "- Weakly identified ({}): {}",
+        weak.len(),
+        if weak.is_empty() {
+            "none".into()
+        } else {
+            weak.join(", ")
+        }
+    )
+    .unwrap();
+    writeln!(
+        md,
+        "- Identified ({}): {}\n",
+        ok.len(),
+        if ok.is_empty() {
+            "none".into()
+        } else {
+            ok.join(", ")
+        }
+    )
+    .unwrap();
+    md.push_str("The parameter combinations the data separate least (eigenvectors of the posterior precision with the smallest eigenvalues, in log-parameters, by their largest components):\n\n| # | posterior sd along it (log) | combination |\n|---:|---:|---|\n");
+    for (k, d) in post.weakest.iter().enumerate() {
+        writeln!(md, "| {} | {:.3} | {} |", k + 1, d.sd_log, d.describe()).unwrap();
+    }
+    md.push('\n');
+    md
+}
+
+fn fmt_sd(sd: &[f64]) -> String {
+    let (lo, hi) = sd
+        .iter()
+        .fold((f64::INFINITY, 0.0f64), |(a, b), v| (a.min(*v), b.max(*v)));
+    if lo == hi {
+        format!("{lo}")
+    } else {
+        format!("{lo}–{hi}")
+    }
 }
 
 fn final_runs(runs: &[RunResult], m: Method) -> impl Iterator<Item = &RunResult> {

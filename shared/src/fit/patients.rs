@@ -1,0 +1,55 @@
+//! Synthetic patients that are not the reference fetus, for studies and tests.
+
+use rand::Rng;
+use rand_distr::{Distribution, StandardNormal};
+
+use crate::model::params::p;
+use crate::{NUM_PARAMS, ParameterSet, methods::seeds};
+
+/// A growth-restricted fetus, drawn from the stream of `seed`: every parameter of the
+/// reference fetus moved by a log-normal factor of sd 0.05 (a few % off), then the placental
+/// resistance R_PLAC raised by a factor drawn uniformly in [1.5, 2.0], the placental
+/// compliance C_PLAC lowered by one in [0.7, 0.9], and brain sparing: the cerebral
+/// resistances R_MCA and R_BR lowered by factors in [0.7, 0.85].
+pub fn growth_restricted(seed: u64) -> ParameterSet {
+    let mut rng = seeds::rng(seed, seeds::PATIENT);
+    let mut ps = ParameterSet::reference();
+    for i in 0..NUM_PARAMS {
+        let z: f64 = StandardNormal.sample(&mut rng);
+        ps.set(i, ps.get(i) * (0.05 * z).exp())
+            .expect("a positive factor");
+    }
+    for (i, lo, hi) in [
+        (p::R_PLAC, 1.5, 2.0),
+        (p::C_PLAC, 0.7, 0.9),
+        (p::R_MCA, 0.7, 0.85),
+        (p::R_BR, 0.7, 0.85),
+    ] {
+        let f = rng.random_range(lo..hi);
+        ps.set(i, ps.get(i) * f).expect("a positive factor");
+    }
+    ps
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn patients_differ_from_the_reference_and_each_other_and_run() {
+        let r = ParameterSet::reference();
+        let a = growth_restricted(1);
+        assert_eq!(a, growth_restricted(1));
+        assert_ne!(a, growth_restricted(2));
+        assert!(a.get(p::R_PLAC) > 1.3 * r.get(p::R_PLAC));
+        assert!(a.get(p::R_BR) < 0.95 * r.get(p::R_BR));
+        let off = (0..NUM_PARAMS)
+            .filter(|&i| (a.get(i) / r.get(i) - 1.0).abs() > 0.005)
+            .count();
+        assert!(off > 60, "{off}");
+        for s in 1..=4 {
+            crate::model::simulate(&growth_restricted(s), &crate::SimConfig::default())
+                .expect("a growth-restricted patient runs");
+        }
+    }
+}
