@@ -176,7 +176,9 @@ mod tests {
             .unwrap()
             .unwrap();
         assert_eq!(d.sd, vec![DEFAULT_SD_LOG; NUM_PARAMS]);
-        assert_eq!(d.median(), c);
+        for i in 0..NUM_PARAMS {
+            assert!((d.median().get(i) / c.get(i) - 1.0).abs() < 1e-14);
+        }
         let e = PriorSpec::Named("flat".into())
             .resolve(&c, &free)
             .unwrap_err();

@@ -116,8 +116,13 @@ pub struct ParamPosterior {
 pub struct Posterior {
     /// Per free parameter, in MODEL.md order.
     pub params: Vec<ParamPosterior>,
-    /// The weakest directions, weakest first.
+    /// The weakest directions of the posterior precision over all free parameters, weakest
+    /// first (with a prior, directions the data do not see at all tie at the prior's sd).
     pub weakest: Vec<Direction>,
+    /// The weakest directions among the key parameters: eigenvectors of the inverse of their
+    /// marginal posterior covariance (the other parameters integrated out), weakest first.
+    #[serde(default)]
+    pub weakest_key: Vec<Direction>,
     /// Data residuals' sum of squares at the estimate, and their number: with the right σ,
     /// chi2 ≈ n.
     pub data_chi2: f64,
@@ -274,9 +279,35 @@ pub fn laplace(
     let weakest = (0..WEAKEST.min(p))
         .map(|k| direction(vectors.column(k).as_slice(), values[k], free))
         .collect();
+    let key: Vec<usize> = KEY_PARAMS
+        .iter()
+        .filter_map(|k| free.iter().position(|f| f == k))
+        .collect();
+    let weakest_key = if key.is_empty() {
+        Vec::new()
+    } else {
+        let block = DMatrix::from_fn(key.len(), key.len(), |a, b| cov[(key[a], key[b])]);
+        let eig = SymmetricEigen::new(block);
+        // Largest marginal variance = weakest marginal precision.
+        let mut order: Vec<usize> = (0..key.len()).collect();
+        order.sort_by(|&a, &b| eig.eigenvalues[b].total_cmp(&eig.eigenvalues[a]));
+        let key_free: Vec<usize> = key.iter().map(|&j| free[j]).collect();
+        order
+            .iter()
+            .take(3)
+            .map(|&a| {
+                direction(
+                    eig.eigenvectors.column(a).as_slice(),
+                    1.0 / eig.eigenvalues[a].max(f64::MIN_POSITIVE),
+                    &key_free,
+                )
+            })
+            .collect()
+    };
     Some(Posterior {
         params,
         weakest,
+        weakest_key,
         data_chi2: chi2,
         data_n: n,
         residual_variance,

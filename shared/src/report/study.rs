@@ -159,6 +159,11 @@ pub fn results_json(study: &Study) -> String {
                         "components": d.components,
                         "describe": d.describe(),
                     })).collect::<Vec<_>>(),
+                    "weakest_key": p.weakest_key.iter().map(|d| serde_json::json!({
+                        "sd_log": d.sd_log,
+                        "components": d.components,
+                        "describe": d.describe(),
+                    })).collect::<Vec<_>>(),
                     "data_chi2": p.data_chi2,
                     "data_n": p.data_n,
                     "residual_variance": p.residual_variance,
@@ -699,14 +704,9 @@ fn posterior_section(study: &Study, best: &RunResult, post: &Posterior) -> Strin
         md.push_str("---:|");
     }
     md.push_str("---:|---|\n");
-    let shown: Vec<&crate::methods::posterior::ParamPosterior> = post
-        .params
+    let shown: Vec<&crate::methods::posterior::ParamPosterior> = KEY_PARAMS
         .iter()
-        .filter(|p| {
-            KEY_PARAMS
-                .iter()
-                .any(|&k| PARAM_NAMES[k] == p.name.as_str())
-        })
+        .filter_map(|&k| post.params.iter().find(|p| p.name == PARAM_NAMES[k]))
         .collect();
     for p in &shown {
         let i = crate::model::params::index_of(&p.name).expect("own names");
@@ -792,9 +792,26 @@ fn posterior_section(study: &Study, best: &RunResult, post: &Posterior) -> Strin
         }
     )
     .unwrap();
-    md.push_str("The parameter combinations the data separate least (eigenvectors of the posterior precision with the smallest eigenvalues, in log-parameters, by their largest components):\n\n| # | posterior sd along it (log) | combination |\n|---:|---:|---|\n");
+    md.push_str("The parameter combinations the data separate least, in log-parameters, by their largest components: among the key parameters (eigenvectors of their marginal posterior precision, the other parameters integrated out), then over all free parameters (eigenvectors of the posterior precision with the smallest eigenvalues; with a prior, directions the tracings do not see at all tie at the prior's sd):\n\n| # | among | posterior sd along it (log) | combination |\n|---:|---|---:|---|\n");
+    for (k, d) in post.weakest_key.iter().enumerate() {
+        writeln!(
+            md,
+            "| {} | key 12 | {:.3} | {} |",
+            k + 1,
+            d.sd_log,
+            d.describe()
+        )
+        .unwrap();
+    }
     for (k, d) in post.weakest.iter().enumerate() {
-        writeln!(md, "| {} | {:.3} | {} |", k + 1, d.sd_log, d.describe()).unwrap();
+        writeln!(
+            md,
+            "| {} | all free | {:.3} | {} |",
+            k + 1,
+            d.sd_log,
+            d.describe()
+        )
+        .unwrap();
     }
     md.push('\n');
     md
