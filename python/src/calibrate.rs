@@ -144,6 +144,7 @@ fn calibrate_json(
             let ev = LocalEvaluator::new(job.objective.clone(), job.sim, threads);
             let runs = run_study(&job, &ev, &on_progress);
             Study {
+                posteriors: fetalfarm_shared::methods::posterior::of_runs(&job, &runs, threads),
                 pi_spread: guess_pi_spread(&job, threads),
                 job: job.clone(),
                 runs,
