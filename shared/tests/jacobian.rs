@@ -138,3 +138,56 @@ fn exact_jacobian_is_the_same_on_any_threads_kernel_and_chunking() {
         assert_eq!(single.columns[0], base.columns[3], "kernel {kernel}");
     }
 }
+
+/// With a noise model and a prior the Jacobian has the prior's rows too: the data rows
+/// scaled by 1/σ, and 1/s on each free parameter's own prior row.
+#[test]
+fn exact_jacobian_carries_the_noise_weights_and_the_prior_rows() {
+    use fetalfarm_shared::fit::prior::Prior;
+    let set = ObservationSet::from_case("B").unwrap();
+    let targets = Targets::synthetic(&restricted_fetus(), &set, &SimConfig::default()).unwrap();
+    let free: Vec<usize> = ["R_PLAC", "C_PLAC", "E_diaL", "R_DV", "K_DV"]
+        .iter()
+        .map(|n| index_of(n).unwrap())
+        .collect();
+    let prior = Prior::around(&ParameterSet::reference(), 0.5, &free);
+    let sigma = vec![0.02; targets.observed.len()];
+    let obj = Objective::bayesian(targets, Metric::L2, Some(sigma), Some(prior));
+    let sim = Simulator::new(SimConfig::default()).unwrap();
+    let at = trial_point();
+    let jac = exact_jacobian(&obj, &SimConfig::default(), &at, &free, 2).unwrap();
+    let plain = obj.residuals_at(&at, &sim.run(&at).unwrap());
+    assert_eq!(jac.residuals, plain);
+    assert_eq!(jac.residuals.len(), obj.residual_count());
+    let data = obj.data_residual_count();
+    for (j, &i) in free.iter().enumerate() {
+        let h = 1e-6;
+        let mut up = at;
+        up.set(i, at.get(i) * f64::exp(h)).unwrap();
+        let mut down = at;
+        down.set(i, at.get(i) * f64::exp(-h)).unwrap();
+        let ru = obj.residuals_at(&up, &sim.run(&up).unwrap());
+        let rd = obj.residuals_at(&down, &sim.run(&down).unwrap());
+        let fd: Vec<f64> = ru
+            .iter()
+            .zip(&rd)
+            .map(|(a, b)| (a - b) / (2.0 * h))
+            .collect();
+        let col = &jac.columns[j];
+        let diff: Vec<f64> = col[..data]
+            .iter()
+            .zip(&fd[..data])
+            .map(|(a, b)| a - b)
+            .collect();
+        let rel = norm(&diff) / norm(&fd[..data]).max(1e-3);
+        assert!(rel < 1e-3, "{}: data rows off by {rel:.2e}", PARAM_NAMES[i]);
+        for (k, (&a, &b)) in col[data..].iter().zip(&fd[data..]).enumerate() {
+            let expect = if k == j { 2.0 } else { 0.0 }; // 1/s with s = 0.5
+            assert_eq!(a, expect, "prior row {k} of {}", PARAM_NAMES[i]);
+            assert!(
+                (b - expect).abs() < 1e-6,
+                "finite difference {b} on prior row {k}"
+            );
+        }
+    }
+}

@@ -39,6 +39,14 @@ pub struct JobArgs {
     /// Relative noise added to the targets.
     #[arg(long)]
     pub noise: Option<f64>,
+    /// Observation noise σ of every tracing, relative to its largest |value| (0.02: 2%).
+    /// Makes the objective a negative log-likelihood and turns on the default prior.
+    #[arg(long, value_name = "S")]
+    pub sigma: Option<f64>,
+    /// The prior: `default` (log-normal around the reference fetus, sd 0.5 log units) or
+    /// `none` (plain least squares); a `[prior]` table in the job file sets it per parameter.
+    #[arg(long, value_name = "default|none")]
+    pub prior: Option<String>,
     /// PSI forward runs per guess.
     #[arg(long, value_name = "RUNS")]
     pub psi_budget: Option<usize>,
@@ -84,6 +92,12 @@ impl JobArgs {
         if let Some(v) = self.noise {
             s.noise = v;
         }
+        if let Some(v) = self.sigma {
+            s.sigma = Some(v);
+        }
+        if let Some(v) = &self.prior {
+            s.prior = Some(fetalfarm_shared::fit::prior::PriorSpec::Named(v.clone()));
+        }
         if let Some(v) = self.psi_budget {
             s.psi.budget = v;
         }
@@ -107,6 +121,11 @@ pub struct Args {
     /// Local threads (default: all cores; results do not depend on it).
     #[arg(long)]
     threads: Option<usize>,
+    /// Serve the web page of the job here while it runs (loopback: open; elsewhere: asks for
+    /// FETALFARM_CLIENT_TOKEN). Afterwards, `fetalfarm serve --db DIR/fetalfarm.db --http
+    /// ADDR` shows it again.
+    #[arg(long, value_name = "ADDR")]
+    http: Option<std::net::SocketAddr>,
     /// Output directory (created if need be). Its `fetalfarm.db` keeps the job: run the same
     /// command again after a crash and it resumes where it stopped.
     #[arg(long, value_name = "DIR")]
@@ -142,6 +161,11 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     // Refuse a bad job before anything starts, naming the field.
     let job = spec.resolve()?;
     let threads = spec.threads.unwrap_or_else(LocalEvaluator::default_threads);
+    let http_token = match a.http {
+        Some(_) => fetalfarm_coordinator::farm::auth::token_from_env("FETALFARM_CLIENT_TOKEN")
+            .map_err(anyhow::Error::msg)?,
+        None => None,
+    };
     std::fs::create_dir_all(&a.out)?;
     let db = a.out.join("fetalfarm.db");
     let request = client::submit_request(&spec)?;
@@ -176,6 +200,8 @@ pub fn run(a: Args) -> anyhow::Result<()> {
                 client_token: Some(token.clone()),
                 tls: None,
                 metrics: None,
+                http: a.http,
+                http_token,
                 farm: farm_cfg,
             },
             {
@@ -186,6 +212,9 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             },
         )
         .await?;
+        if let Some(h) = server.http_addr {
+            eprintln!("web page on http://{h}/");
+        }
         let url = format!("http://{}", server.addr);
         let mut wcfg = WorkerConfig::new(&url, threads);
         wcfg.threads = threads;

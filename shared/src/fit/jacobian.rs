@@ -17,8 +17,8 @@ type Columns = (Vec<f64>, Vec<Vec<f64>>);
 /// Tangents per dual pass.
 pub const CHUNK: usize = 8;
 
-/// Residuals at a point and their derivatives with respect to the logarithms of the free
-/// parameters.
+/// Residuals at a point (the data's, then the prior's) and their derivatives with respect to
+/// the logarithms of the free parameters.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Jacobian {
     pub residuals: Vec<f64>,
@@ -40,10 +40,22 @@ pub fn jacobian_columns(
     // d p / d ln p = p.
     let seeds: Vec<(usize, f64)> = chunk.iter().map(|&i| (i, point.get(i))).collect();
     let trace: DualTrace<CHUNK> = sim.run_dual(point, &seeds, &objective.tracings())?;
-    let (r, dr) = objective.residuals_with_tangents(&trace);
-    let columns = (0..chunk.len())
+    let (mut r, dr) = objective.residuals_with_tangents(&trace);
+    let mut columns: Vec<Vec<f64>> = (0..chunk.len())
         .map(|s| dr.iter().map(|d| d[s]).collect())
         .collect();
+    // The prior's rows, (ln p − μ)/s after the data's: ∂/∂ln p_j is 1/s_j on p_j's own row.
+    if let Some(prior) = &objective.prior {
+        prior.append_residuals(point, &mut r);
+        for (col, &j) in columns.iter_mut().zip(chunk) {
+            col.extend(
+                prior
+                    .free
+                    .iter()
+                    .map(|&i| if i == j { 1.0 / prior.sd[i] } else { 0.0 }),
+            );
+        }
+    }
     Ok((r, columns))
 }
 
@@ -77,7 +89,7 @@ pub fn jacobian_on(
         // No free parameter: the residuals alone.
         let r = sim.run(point)?;
         return Ok(Jacobian {
-            residuals: objective.residuals(&r),
+            residuals: objective.residuals_at(point, &r),
             free: Vec::new(),
             columns: Vec::new(),
         });

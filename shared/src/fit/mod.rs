@@ -7,3 +7,5 @@ pub mod guesses;
 pub mod jacobian;
 pub mod objective;
 pub mod observation;
+pub mod patients;
+pub mod prior;
