@@ -163,21 +163,22 @@ fn run(c: &Config) {
     for (r, p) in runs.iter().zip(&posts) {
         row(c, &job, r, p.as_ref(), secs);
     }
-    if c.case == "C" && c.extra.is_empty() {
-        if let Some(Some(p)) = posts.last() {
-            let not: Vec<&str> = p
-                .params
-                .iter()
-                .filter(|q| q.verdict == Verdict::NotIdentified)
-                .map(|q| q.name.as_str())
-                .collect();
-            eprintln!(
-                "case C, GR{}, {}: not identified: {}",
-                c.patient,
-                c.method,
-                not.join(", ")
-            );
-        }
+    if c.case == "C"
+        && c.extra.is_empty()
+        && let Some(Some(p)) = posts.last()
+    {
+        let not: Vec<&str> = p
+            .params
+            .iter()
+            .filter(|q| q.verdict == Verdict::NotIdentified)
+            .map(|q| q.name.as_str())
+            .collect();
+        eprintln!(
+            "case C, GR{}, {}: not identified: {}",
+            c.patient,
+            c.method,
+            not.join(", ")
+        );
     }
 }
 
