@@ -144,7 +144,8 @@ fn a_busy_worker_keeps_its_lease() {
     spec.case = Some("B".into());
     spec.free = None;
     spec.psi.budget = 61;
-    spec.lm.max_iterations = 8;
+    // Enough Jacobians to outlast the lease several times even on the widest kernel.
+    spec.lm.max_iterations = 40;
     let dir = tempfile::tempdir().unwrap();
     let coord = Coordinator::start(&dir.path().join("f.db"), 0, &["--lease-ttl", "1"]);
     let _w = worker(&coord.url(), 1, 1, "busy");
