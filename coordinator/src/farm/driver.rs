@@ -238,9 +238,9 @@ impl Farm {
         self.store
             .put_blob(&hash, &context)
             .map_err(|e| format!("store: {e}"))?;
-        self.store
-            .set_state(id, JobState::Running, "")
-            .map_err(|e| format!("store: {e}"))?;
+        if !self.store.start(id).map_err(|e| format!("store: {e}"))? {
+            return Ok(()); // cancelled before it started: its final state stands
+        }
         let guesses = (0..job.starts.len() as u32).map(|g| {
             let me = self.clone();
             let job = job.clone();

@@ -130,6 +130,16 @@ impl Store {
         Ok(())
     }
 
+    /// Marks a job running unless it has already ended (a cancel can come before its driver
+    /// starts); returns whether it runs.
+    pub fn start(&self, id: &str) -> Res<bool> {
+        let n = self.conn().execute(
+            "UPDATE jobs SET state = 'running', error = '' WHERE id = ?1 AND state IN ('queued', 'running')",
+            params![id],
+        )?;
+        Ok(n == 1)
+    }
+
     pub fn add_seconds(&self, id: &str, s: f64) -> Res<()> {
         self.conn().execute(
             "UPDATE jobs SET seconds = seconds + ?2 WHERE id = ?1",
