@@ -75,7 +75,8 @@ pub async fn submit(client: &mut Client, spec: &JobSpec) -> anyhow::Result<Strin
     Ok(r.into_inner().job_id)
 }
 
-fn state_name(s: i32) -> &'static str {
+/// The lower-case name of a job state as the CLI, the web page and the Python package show it.
+pub fn state_name(s: i32) -> &'static str {
     match pb::JobState::try_from(s).unwrap_or(pb::JobState::Unspecified) {
         pb::JobState::Queued => "queued",
         pb::JobState::Running => "running",
@@ -84,6 +85,14 @@ fn state_name(s: i32) -> &'static str {
         pb::JobState::Cancelled => "cancelled",
         pb::JobState::Unspecified => "unknown",
     }
+}
+
+/// Whether a job in this state will not change any more (done, failed or cancelled).
+pub fn is_final(s: i32) -> bool {
+    matches!(
+        pb::JobState::try_from(s),
+        Ok(pb::JobState::Done | pb::JobState::Failed | pb::JobState::Cancelled)
+    )
 }
 
 /// One line of a job's status.
@@ -166,10 +175,7 @@ pub async fn watch(
                 }
             }
         }
-        let done = matches!(
-            pb::JobState::try_from(st.state),
-            Ok(pb::JobState::Done | pb::JobState::Failed | pb::JobState::Cancelled)
-        );
+        let done = is_final(st.state);
         last = Some(st);
         if done {
             break;

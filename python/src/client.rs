@@ -3,30 +3,12 @@
 
 use std::time::Duration;
 
-use fetalfarm_coordinator::client as farm_client;
+use fetalfarm_coordinator::client::{self as farm_client, is_final, state_name};
 use fetalfarm_proto::v1 as pb;
 use pyo3::prelude::*;
 use pyo3::types::{PyDict, PyList};
 
 use crate::{calibrate, errors};
-
-fn state_name(s: i32) -> &'static str {
-    match pb::JobState::try_from(s).unwrap_or(pb::JobState::Unspecified) {
-        pb::JobState::Queued => "queued",
-        pb::JobState::Running => "running",
-        pb::JobState::Done => "done",
-        pb::JobState::Failed => "failed",
-        pb::JobState::Cancelled => "cancelled",
-        pb::JobState::Unspecified => "unknown",
-    }
-}
-
-fn is_final(s: i32) -> bool {
-    matches!(
-        pb::JobState::try_from(s),
-        Ok(pb::JobState::Done | pb::JobState::Failed | pb::JobState::Cancelled)
-    )
-}
 
 fn status_dict<'py>(py: Python<'py>, s: &pb::JobStatus) -> PyResult<Bound<'py, PyDict>> {
     let d = PyDict::new(py);
