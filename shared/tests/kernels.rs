@@ -90,3 +90,51 @@ fn a_kernel_the_machine_lacks_is_refused_by_name() {
     }
     assert!(Kernel::best().is_supported());
 }
+
+/// The samples go through a staging block on their way to the tracing-major buffers: the last
+/// cycle comes out the same, bit for bit, whether every cycle (4 · 1075 samples) or only the
+/// last (1075) is recorded, alone and in batches, neither count being a multiple of the block.
+#[test]
+fn the_last_cycle_is_the_same_whether_one_or_every_cycle_is_recorded() {
+    let last = SimConfig {
+        cycles: 4,
+        ..SimConfig::default()
+    };
+    let every = SimConfig {
+        record: Record::AllCycles,
+        ..last
+    };
+    let sets: Vec<ParameterSet> = sets()
+        .into_iter()
+        .filter(|s| s.get(p::C_AA) > 1e-4)
+        .collect();
+    for &kernel in &Kernel::supported() {
+        let one = Simulator::new(last).unwrap().with_kernel(kernel).unwrap();
+        let all = Simulator::new(every).unwrap().with_kernel(kernel).unwrap();
+        let a = one.run_batch(&sets);
+        let b = all.run_batch(&sets);
+        let c: Vec<_> = sets.iter().map(|s| all.run(s)).collect();
+        for (k, ((a, b), c)) in a.iter().zip(&b).zip(&c).enumerate() {
+            let (a, b, c) = (
+                a.as_ref().unwrap(),
+                b.as_ref().unwrap(),
+                c.as_ref().unwrap(),
+            );
+            assert_eq!(b.cycles(), 4);
+            for i in 0..NUM_TRACINGS {
+                assert_eq!(a.series(i).len(), 1075);
+                let bits = |s: &[f64]| s.iter().map(|v| v.to_bits()).collect::<Vec<_>>();
+                assert_eq!(
+                    bits(a.series(i)),
+                    bits(b.last_cycle(i)),
+                    "{kernel} set {k} tracing {i}"
+                );
+                assert_eq!(
+                    bits(b.series(i)),
+                    bits(c.series(i)),
+                    "{kernel} set {k} tracing {i}"
+                );
+            }
+        }
+    }
+}

@@ -741,52 +741,114 @@ trait Sink<R> {
     fn outputs(&mut self, s: usize, y: &[R; NUM_OUTPUTS]);
 }
 
+/// Samples staged per sink before they are written out. Written straight into the
+/// tracing-major buffers, each step's 59 values (× lanes) would land on as many different
+/// pages, a cycle's samples apart, and the page walks cost more than the step itself; staged,
+/// each tracing's block is one contiguous write.
+const BLOCK: usize = 32;
+
 /// Samples of one run, tracing-major.
 struct ScalarSink<'a> {
     data: &'a mut [f64],
     samples: usize,
+    /// `stage[i][b]`: sample `start + b` of tracing `i`.
+    stage: Box<[[f64; BLOCK]; NUM_TRACINGS]>,
+    start: usize,
+}
+
+impl<'a> ScalarSink<'a> {
+    fn new(data: &'a mut [f64], samples: usize) -> Self {
+        Self {
+            data,
+            samples,
+            stage: Box::new([[0.0; BLOCK]; NUM_TRACINGS]),
+            start: 0,
+        }
+    }
+
+    fn flush(&mut self, len: usize) {
+        for (i, block) in self.stage.iter().enumerate() {
+            let at = i * self.samples + self.start;
+            self.data[at..at + len].copy_from_slice(&block[..len]);
+        }
+        self.start += len;
+    }
 }
 
 impl Sink<f64> for ScalarSink<'_> {
     #[inline(always)]
     fn state(&mut self, s: usize, x: &State) {
+        let b = s - self.start;
         for (i, &v) in x.iter().enumerate() {
-            self.data[i * self.samples + s] = v;
+            self.stage[i][b] = v;
         }
     }
     #[inline(always)]
     fn outputs(&mut self, s: usize, y: &Outputs) {
+        let b = s - self.start;
         for (i, &v) in y.iter().enumerate() {
-            self.data[(NUM_STATES + i) * self.samples + s] = v;
+            self.stage[NUM_STATES + i][b] = v;
+        }
+        if b + 1 == BLOCK || s + 1 == self.samples {
+            self.flush(b + 1);
         }
     }
 }
 
 /// Samples of a batch of runs, one tracing-major buffer per lane.
-struct LaneSink<'a> {
+struct LaneSink<'a, W> {
     data: Vec<&'a mut [f64]>,
     samples: usize,
+    /// `stage[i * BLOCK + b]`: sample `start + b` of tracing `i`, every lane.
+    stage: Vec<W>,
+    start: usize,
 }
 
-impl<W: LaneVec> Sink<W> for LaneSink<'_> {
+impl<'a, W: LaneVec> LaneSink<'a, W> {
+    #[inline(always)]
+    fn new(data: Vec<&'a mut [f64]>, samples: usize) -> Self {
+        Self {
+            data,
+            samples,
+            stage: vec![W::splat(0.0); NUM_TRACINGS * BLOCK],
+            start: 0,
+        }
+    }
+
+    #[inline(always)]
+    fn flush(&mut self, len: usize) {
+        let mut lanes = [[0.0; MAX_WIDTH]; BLOCK];
+        for (i, block) in self.stage.chunks_exact(BLOCK).enumerate() {
+            for (v, out) in block[..len].iter().zip(lanes.iter_mut()) {
+                v.store(out);
+            }
+            let at = i * self.samples + self.start;
+            for (l, data) in self.data.iter_mut().enumerate() {
+                for (d, v) in data[at..at + len].iter_mut().zip(&lanes) {
+                    *d = v[l];
+                }
+            }
+        }
+        self.start += len;
+    }
+}
+
+impl<W: LaneVec> Sink<W> for LaneSink<'_, W> {
     #[inline(always)]
     fn state(&mut self, s: usize, x: &[W; NUM_STATES]) {
-        let mut v = [0.0; MAX_WIDTH];
-        for (i, x) in x.iter().enumerate() {
-            x.store(&mut v);
-            for l in 0..W::WIDTH {
-                self.data[l][i * self.samples + s] = v[l];
-            }
+        let b = s - self.start;
+        for (i, &v) in x.iter().enumerate() {
+            self.stage[i * BLOCK + b] = v;
         }
     }
     #[inline(always)]
     fn outputs(&mut self, s: usize, y: &[W; NUM_OUTPUTS]) {
-        let mut v = [0.0; MAX_WIDTH];
-        for (i, y) in y.iter().enumerate() {
-            y.store(&mut v);
-            for l in 0..W::WIDTH {
-                self.data[l][(NUM_STATES + i) * self.samples + s] = v[l];
-            }
+        let b = s - self.start;
+        for (i, &v) in y.iter().enumerate() {
+            self.stage[(NUM_STATES + i) * BLOCK + b] = v;
+        }
+        if b + 1 == BLOCK || s + 1 == self.samples {
+            self.flush(b + 1);
         }
     }
 }
@@ -929,10 +991,7 @@ impl Simulator {
         let samples = self.recorded_cycles() * n;
         let mut data = vec![0.0; samples * NUM_TRACINGS];
         let mut x = *x0;
-        let mut sink = ScalarSink {
-            data: &mut data,
-            samples,
-        };
+        let mut sink = ScalarSink::new(&mut data, samples);
         let act = &self.act.table[..];
         let mut unused = 0;
         let result = match self.config.integrator {
@@ -1132,10 +1191,8 @@ impl Simulator {
         let mut x: [W; NUM_STATES] = std::array::from_fn(|i| W::splat(x0[i]));
         let mut retired = 0u32;
         {
-            let mut sink = LaneSink {
-                data: bufs.iter_mut().map(|b| b.as_mut_slice()).collect(),
-                samples,
-            };
+            let mut sink =
+                LaneSink::<W>::new(bufs.iter_mut().map(|b| b.as_mut_slice()).collect(), samples);
             let act = &self.act.table[..];
             let result = match self.config.integrator {
                 Integrator::Euler => self.integrate(
