@@ -7,7 +7,8 @@
 //! ```
 //! Groups: `must` (case B, 2%, default prior, PSI+LM and EnKF+LM, 3 guesses, patients 1 and 2),
 //! `noprior` (the same without a prior, PSI+LM, one guess), `levels` (noise 0, 1%, 5%, one guess),
-//! `caseC` (case C at 2%), `design` (case C plus the design's top or bottom tracing), `enkf`
+//! `caseC` (case C at 2%), `design` (case C plus the design's top or bottom tracing),
+//! `design_flows` (the same among the flows only), `seeds` (patients 3 and 1, three noise seeds), `enkf`
 //! (EnKF+LM at 1% and 5% and case C). Each row: one guess of one configuration.
 
 use std::sync::Arc;
@@ -237,8 +238,13 @@ fn main() {
                 }
             }
             "seeds" => {
-                for seed in [21, 22] {
-                    run(&Config { seed, ..base(3) });
+                for patient in [3, 1] {
+                    for seed in [21, 22, 23] {
+                        run(&Config {
+                            seed,
+                            ..base(patient)
+                        });
+                    }
                 }
             }
             "caseC" => {
@@ -250,7 +256,7 @@ fn main() {
                     });
                 }
             }
-            "design" => {
+            "design" | "design_flows" => {
                 let d = design::rank(
                     &ParameterSet::reference(),
                     &fetalfarm_shared::fit::observation::SET_C,
@@ -273,8 +279,16 @@ fn main() {
                 let idx = |name: &str| {
                     fetalfarm_shared::model::tracings::tracing_index(name).expect("a tracing")
                 };
-                let top = idx(&d.candidates[0].tracing);
-                let bottom = idx(&d.candidates[d.candidates.len() - 1].tracing);
+                // `design`: the top and bottom of the whole ranking; `design_flows`: of the
+                // flows only (Q_*, what a Doppler probe can add).
+                let ranked: Vec<&str> = d
+                    .candidates
+                    .iter()
+                    .map(|c| c.tracing.as_str())
+                    .filter(|t| g == "design" || t.starts_with("Q_"))
+                    .collect();
+                let top = idx(ranked[0]);
+                let bottom = idx(ranked[ranked.len() - 1]);
                 for patient in [1, 2] {
                     for extra in [top, bottom] {
                         run(&Config {

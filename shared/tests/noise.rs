@@ -322,3 +322,47 @@ fn design_ranks_candidates_by_information_and_adding_never_hurts() {
     .unwrap();
     assert!(d2.candidates[0].log_det_reduction > d.candidates[0].log_det_reduction);
 }
+
+/// With `lm.jacobian = "exact"` the posterior takes the exact Jacobian too (one dual pass per
+/// 8 free parameters instead of 2 runs each), and its intervals agree with the central
+/// differences' to a few parts in a thousand of a log-unit sd.
+#[test]
+fn the_exact_posterior_agrees_with_central_differences() {
+    let truth = growth_restricted(4);
+    let text = truth_toml(&truth);
+    let central = noisy_spec(3).resolve_with(Some(&text), None).unwrap();
+    let mut spec = noisy_spec(3);
+    spec.lm.jacobian = methods::lm::JacobianScheme::Exact;
+    let exact = spec.resolve_with(Some(&text), None).unwrap();
+    let ev = LocalEvaluator::new(central.objective.clone(), central.sim, 2);
+    let runs = run_study(&central, &ev, &|_| {});
+    let a = posterior::of_runs(&central, &runs, 2);
+    let b = posterior::of_runs(&exact, &runs, 2);
+    let (a, b) = (
+        a.last().unwrap().as_ref().unwrap(),
+        b.last().unwrap().as_ref().unwrap(),
+    );
+    assert_eq!(
+        a.evaluations,
+        1 + 2 * 4,
+        "central: the point and 2 runs per parameter"
+    );
+    assert_eq!(b.evaluations, 1, "exact: one dual pass for 4 parameters");
+    assert_eq!(
+        a.data_chi2.to_bits(),
+        b.data_chi2.to_bits(),
+        "the same residuals"
+    );
+    for (p, q) in a.params.iter().zip(&b.params) {
+        assert_eq!(p.name, q.name);
+        let rel = (p.sd_log - q.sd_log).abs() / p.sd_log;
+        assert!(
+            rel < 0.01,
+            "{}: sd {} (central) vs {} (exact)",
+            p.name,
+            p.sd_log,
+            q.sd_log
+        );
+        assert_eq!(p.verdict, q.verdict, "{}", p.name);
+    }
+}

@@ -4,7 +4,8 @@
 //! In log-parameters u = log θ, with data residuals r(u) already divided by the noise σ and
 //! a log-normal prior N(μ, diag(s²)), the negative log-posterior is ½‖r(u)‖² + ½Σ((u−μ)/s)².
 //! Its Gauss–Newton Hessian at the estimate is H = JᵀJ + diag(1/s²), J the Jacobian of the
-//! data residuals (central differences in u, one batch of 2p runs), and the posterior is
+//! data residuals (central differences in u, one batch of 2p runs; with `lm.jacobian =
+//! "exact"` the exact Jacobian of dual numbers), and the posterior is
 //! approximately N(û, H⁻¹). Without a noise level (plain least squares) the residuals'
 //! variance is estimated from the fit, s² = ‖r‖²/(n − p), as in nonlinear regression, and
 //! H = JᵀJ/s². Each free parameter gets its posterior sd in log units and the 95% interval
@@ -130,7 +131,7 @@ pub struct Posterior {
     /// The residual variance the Hessian was divided by: 1 with a noise level σ, else
     /// estimated from the fit.
     pub residual_variance: f64,
-    /// Forward runs spent.
+    /// Forward runs spent (dual passes of 8 tangents with the exact Jacobian).
     pub evaluations: usize,
 }
 
@@ -236,9 +237,49 @@ pub fn laplace(
     bounds: &Bounds,
     ensemble_sd: Option<&[f64]>,
 ) -> Option<Posterior> {
-    let obj = evaluator.objective();
     let u = to_log(estimate);
     let (jac, r0, evaluations) = data_jacobian(evaluator, &u, bounds)?;
+    Some(laplace_from(
+        evaluator.objective(),
+        estimate,
+        bounds,
+        ensemble_sd,
+        jac,
+        r0,
+        evaluations,
+    ))
+}
+
+/// The data rows of the exact Jacobian (dual numbers, [`crate::fit::jacobian`]) at
+/// `estimate`, in the same log units as [`data_jacobian`]: J, the data residuals and the
+/// dual passes spent. `None` when the estimate's run diverges.
+pub fn exact_data_jacobian(
+    objective: &crate::fit::objective::Objective,
+    config: &crate::SimConfig,
+    estimate: &ParameterSet,
+    bounds: &Bounds,
+    threads: usize,
+) -> Option<(DMatrix<f64>, Vec<f64>, usize)> {
+    let n_data = objective.data_residual_count();
+    let j =
+        crate::fit::jacobian::exact_jacobian(objective, config, estimate, &bounds.free, threads)
+            .ok()?;
+    let jac = DMatrix::from_fn(n_data, j.columns.len(), |row, c| j.columns[c][row]);
+    let passes = bounds.free.len().div_ceil(crate::fit::jacobian::CHUNK);
+    Some((jac, j.residuals[..n_data].to_vec(), passes))
+}
+
+/// The Laplace posterior from the data Jacobian `jac` and residuals `r0` at `estimate`.
+pub fn laplace_from(
+    obj: &crate::fit::objective::Objective,
+    estimate: &ParameterSet,
+    bounds: &Bounds,
+    ensemble_sd: Option<&[f64]>,
+    jac: DMatrix<f64>,
+    r0: Vec<f64>,
+    evaluations: usize,
+) -> Posterior {
+    let u = to_log(estimate);
     let free = &bounds.free;
     let p = free.len();
     let n = r0.len();
@@ -304,7 +345,7 @@ pub fn laplace(
             })
             .collect()
     };
-    Some(Posterior {
+    Posterior {
         params,
         weakest,
         weakest_key,
@@ -312,7 +353,7 @@ pub fn laplace(
         data_n: n,
         residual_variance,
         evaluations,
-    })
+    }
 }
 
 /// The posterior at every run's estimate of a job (`None` where the estimate's run
@@ -323,10 +364,30 @@ pub fn of_runs(
     threads: usize,
 ) -> Vec<Option<Posterior>> {
     let ev = crate::fit::evaluator::LocalEvaluator::new(job.objective.clone(), job.sim, threads);
+    let exact = job.lm.jacobian == crate::methods::lm::JacobianScheme::Exact;
     runs.iter()
         .map(|r| {
             let ens = r.enkf.as_ref().map(|e| e.sd.as_slice());
-            laplace(&ev, &r.estimate, &job.bounds, ens)
+            if exact {
+                let (jac, r0, passes) = exact_data_jacobian(
+                    &job.objective,
+                    &job.sim,
+                    &r.estimate,
+                    &job.bounds,
+                    threads,
+                )?;
+                Some(laplace_from(
+                    &job.objective,
+                    &r.estimate,
+                    &job.bounds,
+                    ens,
+                    jac,
+                    r0,
+                    passes,
+                ))
+            } else {
+                laplace(&ev, &r.estimate, &job.bounds, ens)
+            }
         })
         .collect()
 }
