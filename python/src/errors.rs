@@ -44,11 +44,12 @@ pub fn param(py: Python<'_>, e: &ParamError, prefix: &str) -> PyErr {
     raise(py, "ParameterError", e.to_string(), Some(&field))
 }
 
-/// Bad run settings: the field is `cycles`, `dt` or `kernel`.
+/// Bad run settings: the field is `cycles`, `dt`, `heart_rate` or `kernel`.
 pub fn config(py: Python<'_>, e: &ConfigError) -> PyErr {
     let field = match e {
         ConfigError::Cycles(_) => "cycles",
         ConfigError::Dt(_) | ConfigError::DtNotDividingCycle(_) => "dt",
+        ConfigError::HeartRate(_) => "heart_rate",
         ConfigError::Kernel(_) => "kernel",
     };
     raise(py, "ConfigError", e.to_string(), Some(field))

@@ -49,6 +49,7 @@ fn simulator(
         } else {
             Record::LastCycle
         },
+        heart_rate: None,
     };
     Simulator::new(config).map_err(|e| errors::config(py, &e))
 }

@@ -42,6 +42,8 @@ pub enum ConfigError {
         "dt = {0} s does not divide the 0.43 s cardiac cycle into whole steps (4e-4, 2e-4 and 1e-4 do)"
     )]
     DtNotDividingCycle(f64),
+    #[error("heart rate must be a number of beats per minute in [60, 240], got {0}")]
+    HeartRate(f64),
     #[error(
         "kernel `{0}` does not run on this machine (see `fetalfarm bench --json` for the kernels it has)"
     )]

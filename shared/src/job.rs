@@ -116,6 +116,9 @@ pub struct JobSpec {
     /// `prior = "default"` or `"none"`, or a `[prior]` table (see `fit::prior`). Left out: the
     /// default prior when the job has a σ, none otherwise.
     pub prior: Option<PriorSpec>,
+    /// The patient's heart rate, bpm: the model runs at period 60/HR (rounded to whole steps
+    /// `dt`) with the activation timings scaled to it. Left out: the paper's 0.43 s cycle.
+    pub heart_rate: Option<f64>,
     // Tables last (TOML writes them after the plain values).
     /// Per-tracing σ, `NAME = 0.05`, overriding `sigma` for that tracing.
     pub sigma_tracing: BTreeMap<String, f64>,
@@ -145,6 +148,7 @@ impl Default for JobSpec {
             dt: model::DEFAULT_DT,
             sigma: None,
             prior: None,
+            heart_rate: None,
             sigma_tracing: BTreeMap::new(),
             bounds: BTreeMap::new(),
             psi: PsiConfig::default(),
@@ -320,13 +324,18 @@ impl JobSpec {
         let sim = SimConfig {
             cycles: self.cycles,
             dt: self.dt,
+            heart_rate: self.heart_rate,
             ..SimConfig::default()
         };
         if self.cycles < 2 {
             return bad("cycles", "at least 2 (the recorded cycle is the last)");
         }
-        if let Err(e) = sim.validate() {
-            return bad("dt", e.to_string());
+        match sim.validate() {
+            Err(e @ crate::error::ConfigError::HeartRate(_)) => {
+                return bad("heart_rate", e.to_string());
+            }
+            Err(e) => return bad("dt", e.to_string()),
+            Ok(()) => {}
         }
         self.psi.check().or_else(|(f, m)| bad(f, m))?;
         self.lm.check().or_else(|(f, m)| bad(f, m))?;

@@ -47,6 +47,9 @@ pub struct JobArgs {
     /// `none` (plain least squares); a `[prior]` table in the job file sets it per parameter.
     #[arg(long, value_name = "default|none")]
     pub prior: Option<String>,
+    /// The patient's heart rate, bpm (default: the paper's 0.43 s cycle).
+    #[arg(long, value_name = "BPM")]
+    pub heart_rate: Option<f64>,
     /// PSI forward runs per guess.
     #[arg(long, value_name = "RUNS")]
     pub psi_budget: Option<usize>,
@@ -97,6 +100,9 @@ impl JobArgs {
         }
         if let Some(v) = &self.prior {
             s.prior = Some(fetalfarm_shared::fit::prior::PriorSpec::Named(v.clone()));
+        }
+        if let Some(v) = self.heart_rate {
+            s.heart_rate = Some(v);
         }
         if let Some(v) = self.psi_budget {
             s.psi.budget = v;

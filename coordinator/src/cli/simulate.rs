@@ -18,9 +18,13 @@ pub struct Args {
     /// Cardiac cycles to simulate (the last one is recorded).
     #[arg(long, default_value_t = model::DEFAULT_CYCLES)]
     cycles: u32,
-    /// Time step, s (must divide the 0.43 s cycle).
+    /// Time step, s (must divide the 0.43 s cycle unless a heart rate is given).
     #[arg(long, default_value_t = model::DEFAULT_DT)]
     dt: f64,
+    /// Heart rate, bpm (default: the paper's 0.43 s cycle, 139.5 bpm). The period 60/HR is
+    /// rounded to whole steps and the activation timings scale with it (docs/MODEL.md).
+    #[arg(long, value_name = "BPM")]
+    heart_rate: Option<f64>,
     /// Integrator.
     #[arg(long, value_enum, default_value_t = IntegratorArg::Euler)]
     integrator: IntegratorArg,
@@ -56,6 +60,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         } else {
             Record::LastCycle
         },
+        heart_rate: a.heart_rate,
     };
     let tracings = match model::simulate(&params, &config) {
         Ok(t) => t,
@@ -65,9 +70,12 @@ pub fn run(a: Args) -> anyhow::Result<()> {
              try a smaller --dt"
         ),
     };
+    let timing = config.timing()?;
     let title = format!(
-        "fetalfarm forward run: {} cycles, dt = {} s, {:?}{}",
+        "fetalfarm forward run: {} cycles of {} s ({:.1} bpm), dt = {} s, {:?}{}",
         a.cycles,
+        timing.t_c,
+        timing.bpm(),
         a.dt,
         config.integrator,
         if a.params.is_some() || !a.set.is_empty() {

@@ -101,8 +101,8 @@ impl Targets {
     }
 
     /// Measured tracings from a CSV in the `fetalfarm simulate` format: a `t` column (s) and
-    /// any subset of the 59 tracing columns, covering at least one cardiac cycle. The last
-    /// cycle is taken; when its times are not the model's grid it is resampled onto it by
+    /// any subset of the 59 tracing columns, covering at least one cardiac cycle (the model's
+    /// period, [`SimConfig::timing`]). The last cycle is taken; when its times are not the model's grid it is resampled onto it by
     /// periodic linear interpolation in the cycle phase.
     pub fn from_csv(path: &Path, config: &SimConfig) -> Result<Self, TargetError> {
         let text = std::fs::read_to_string(path).map_err(|e| TargetError::Csv {
@@ -177,7 +177,10 @@ impl Targets {
         let steps = config
             .steps_per_cycle()
             .map_err(|e| err(format!("settings: {e}")))?;
-        let tc = crate::model::T_C;
+        let tc = config
+            .timing()
+            .map_err(|e| err(format!("settings: {e}")))?
+            .t_c;
         let dt = config.dt;
         if t.len() < 4 {
             return Err(err(format!(

@@ -20,7 +20,7 @@ use serde::{Deserialize, Serialize};
 use crate::fit::bounds::Bounds;
 use crate::fit::objective::Objective;
 use crate::model::tracings::{NUM_OUTPUTS, NUM_STATES};
-use crate::model::{ActivationTable, Model, euler_step, heun_step, initial_state};
+use crate::model::{Model, euler_step, heun_step, initial_state};
 use crate::{ParameterSet, SimConfig, Simulator, methods::seeds};
 
 /// How the initial ensemble is spread around the guess.
@@ -229,7 +229,7 @@ pub fn run(
             }
         })
         .collect();
-    let act = ActivationTable::new(dt, simulator.activation().steps_per_cycle());
+    let act = simulator.activation().clone();
     let n = act.steps_per_cycle();
     // Observations, phase-aligned: sample j of the target cycle is the state at phase j.
     let obs = &objective.targets;

@@ -34,23 +34,75 @@ pub type State = [f64; NUM_STATES];
 /// The algebraic outputs (A1–A30 order).
 pub type Outputs = [f64; NUM_OUTPUTS];
 
-/// Ventricular activation A(t) (MODEL.md §2); `t = 0` is the onset of ventricular systole.
+/// Ventricular activation A(t) (MODEL.md §2) at the reference timing; `t = 0` is the onset
+/// of ventricular systole.
 pub fn ventricular_activation(t: f64) -> f64 {
-    let tp = t.rem_euclid(T_C);
-    if tp < T_S {
-        (0.5 * (1.0 - (2.0 * std::f64::consts::PI * tp / T_S).cos())).powf(ALPHA)
-    } else {
-        0.0
-    }
+    Timing::REFERENCE.ventricular(t)
 }
 
-/// Atrial activation A_a(t): the same shape over `T_SA`, starting `TAU` before systole.
+/// Atrial activation A_a(t) at the reference timing: the same shape over `T_SA`, starting
+/// `TAU` before systole.
 pub fn atrial_activation(t: f64) -> f64 {
-    let s = (t + TAU).rem_euclid(T_C);
-    if s < T_SA {
-        (0.5 * (1.0 - (2.0 * std::f64::consts::PI * s / T_SA).cos())).powf(ALPHA)
-    } else {
-        0.0
+    Timing::REFERENCE.atrial(t)
+}
+
+/// The cardiac timing of a run: the period and the activation durations (MODEL.md §2).
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct Timing {
+    /// Cycle, s.
+    pub t_c: f64,
+    /// Ventricular systole, s.
+    pub t_s: f64,
+    /// Atrial systole, s.
+    pub t_sa: f64,
+    /// Atrial contraction starts this long before the ventricular one, s.
+    pub tau: f64,
+}
+
+impl Timing {
+    /// The paper's timing, 140 bpm.
+    pub const REFERENCE: Self = Self {
+        t_c: T_C,
+        t_s: T_S,
+        t_sa: T_SA,
+        tau: TAU,
+    };
+
+    /// A cycle of `t_c` seconds: t_s, t_sa and τ scaled in proportion, t_c / [`T_C`]
+    /// (docs/MODEL.md, "Heart rate").
+    pub fn with_period(t_c: f64) -> Self {
+        let f = t_c / T_C;
+        Self {
+            t_c,
+            t_s: T_S * f,
+            t_sa: T_SA * f,
+            tau: TAU * f,
+        }
+    }
+
+    /// Heart rate, beats per minute.
+    pub fn bpm(&self) -> f64 {
+        60.0 / self.t_c
+    }
+
+    /// Ventricular activation A(t).
+    pub fn ventricular(&self, t: f64) -> f64 {
+        let tp = t.rem_euclid(self.t_c);
+        if tp < self.t_s {
+            (0.5 * (1.0 - (2.0 * std::f64::consts::PI * tp / self.t_s).cos())).powf(ALPHA)
+        } else {
+            0.0
+        }
+    }
+
+    /// Atrial activation A_a(t).
+    pub fn atrial(&self, t: f64) -> f64 {
+        let s = (t + self.tau).rem_euclid(self.t_c);
+        if s < self.t_sa {
+            (0.5 * (1.0 - (2.0 * std::f64::consts::PI * s / self.t_sa).cos())).powf(ALPHA)
+        } else {
+            0.0
+        }
     }
 }
 
@@ -145,10 +197,16 @@ pub enum Record {
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct SimConfig {
     pub cycles: u32,
-    /// Step, s; must divide the cycle `T_C` into a whole number of steps.
+    /// Step, s. Without a heart rate it must divide the cycle `T_C` into a whole number of
+    /// steps.
     pub dt: f64,
     pub integrator: Integrator,
     pub record: Record,
+    /// Heart rate, bpm; `None`: the paper's 0.43 s cycle. The period 60/HR is rounded to a
+    /// whole number of steps `dt` ([`Self::steps_per_cycle`]), and the activation timings
+    /// scale with it ([`Timing::with_period`]).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub heart_rate: Option<f64>,
 }
 
 impl Default for SimConfig {
@@ -158,15 +216,28 @@ impl Default for SimConfig {
             dt: DEFAULT_DT,
             integrator: Integrator::Euler,
             record: Record::LastCycle,
+            heart_rate: None,
         }
     }
 }
 
+/// Heart rates a run accepts, bpm (the fetal range is about 110–160).
+pub const HEART_RATE_RANGE: (f64, f64) = (60.0, 240.0);
+
 impl SimConfig {
-    /// Steps per cardiac cycle; errors when `dt` does not divide the cycle.
+    /// Steps per cardiac cycle. Without a heart rate: `T_C/dt`, an error when `dt` does not
+    /// divide the cycle. With one: 60/HR/dt rounded to the nearest whole number, so the
+    /// model's period is within dt/2 of 60/HR.
     pub fn steps_per_cycle(&self) -> Result<usize, ConfigError> {
         if !(self.dt.is_finite() && self.dt > 0.0 && self.dt <= 0.01) {
             return Err(ConfigError::Dt(self.dt));
+        }
+        if let Some(hr) = self.heart_rate {
+            let (lo, hi) = HEART_RATE_RANGE;
+            if !(hr.is_finite() && (lo..=hi).contains(&hr)) {
+                return Err(ConfigError::HeartRate(hr));
+            }
+            return Ok((60.0 / hr / self.dt).round() as usize);
         }
         let n = T_C / self.dt;
         let r = n.round();
@@ -174,6 +245,16 @@ impl SimConfig {
             return Err(ConfigError::DtNotDividingCycle(self.dt));
         }
         Ok(r as usize)
+    }
+
+    /// The cardiac timing of a run: the reference without a heart rate, else the period of
+    /// whole steps nearest 60/HR with the activation timings scaled to it.
+    pub fn timing(&self) -> Result<Timing, ConfigError> {
+        let n = self.steps_per_cycle()?;
+        Ok(match self.heart_rate {
+            None => Timing::REFERENCE,
+            Some(_) => Timing::with_period(n as f64 * self.dt),
+        })
     }
 
     /// Checks the settings.
@@ -674,11 +755,17 @@ pub struct ActivationTable {
 }
 
 impl ActivationTable {
+    /// At the reference timing.
     pub fn new(dt: f64, steps_per_cycle: usize) -> Self {
+        Self::with_timing(dt, steps_per_cycle, &Timing::REFERENCE)
+    }
+
+    /// At `timing` (whose period should be `steps_per_cycle·dt`).
+    pub fn with_timing(dt: f64, steps_per_cycle: usize, timing: &Timing) -> Self {
         let table = (0..steps_per_cycle)
             .map(|j| {
                 let t = j as f64 * dt;
-                (ventricular_activation(t), atrial_activation(t))
+                (timing.ventricular(t), timing.atrial(t))
             })
             .collect();
         Self { dt, table }
@@ -929,7 +1016,7 @@ impl Simulator {
         let n = config.steps_per_cycle()?;
         Ok(Self {
             config,
-            act: ActivationTable::new(config.dt, n),
+            act: ActivationTable::with_timing(config.dt, n, &config.timing()?),
             kernel: Kernel::best(),
         })
     }

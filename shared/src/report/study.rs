@@ -182,7 +182,12 @@ pub fn results_json(study: &Study) -> String {
         .into_iter()
         .map(|(m, f, h, n)| serde_json::json!({"method": m.name(), "fraction": f, "hits": h, "total": n}))
         .collect();
+    let timing = job
+        .sim
+        .timing()
+        .expect("settings are validated with the job");
     let v = serde_json::json!({
+        "heart_rate_bpm": timing.bpm(),
         "job": {
             "name": job.name,
             "case": job.observed_label,
@@ -193,6 +198,16 @@ pub fn results_json(study: &Study) -> String {
             "observed": job.objective.targets.names(),
             "cycles": job.sim.cycles,
             "dt": job.sim.dt,
+            "heart_rate": {
+                "bpm": timing.bpm(),
+                "period_s": timing.t_c,
+                "steps_per_cycle": job.sim.steps_per_cycle().expect("validated"),
+                "asked_bpm": job.sim.heart_rate,
+                "source": if job.sim.heart_rate.is_some() { "job" } else { "reference (0.43 s cycle)" },
+                "t_s": timing.t_s,
+                "t_sa": timing.t_sa,
+                "tau": timing.tau,
+            },
             "psi": job.psi,
             "lm": job.lm,
             "sigma": job.objective.sigma,
@@ -360,6 +375,23 @@ pub fn write_study(dir: &Path, study: &Study) -> Result<(), String> {
         job.metric.label(),
         job.starts.len(),
         job.seed
+    )
+    .unwrap();
+    let timing = sim.config().timing().map_err(|e| e.to_string())?;
+    writeln!(
+        md,
+        "Heart rate {:.2} bpm ({}): the model's cycle is {} steps of {} s = {:.4} s, systole {:.4} s, atrial systole {:.4} s from {:.4} s before the ventricular one.",
+        timing.bpm(),
+        match job.sim.heart_rate {
+            Some(hr) => format!("job: {hr} bpm, period rounded to whole steps"),
+            None => "the paper's 0.43 s cycle".to_string(),
+        },
+        sim.activation().steps_per_cycle(),
+        job.sim.dt,
+        timing.t_c,
+        timing.t_s,
+        timing.t_sa,
+        timing.tau
     )
     .unwrap();
     let evals: u64 = final_runs(&study.runs, final_method)
