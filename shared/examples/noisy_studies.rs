@@ -8,7 +8,8 @@
 //! Groups: `must` (case B, 2%, default prior, PSI+LM and EnKF+LM, 3 guesses, patients 1 and 2),
 //! `noprior` (the same without a prior, PSI+LM, one guess), `levels` (noise 0, 1%, 5%, one guess),
 //! `caseC` (case C at 2%), `design` (case C plus the design's top or bottom tracing),
-//! `design_flows` (the same among the flows only), `seeds` (patients 3 and 1, three noise seeds), `enkf`
+//! `design_flows` (the same among the flows only), `seeds` (patients 3 and 1, three noise
+//! seeds), `sweep` (patients 4–6, four noise seeds each, both routes), `enkf`
 //! (EnKF+LM at 1% and 5% and case C). Each row: one guess of one configuration.
 
 use std::sync::Arc;
@@ -244,6 +245,19 @@ fn main() {
                             seed,
                             ..base(patient)
                         });
+                    }
+                }
+            }
+            "sweep" => {
+                for patient in [4, 5, 6] {
+                    for seed in [31, 32, 33, 34] {
+                        for method in ["psi+lm", "enkf+lm"] {
+                            run(&Config {
+                                seed,
+                                method,
+                                ..base(patient)
+                            });
+                        }
                     }
                 }
             }
