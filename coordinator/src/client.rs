@@ -83,15 +83,20 @@ pub fn state_name(s: i32) -> &'static str {
         pb::JobState::Done => "done",
         pb::JobState::Failed => "failed",
         pb::JobState::Cancelled => "cancelled",
+        pb::JobState::Parked => "parked",
         pb::JobState::Unspecified => "unknown",
     }
 }
 
-/// Whether a job in this state will not change any more (done, failed or cancelled).
+/// Whether a job in this state will not change any more by itself (done, failed or
+/// cancelled; or parked, which waits for an operator).
 pub fn is_final(s: i32) -> bool {
     matches!(
         pb::JobState::try_from(s),
-        Ok(pb::JobState::Done | pb::JobState::Failed | pb::JobState::Cancelled)
+        Ok(pb::JobState::Done
+            | pb::JobState::Failed
+            | pb::JobState::Cancelled
+            | pb::JobState::Parked)
     )
 }
 

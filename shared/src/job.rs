@@ -158,6 +158,272 @@ impl Default for JobSpec {
     }
 }
 
+/// Per-job caps: what one job may ask of the farm. A job beyond any of them is refused when
+/// it is submitted (and by `fetalfarm run` before anything starts), naming the field; a
+/// stored job beyond them (the caps were lowered, or the store came from elsewhere) is
+/// parked instead of resumed. Every cap is an upper bound except `min_dt`.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct JobLimits {
+    /// Initial guesses.
+    pub max_guesses: u32,
+    /// Forward runs of the whole job, as the methods count them (PSI's budget, LM's
+    /// Jacobians and trial points, the EnKF's member-cycles), over every guess.
+    pub max_forward_runs: u64,
+    /// Estimated memory of one task or PSI block at its peak, bytes.
+    pub max_memory_bytes: u64,
+    /// Points per PSI block (sampling a block costs block² · candidates · parameters).
+    pub max_psi_block: usize,
+    /// Forward runs of PSI per guess.
+    pub max_psi_budget: usize,
+    /// IHS candidates per point.
+    pub max_psi_candidates: usize,
+    /// LM iterations (Jacobians) per guess.
+    pub max_lm_iterations: usize,
+    /// Cardiac cycles per forward run.
+    pub max_cycles: u32,
+    /// Smallest time step, s.
+    pub min_dt: f64,
+    /// EnKF ensemble members.
+    pub max_enkf_members: usize,
+    /// EnKF assimilated cycles.
+    pub max_enkf_cycles: usize,
+}
+
+impl Default for JobLimits {
+    fn default() -> Self {
+        Self {
+            max_guesses: 1000,
+            max_forward_runs: 200_000_000,
+            max_memory_bytes: 4 << 30,
+            max_psi_block: 2000,
+            max_psi_budget: 2_000_000,
+            max_psi_candidates: 50,
+            max_lm_iterations: 10_000,
+            max_cycles: 200,
+            min_dt: 1e-5,
+            max_enkf_members: 20_000,
+            max_enkf_cycles: 200,
+        }
+    }
+}
+
+/// Bytes of an f64 or a usize.
+const WORD: u64 = 8;
+
+impl JobLimits {
+    /// Checks the settings that need no resolving (the synthetic patient is run only once
+    /// these pass, so `cycles` and `dt` are bounded before it).
+    #[allow(clippy::too_many_arguments)]
+    fn check_settings(
+        &self,
+        method: Option<Method>,
+        guesses: u32,
+        sim: &SimConfig,
+        psi: &PsiConfig,
+        lm: &LmConfig,
+        enkf: &crate::methods::enkf::EnkfConfig,
+        free: usize,
+    ) -> Result<(), JobError> {
+        let over = |field: &str, got: String, cap: String| {
+            bad::<()>(field, format!("{got} is beyond this farm's cap of {cap}"))
+        };
+        if guesses > self.max_guesses {
+            return over("guesses", guesses.to_string(), self.max_guesses.to_string());
+        }
+        if sim.cycles > self.max_cycles {
+            return over("cycles", sim.cycles.to_string(), self.max_cycles.to_string());
+        }
+        if !(sim.dt >= self.min_dt) {
+            return bad(
+                "dt",
+                format!(
+                    "{} is below this farm's smallest step of {}",
+                    sim.dt, self.min_dt
+                ),
+            );
+        }
+        let uses_psi = method.is_none_or(|m| matches!(m, Method::Psi | Method::PsiLm));
+        let uses_lm = method.is_none_or(|m| matches!(m, Method::PsiLm | Method::EnkfLm));
+        let uses_enkf = method.is_none_or(|m| matches!(m, Method::Enkf | Method::EnkfLm));
+        if uses_psi {
+            if psi.block > self.max_psi_block {
+                return over("psi.block", psi.block.to_string(), self.max_psi_block.to_string());
+            }
+            if psi.budget > self.max_psi_budget {
+                return over(
+                    "psi.budget",
+                    psi.budget.to_string(),
+                    self.max_psi_budget.to_string(),
+                );
+            }
+            if psi.candidates > self.max_psi_candidates {
+                return over(
+                    "psi.candidates",
+                    psi.candidates.to_string(),
+                    self.max_psi_candidates.to_string(),
+                );
+            }
+        }
+        if uses_lm && lm.max_iterations > self.max_lm_iterations {
+            return over(
+                "lm.max_iterations",
+                lm.max_iterations.to_string(),
+                self.max_lm_iterations.to_string(),
+            );
+        }
+        if uses_enkf {
+            if enkf.members > self.max_enkf_members {
+                return over(
+                    "enkf.members",
+                    enkf.members.to_string(),
+                    self.max_enkf_members.to_string(),
+                );
+            }
+            if enkf.cycles > self.max_enkf_cycles {
+                return over(
+                    "enkf.cycles",
+                    enkf.cycles.to_string(),
+                    self.max_enkf_cycles.to_string(),
+                );
+            }
+        }
+        let Some(method) = method else {
+            return Ok(());
+        };
+        let runs = forward_runs(method, guesses, sim, psi, lm, enkf, free);
+        if runs > self.max_forward_runs as f64 {
+            return bad(
+                "guesses",
+                format!(
+                    "the job asks for about {runs:.3e} forward runs ({guesses} guesses of {}), \
+                     beyond this farm's cap of {:.3e}: fewer guesses, or a smaller psi.budget, \
+                     lm.max_iterations or enkf.members",
+                    method.name(),
+                    self.max_forward_runs as f64
+                ),
+            );
+        }
+        // Peak memory of a PSI block (IHS keeps d free bins and d chosen bins per point,
+        // then the points) and of an EnKF ensemble.
+        if uses_psi {
+            let bytes = psi.block as u64 * crate::NUM_PARAMS as u64 * WORD * 4;
+            if bytes > self.max_memory_bytes {
+                return bad(
+                    "psi.block",
+                    format!(
+                        "a block of {} points needs about {} MiB, beyond this farm's cap of {} MiB",
+                        psi.block,
+                        bytes >> 20,
+                        self.max_memory_bytes >> 20
+                    ),
+                );
+            }
+        }
+        if uses_enkf {
+            let per_member = (crate::model::tracings::NUM_STATES
+                + crate::NUM_PARAMS
+                + crate::model::tracings::NUM_OUTPUTS) as u64;
+            let bytes = enkf.members as u64 * per_member * WORD * 4;
+            if bytes > self.max_memory_bytes {
+                return bad(
+                    "enkf.members",
+                    format!(
+                        "{} members need about {} MiB, beyond this farm's cap of {} MiB",
+                        enkf.members,
+                        bytes >> 20,
+                        self.max_memory_bytes >> 20
+                    ),
+                );
+            }
+        }
+        Ok(())
+    }
+
+    /// Checks a spec before it is resolved: every cap that its fields alone decide.
+    pub fn check_spec(&self, spec: &JobSpec) -> Result<(), JobError> {
+        let sim = SimConfig {
+            cycles: spec.cycles,
+            dt: spec.dt,
+            ..SimConfig::default()
+        };
+        let free = spec.free.as_ref().map_or(crate::NUM_PARAMS, |f| f.len());
+        self.check_settings(
+            Method::parse(&spec.method),
+            spec.guesses,
+            &sim,
+            &spec.psi,
+            &spec.lm,
+            &spec.enkf,
+            free.min(crate::NUM_PARAMS),
+        )
+    }
+
+    /// Checks a resolved job: every cap, the memory of an LM Jacobian included (it needs the
+    /// residual count, known once the targets are read).
+    pub fn check_job(&self, job: &Job) -> Result<(), JobError> {
+        self.check_settings(
+            Some(job.method),
+            job.starts.len().try_into().unwrap_or(u32::MAX),
+            &job.sim,
+            &job.psi,
+            &job.lm,
+            &job.enkf,
+            job.bounds.free.len(),
+        )?;
+        if matches!(job.method, Method::PsiLm | Method::EnkfLm) {
+            let runs = jacobian_runs(&job.lm, job.bounds.free.len()) as u64;
+            let bytes = runs * job.objective.residual_count() as u64 * WORD;
+            if bytes > self.max_memory_bytes {
+                return bad(
+                    "lm.jacobian",
+                    format!(
+                        "one Jacobian ({runs} runs of {} residuals) needs about {} MiB, beyond \
+                         this farm's cap of {} MiB: fewer observed samples, or a coarser dt",
+                        job.objective.residual_count(),
+                        bytes >> 20,
+                        self.max_memory_bytes >> 20
+                    ),
+                );
+            }
+        }
+        Ok(())
+    }
+}
+
+/// Forward runs of one LM Jacobian with `free` parameters (an exact one: its dual passes).
+fn jacobian_runs(lm: &LmConfig, free: usize) -> usize {
+    use crate::methods::lm::JacobianScheme;
+    match lm.jacobian {
+        JacobianScheme::Stencil9 => 8 * free + 1,
+        JacobianScheme::Central => 2 * free + 1,
+        JacobianScheme::Exact => free.div_ceil(crate::fit::jacobian::CHUNK) + 1,
+    }
+}
+
+/// Forward runs a job asks for at most, as the methods count them.
+fn forward_runs(
+    method: Method,
+    guesses: u32,
+    sim: &SimConfig,
+    psi: &PsiConfig,
+    lm: &LmConfig,
+    enkf: &crate::methods::enkf::EnkfConfig,
+    free: usize,
+) -> f64 {
+    let first = match method {
+        Method::Psi | Method::PsiLm => psi.budget as f64,
+        Method::Enkf | Method::EnkfLm => enkf.members as f64 * (sim.cycles as f64 + enkf.cycles as f64),
+    };
+    let second = match method {
+        Method::PsiLm | Method::EnkfLm => {
+            lm.max_iterations as f64 * (jacobian_runs(lm, free) as f64 + 1.0)
+        }
+        _ => 0.0,
+    };
+    guesses as f64 * (first + second)
+}
+
 /// A job refused: the field at fault and why.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 #[error("job field `{field}`: {message}")]
@@ -279,6 +545,29 @@ impl JobSpec {
         truth_text: Option<&str>,
         targets_text: Option<&str>,
     ) -> Result<Job, JobError> {
+        self.resolve_limited(&JobLimits::default(), truth_text, targets_text)
+    }
+
+    /// [`resolve_with`](Self::resolve_with) under the caps `limits`: the caps that the
+    /// fields alone decide are checked first, before the synthetic patient runs; the others
+    /// once the job is resolved.
+    pub fn resolve_limited(
+        &self,
+        limits: &JobLimits,
+        truth_text: Option<&str>,
+        targets_text: Option<&str>,
+    ) -> Result<Job, JobError> {
+        let job = self.resolve_inner(limits, truth_text, targets_text)?;
+        limits.check_job(&job)?;
+        Ok(job)
+    }
+
+    fn resolve_inner(
+        &self,
+        limits: &JobLimits,
+        truth_text: Option<&str>,
+        targets_text: Option<&str>,
+    ) -> Result<Job, JobError> {
         let method = Method::parse(&self.method).map_or_else(
             || {
                 bad(
@@ -340,6 +629,7 @@ impl JobSpec {
         self.psi.check().or_else(|(f, m)| bad(f, m))?;
         self.lm.check().or_else(|(f, m)| bad(f, m))?;
         self.enkf.check().or_else(|(f, m)| bad(f, m))?;
+        limits.check_spec(self)?;
         let case = match &self.case {
             Some(c) => Some(ObservationSet::from_case(c).map_or_else(
                 || bad("case", format!("unknown case `{c}` (expected A, B or C)")),

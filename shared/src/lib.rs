@@ -10,6 +10,7 @@
 //! - [`job`]: a calibration job as the user writes it, checked field by field.
 
 pub mod bench;
+pub mod codec;
 pub mod error;
 pub mod fit;
 pub mod job;

@@ -187,6 +187,20 @@ fn bad_input_gets_clear_errors_and_the_coordinator_stays_healthy() {
             (submit("case = \"B\"\nguesses = [", ""), "job"),
             (submit("case = \"B\"\nfree = [\"R_NOPE\"]", ""), "free"),
             (submit("case = \"B\"\nguesses = 100000000", ""), "guesses"),
+            // Beyond the caps: each would have exhausted the memory or run for minutes.
+            (
+                submit(
+                    "case = \"B\"\n[psi]\nblock = 1000000000\nbudget = 2000000000",
+                    "",
+                ),
+                "psi.block",
+            ),
+            (submit("case = \"B\"\ncycles = 100000", ""), "cycles"),
+            (submit("case = \"B\"\ndt = 1e-6", ""), "dt"),
+            (
+                submit("case = \"B\"\nmethod = \"enkf\"\n[enkf]\nmembers = 90000", ""),
+                "enkf.members",
+            ),
             (submit("case = \"Q\"", ""), "case"),
             (submit("case = \"B\"\nmethod = \"magic\"", ""), "method"),
             (submit("colour = \"red\"", ""), "colour"),
@@ -228,6 +242,59 @@ fn bad_input_gets_clear_errors_and_the_coordinator_stays_healthy() {
         assert!(l.jobs.is_empty());
     });
     assert_eq!(coord.metric("fetalfarm_jobs_queued"), 0.0);
+}
+
+#[test]
+fn a_stored_job_beyond_the_caps_is_parked_and_an_unreadable_one_does_not_stop_the_others() {
+    use fetalfarm_coordinator::farm::store::Store;
+    let _g = serial();
+    let dir = tempfile::tempdir().unwrap();
+    let db = dir.path().join("f.db");
+    let spec = small_job();
+    let spec_toml = toml::to_string(&spec).unwrap();
+    {
+        // Written by a farm with other caps (or by hand): one job with a block of 10⁹
+        // points, which would abort every start on its allocation; one whose row is
+        // garbage; one that is fine.
+        let store = Store::open(&db).unwrap();
+        let mut huge = spec.resolve().unwrap();
+        huge.psi.block = 1_000_000_000;
+        huge.psi.budget = 2_000_000_000;
+        store.insert_job("jhuge", &spec_toml, &huge).unwrap();
+        store
+            .insert_job("jbroken", &spec_toml, &spec.resolve().unwrap())
+            .unwrap();
+        store
+            .insert_job("jfine", &spec_toml, &spec.resolve().unwrap())
+            .unwrap();
+        let c = rusqlite::Connection::open(&db).unwrap();
+        c.execute("UPDATE jobs SET job = x'a1ff00' WHERE id = 'jbroken'", [])
+            .unwrap();
+    }
+    let coord = Coordinator::start(&db, 0, &[]);
+    let _w = worker(&coord.url(), 2, 1, "w");
+    runtime().block_on(async {
+        let mut c = connect(&coord.url()).await;
+        let st = wait_for(&mut c, "jhuge", Duration::from_secs(30), |s| {
+            s.state == pb::JobState::Parked as i32
+        })
+        .await;
+        assert!(st.error.contains("psi.block"), "{}", st.error);
+        // The unreadable one says so by name.
+        let e = c
+            .status(pb::JobRef {
+                job_id: "jbroken".into(),
+            })
+            .await
+            .unwrap_err();
+        assert!(e.message().contains("job jbroken"), "{e}");
+        let st = wait_for(&mut c, "jfine", Duration::from_secs(300), is_final).await;
+        assert_eq!(st.state, pb::JobState::Done as i32, "{st:?}");
+        assert_identical(&farm_results(&mut c, "jfine").await, &reference(&spec));
+        // Still serving, the parked ones still parked.
+        let l = c.list(pb::ListRequest {}).await.unwrap().into_inner();
+        assert_eq!(l.jobs.len(), 2, "the unreadable row is not listed");
+    });
 }
 
 #[test]

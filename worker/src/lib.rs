@@ -252,7 +252,8 @@ pub async fn run(cfg: WorkerConfig, shutdown: impl Future<Output = ()>) -> anyho
                                 task_id,
                                 attempt,
                                 outcome: Some(pb::complete_request::Outcome::Failure(pb::Failure {
-                                    kind: pb::FailureKind::WorkerLost as i32,
+                                    // Handed back, not failed: it costs the task no attempt.
+                                    kind: pb::FailureKind::Cancelled as i32,
                                     message: "worker shut down".into(),
                                 })),
                             })
@@ -448,7 +449,7 @@ async fn run_task(
         pb::TaskKind::Eval => execute_eval(&ctx, &task.params, threads)
             .map(|values| pb::TaskOutput {
                 values,
-                result_json: vec![],
+                result_cbor: vec![],
             })
             .map_err(|m| fail(pb::FailureKind::InvalidInput, m)),
         pb::TaskKind::Guess => {
@@ -457,7 +458,7 @@ async fn run_task(
             let r = execute_guess(&ctx, &gt, threads, &cancel);
             Ok(pb::TaskOutput {
                 values: vec![],
-                result_json: serde_json::to_vec(&r).expect("plain data"),
+                result_cbor: fetalfarm_shared::codec::to_bytes(&r),
             })
         }
         pb::TaskKind::Unspecified => Err(fail(

@@ -7,7 +7,7 @@ use std::collections::HashMap;
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
-use fetalfarm_shared::job::{Job, JobSpec, Method};
+use fetalfarm_shared::job::{Job, JobLimits, JobSpec, Method};
 use fetalfarm_shared::methods::psi::Psi;
 use fetalfarm_shared::methods::study::{GuessTask, RunResult, psi_result};
 use fetalfarm_shared::report::study::{Study, guess_pi_spread};
@@ -28,8 +28,8 @@ pub struct FarmConfig {
     pub max_spec_bytes: usize,
     /// Largest accepted targets CSV, bytes.
     pub max_targets_bytes: usize,
-    /// Most guesses a job may ask for.
-    pub max_guesses: u32,
+    /// What one job may ask for.
+    pub limits: JobLimits,
 }
 
 impl Default for FarmConfig {
@@ -39,7 +39,7 @@ impl Default for FarmConfig {
             piece: 50,
             max_spec_bytes: 64 << 10,
             max_targets_bytes: 16 << 20,
-            max_guesses: 1000,
+            limits: JobLimits::default(),
         }
     }
 }
@@ -91,16 +91,37 @@ impl Farm {
                 f.scheduler.tick();
             }
         });
-        match farm.store.unfinished_jobs() {
+        match farm.store.unfinished() {
             Ok(jobs) => {
                 for j in jobs {
-                    tracing::info!(job = %j.id, "resuming");
-                    farm.clone().spawn_driver(j.id.clone(), Arc::new(j.job));
+                    match j {
+                        Ok(j) => farm.resume(j),
+                        Err((id, e)) => farm.park(&id, &format!("its stored row cannot be read: {e}")),
+                    }
                 }
             }
             Err(e) => tracing::error!("cannot read unfinished jobs: {e}"),
         }
         farm
+    }
+
+    /// Resumes a stored job, or parks it if it is beyond this coordinator's caps (so that a
+    /// job that would exhaust the memory cannot crash every start).
+    fn resume(self: &Arc<Self>, j: JobRow) {
+        if let Err(e) = self.config.limits.check_job(&j.job) {
+            self.park(&j.id, &e.to_string());
+            return;
+        }
+        tracing::info!(job = %j.id, "resuming");
+        self.clone().spawn_driver(j.id.clone(), Arc::new(j.job));
+    }
+
+    /// Parks a job with its reason: it is not run, and says why.
+    fn park(&self, id: &str, reason: &str) {
+        tracing::warn!(job = %id, "parked: {reason}");
+        if let Err(e) = self.store.set_state(id, JobState::Parked, reason) {
+            tracing::error!(job = %id, "cannot park: {e}");
+        }
     }
 
     /// Checks and stores a job, starts its driver, and returns its id. The job is durable
@@ -126,14 +147,8 @@ impl Farm {
         }
         let spec: JobSpec =
             toml::from_str(spec_toml).map_err(|e| format!("job field `job`: {e}"))?;
-        if spec.guesses > self.config.max_guesses {
-            return Err(format!(
-                "job field `guesses`: at most {} on this coordinator",
-                self.config.max_guesses
-            ));
-        }
         let job = spec
-            .resolve_with(truth, targets)
+            .resolve_limited(&self.config.limits, truth, targets)
             .map_err(|e| e.to_string())?;
         let id = new_job_id();
         self.store
@@ -340,13 +355,22 @@ impl Farm {
             TaskSpec::Guess {
                 context: hash.to_string(),
                 task_json: json,
+                guess: task.guess,
+                stage: task.stage,
             },
         );
         let out = rx
             .await
             .map_err(|_| "the coordinator is shutting down".to_string())?;
         match out.map_err(|e| task_error(e, task.guess, task.stage))? {
-            TaskOutput::Guess(r) => Ok(*r),
+            // The scheduler checked that the answer is of this guess and stage; the store is
+            // keyed by the task's own, whatever a worker says.
+            TaskOutput::Guess(mut r) => {
+                r.guess = task.guess;
+                r.method = task.stage;
+                r.start = task.start;
+                Ok(*r)
+            }
             TaskOutput::Eval(_) => Err("a worker answered a guess task with values".into()),
         }
     }

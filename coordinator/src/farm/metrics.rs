@@ -51,6 +51,7 @@ impl Collector for FarmCollector {
             JobState::Done,
             JobState::Failed,
             JobState::Cancelled,
+            JobState::Parked,
         ] {
             let n = jobs.iter().filter(|j| j.state == st).count();
             gauge(

@@ -12,6 +12,8 @@ use std::time::{Duration, Instant};
 use prometheus_client::metrics::histogram::{Histogram, exponential_buckets};
 use tokio::sync::{Notify, oneshot};
 
+use fetalfarm_shared::NUM_PARAMS;
+use fetalfarm_shared::job::Method;
 use fetalfarm_shared::methods::study::RunResult;
 
 /// Timing and retry settings.
@@ -47,8 +49,14 @@ impl Default for SchedulerConfig {
 pub enum TaskSpec {
     /// Objective values of parameter vectors (72 values each, concatenated).
     Eval { context: String, params: Vec<f64> },
-    /// A per-guess stage (JSON of `fetalfarm_shared::methods::study::GuessTask`).
-    Guess { context: String, task_json: Vec<u8> },
+    /// A per-guess stage (JSON of `fetalfarm_shared::methods::study::GuessTask`) of guess
+    /// `guess`, method `stage`: the result must be of the same.
+    Guess {
+        context: String,
+        task_json: Vec<u8>,
+        guess: u32,
+        stage: Method,
+    },
 }
 
 impl TaskSpec {
@@ -56,6 +64,52 @@ impl TaskSpec {
         match self {
             Self::Eval { .. } => 0,
             Self::Guess { .. } => 1,
+        }
+    }
+
+    /// Why `output` cannot be this task's result, if it cannot: a worker's answer is checked
+    /// before it is used (the number of values, the guess and stage it claims, and that no
+    /// value is NaN or negative; +∞ is a diverged run's honest objective).
+    pub fn check_output(&self, output: &TaskOutput) -> Result<(), String> {
+        let objective_ok = |v: f64| v >= 0.0; // false for NaN and every negative, −∞ too
+        match (self, output) {
+            (Self::Eval { params, .. }, TaskOutput::Eval(values)) => {
+                let want = params.len() / NUM_PARAMS;
+                if values.len() != want {
+                    return Err(format!("{} values for {want} points", values.len()));
+                }
+                if let Some((i, v)) = values.iter().enumerate().find(|(_, v)| !objective_ok(**v)) {
+                    return Err(format!("value {i} is {v}"));
+                }
+                Ok(())
+            }
+            (Self::Guess { guess, stage, .. }, TaskOutput::Guess(r)) => {
+                if r.guess != *guess || r.method != *stage {
+                    return Err(format!(
+                        "a result of guess {} {} for guess {guess} {}",
+                        r.guess,
+                        r.method.name(),
+                        stage.name()
+                    ));
+                }
+                if !objective_ok(r.objective) {
+                    return Err(format!("objective {}", r.objective));
+                }
+                if let Some(v) = r.trace.iter().find(|v| !objective_ok(**v)) {
+                    return Err(format!("trace value {v}"));
+                }
+                for (name, p) in [("estimate", &r.estimate), ("start", &r.start)] {
+                    if let Some(v) = p.values().iter().find(|v| !(v.is_finite() && **v > 0.0)) {
+                        return Err(format!("{name} holds {v}"));
+                    }
+                }
+                if !r.seconds.is_finite() || r.seconds < 0.0 {
+                    return Err(format!("seconds {}", r.seconds));
+                }
+                Ok(())
+            }
+            (Self::Eval { .. }, TaskOutput::Guess(_)) => Err("a stage result for values".into()),
+            (Self::Guess { .. }, TaskOutput::Eval(_)) => Err("values for a stage".into()),
         }
     }
 }
@@ -70,8 +124,8 @@ pub enum TaskOutput {
 /// Why a task failed for good.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum TaskError {
-    #[error("invalid input: {0}")]
-    InvalidInput(String),
+    #[error("invalid input (said by {workers} workers): {message}")]
+    InvalidInput { workers: usize, message: String },
     #[error("failed after {attempts} attempts, last: {last}")]
     Exhausted { attempts: u32, last: String },
     #[error("cancelled")]
@@ -124,6 +178,11 @@ struct Entry {
     queued: bool,
     speculated: bool,
     running: Vec<Running>,
+    /// Workers whose answer was refused or who found the input invalid: the task goes to
+    /// others while any other is alive.
+    excluded: HashSet<String>,
+    /// Workers that reported invalid input.
+    invalid_from: HashSet<String>,
     reply: Option<oneshot::Sender<Result<TaskOutput, TaskError>>>,
 }
 
@@ -160,6 +219,8 @@ pub struct Counters {
     pub tasks_failed: u64,
     pub attempts_retried: u64,
     pub attempts_speculative: u64,
+    /// Worker answers refused (wrong count, guess or stage; NaN or negative values).
+    pub results_refused: u64,
     pub evaluations: u64,
     /// Sum and count of completed task latencies, s.
     pub latency_sum: f64,
@@ -176,6 +237,10 @@ struct Inner {
     durations: [VecDeque<f64>; 2],
     no_workers_since: Option<Instant>,
     next_id: u64,
+    /// Prefix of this scheduler's task and worker ids, different on every start, so that a
+    /// worker still running `t12` of a coordinator before a restart never takes it for
+    /// the new `t12`.
+    epoch: String,
     counters: Counters,
 }
 
@@ -212,6 +277,7 @@ impl Scheduler {
                 durations: [VecDeque::new(), VecDeque::new()],
                 no_workers_since: None,
                 next_id: 0,
+                epoch: new_epoch(),
                 counters: Counters::default(),
             }),
             work: Notify::new(),
@@ -235,7 +301,7 @@ impl Scheduler {
         let (tx, rx) = oneshot::channel();
         let mut g = self.lock();
         g.next_id += 1;
-        let id = format!("t{}", g.next_id);
+        let id = format!("t{}-{}", g.epoch, g.next_id);
         g.tasks.insert(
             id.clone(),
             Entry {
@@ -247,6 +313,8 @@ impl Scheduler {
                 queued: true,
                 speculated: false,
                 running: Vec::new(),
+                excluded: HashSet::new(),
+                invalid_from: HashSet::new(),
                 reply: Some(tx),
             },
         );
@@ -260,7 +328,7 @@ impl Scheduler {
     pub fn register(&self, name: &str, slots: u32) -> String {
         let mut g = self.lock();
         g.next_id += 1;
-        let id = format!("w{}-{}", g.next_id, name);
+        let id = format!("w{}-{}-{}", g.epoch, g.next_id, name);
         g.workers.insert(
             id.clone(),
             WorkerInfo {
@@ -276,27 +344,38 @@ impl Scheduler {
         id
     }
 
-    /// Up to `max` tasks for `worker`; `None` if the worker is unknown.
+    /// Up to `max` tasks for `worker`; `None` if the worker is unknown. Each queued task
+    /// is looked at once: one the worker must not run (it runs it already, or its answer
+    /// was refused) keeps its place in the queue.
     pub fn try_lease(&self, worker: &str, max: usize) -> Option<Vec<Leased>> {
         let mut g = self.lock();
         let now = Instant::now();
         let ttl = self.config.lease_ttl;
         g.workers.get_mut(worker)?.last_seen = now;
+        let Inner {
+            tasks,
+            queue,
+            workers,
+            ..
+        } = &mut *g;
         let mut out = Vec::new();
-        while out.len() < max {
-            let Some(id) = g.queue.pop_front() else { break };
-            let Some(e) = g.tasks.get_mut(&id) else {
+        let mut skipped = Vec::new();
+        let mut left = queue.len();
+        while out.len() < max && left > 0 {
+            left -= 1;
+            let Some(id) = queue.pop_front() else { break };
+            let Some(e) = tasks.get_mut(&id) else {
                 continue;
             };
             if !e.queued {
                 continue;
             }
-            // A duplicate never goes to the worker already running the task.
-            if e.running.iter().any(|r| r.worker == worker) {
-                g.queue.push_back(id);
-                if g.queue.len() <= out.len() + 1 {
-                    break;
-                }
+            // A duplicate never goes to the worker already running the task; a task never
+            // goes back to a worker whose answer was refused while another could take it.
+            let excluded = e.excluded.contains(worker)
+                && workers.keys().any(|w| !e.excluded.contains(w));
+            if excluded || e.running.iter().any(|r| r.worker == worker) {
+                skipped.push(id);
                 continue;
             }
             e.queued = false;
@@ -314,6 +393,9 @@ impl Scheduler {
                 job_id: e.job_id.clone(),
                 spec: e.spec.clone(),
             });
+        }
+        for id in skipped.into_iter().rev() {
+            queue.push_front(id);
         }
         Some(out)
     }
@@ -384,6 +466,21 @@ impl Scheduler {
             return false;
         };
         let run = e.running.remove(pos);
+        let outcome = match outcome {
+            Ok(output) => match e.spec.check_output(&output) {
+                Ok(()) => Ok(output),
+                Err(why) => {
+                    tracing::warn!(%worker, %task, "answer refused: {why}");
+                    e.failures += 1;
+                    e.last_failure = format!("refused answer from {worker}: {why}");
+                    e.excluded.insert(worker.to_string());
+                    g.counters.results_refused += 1;
+                    self.retry_or_fail(&mut g, task);
+                    return false;
+                }
+            },
+            Err(f) => Err(f),
+        };
         match outcome {
             Ok(output) => {
                 let elapsed = run.started.elapsed().as_secs_f64();
@@ -427,14 +524,32 @@ impl Scheduler {
             }
             Err((kind, message)) => {
                 if kind == FailureKind::Cancelled {
-                    return false;
+                    // The worker stopped it on its own (a drain): not a failure of the task,
+                    // which goes back to the queue unless another attempt runs it.
+                    if e.running.is_empty() && !e.queued {
+                        e.queued = true;
+                        g.queue.push_front(task.to_string());
+                        self.work.notify_waiters();
+                    }
+                    return true;
                 }
                 if !kind.retryable() {
-                    let e = g.tasks.remove(task).expect("present");
-                    g.counters.tasks_failed += 1;
-                    if let Some(tx) = e.reply {
-                        let _ = tx.send(Err(TaskError::InvalidInput(message)));
+                    // One worker's verdict is not final: it may be the worker that is broken.
+                    // Invalid for two of them, the input is.
+                    e.invalid_from.insert(worker.to_string());
+                    e.excluded.insert(worker.to_string());
+                    if e.invalid_from.len() >= 2 {
+                        let workers = e.invalid_from.len();
+                        let e = g.tasks.remove(task).expect("present");
+                        g.counters.tasks_failed += 1;
+                        if let Some(tx) = e.reply {
+                            let _ = tx.send(Err(TaskError::InvalidInput { workers, message }));
+                        }
+                        return true;
                     }
+                    e.failures += 1;
+                    e.last_failure = format!("InvalidInput from {worker}: {message}");
+                    self.retry_or_fail(&mut g, task);
                     return true;
                 }
                 e.failures += 1;
@@ -633,6 +748,19 @@ impl Scheduler {
     }
 }
 
+/// A short id that differs between two starts of a coordinator (time and process).
+fn new_epoch() -> String {
+    use std::hash::{BuildHasher, Hasher};
+    let mut h = std::collections::hash_map::RandomState::new().build_hasher();
+    h.write_u128(
+        std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map_or(0, |d| d.as_nanos()),
+    );
+    h.write_u32(std::process::id());
+    format!("{:08x}", h.finish() as u32)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -704,19 +832,209 @@ mod tests {
             Ok(Err(TaskError::Exhausted { attempts: 3, .. })) => {}
             other => panic!("{other:?}"),
         }
+    }
+
+    #[test]
+    fn invalid_input_is_final_only_when_two_workers_say_so() {
+        let s = Scheduler::new(SchedulerConfig::default());
+        let a = s.register("a", 1);
+        let b = s.register("b", 1);
         let mut rx = s.submit("j", eval());
-        let t = s.try_lease(&w, 1).unwrap().pop().unwrap();
+        let t = s.try_lease(&a, 1).unwrap().pop().unwrap();
         s.complete(
-            &w,
+            &a,
             &t.task_id,
             t.attempt,
             Err((FailureKind::InvalidInput, "bad".into())),
         );
-        assert!(matches!(rx.try_recv(), Ok(Err(TaskError::InvalidInput(_)))));
-        assert!(
-            s.try_lease(&w, 1).unwrap().is_empty(),
-            "invalid input is not retried"
+        assert!(rx.try_recv().is_err(), "one worker's verdict is not final");
+        // Not back to `a` while `b` is alive.
+        assert!(s.try_lease(&a, 1).unwrap().is_empty());
+        let t = s.try_lease(&b, 1).unwrap().pop().expect("retried elsewhere");
+        s.complete(
+            &b,
+            &t.task_id,
+            t.attempt,
+            Err((FailureKind::InvalidInput, "bad".into())),
         );
+        assert!(matches!(
+            rx.try_recv(),
+            Ok(Err(TaskError::InvalidInput { workers: 2, .. }))
+        ));
+        assert!(s.try_lease(&a, 1).unwrap().is_empty());
+        assert!(s.try_lease(&b, 1).unwrap().is_empty());
+    }
+
+    #[test]
+    fn a_refused_answer_is_retried_on_another_worker() {
+        let s = Scheduler::new(SchedulerConfig::default());
+        let bad = s.register("bad", 4);
+        let good = s.register("good", 4);
+        let mut rx = s.submit(
+            "j",
+            TaskSpec::Eval {
+                context: "h".into(),
+                params: vec![1.0; 3 * 72],
+            },
+        );
+        for answer in [
+            vec![0.5, 0.5],                    // a count short
+            vec![0.5, f64::NEG_INFINITY, 0.5], // −∞ would be PSI's best for good
+            vec![0.5, f64::NAN, 0.5],
+            vec![0.5, -1.0, 0.5],
+        ] {
+            // `bad` is the only one asking: with `good` alive, it no longer gets the task
+            // after its first refused answer, so it is offered to it only once here.
+            if let Some(t) = s.try_lease(&bad, 1).unwrap().pop() {
+                assert!(!s.complete(&bad, &t.task_id, t.attempt, Ok(TaskOutput::Eval(answer))));
+            }
+            assert!(rx.try_recv().is_err());
+        }
+        assert_eq!(s.snapshot().counters.results_refused, 1);
+        let t = s.try_lease(&good, 1).unwrap().pop().expect("queued again");
+        assert_eq!(t.attempt, 1);
+        let honest = vec![0.5, f64::INFINITY, 0.25]; // +∞: a diverged run, honestly
+        assert!(s.complete(
+            &good,
+            &t.task_id,
+            t.attempt,
+            Ok(TaskOutput::Eval(honest.clone()))
+        ));
+        match rx.try_recv() {
+            Ok(Ok(TaskOutput::Eval(v))) => assert_eq!(v, honest),
+            other => panic!("{other:?}"),
+        }
+    }
+
+    #[test]
+    fn refused_answers_count_as_failed_attempts() {
+        let s = Scheduler::new(SchedulerConfig::default());
+        let w = s.register("only", 1);
+        let mut rx = s.submit("j", eval());
+        // The only worker keeps answering with two values for one point: the task is given
+        // back to it (no other is alive) and fails after the attempts allowed.
+        for _ in 0..3 {
+            let t = s.try_lease(&w, 1).unwrap().pop().expect("queued again");
+            s.complete(
+                &w,
+                &t.task_id,
+                t.attempt,
+                Ok(TaskOutput::Eval(vec![1.0, 2.0])),
+            );
+        }
+        match rx.try_recv() {
+            Ok(Err(TaskError::Exhausted { attempts: 3, last })) => {
+                assert!(last.contains("2 values for 1 points"), "{last}")
+            }
+            other => panic!("{other:?}"),
+        }
+    }
+
+    #[test]
+    fn a_guess_result_must_be_of_the_tasks_guess_and_stage() {
+        use fetalfarm_shared::job::JobSpec;
+        let job = JobSpec {
+            case: Some("C".into()),
+            guesses: 2,
+            method: "psi".into(),
+            ..JobSpec::default()
+        }
+        .resolve()
+        .unwrap();
+        let psi = fetalfarm_shared::methods::psi::Psi::new(
+            job.psi,
+            &job.starts[1],
+            &job.bounds,
+            job.seed,
+            1,
+        );
+        let r = fetalfarm_shared::methods::study::psi_result(&job, 1, &psi, 0.0);
+        let spec = |guess, stage| TaskSpec::Guess {
+            context: "h".into(),
+            task_json: vec![],
+            guess,
+            stage,
+        };
+        let out = TaskOutput::Guess(Box::new(r.clone()));
+        spec(1, Method::Psi).check_output(&out).unwrap();
+        assert!(spec(0, Method::Psi).check_output(&out).is_err());
+        assert!(spec(1, Method::PsiLm).check_output(&out).is_err());
+        let mut bad = r.clone();
+        bad.objective = f64::NEG_INFINITY;
+        let e = spec(1, Method::Psi)
+            .check_output(&TaskOutput::Guess(Box::new(bad)))
+            .unwrap_err();
+        assert!(e.contains("objective"), "{e}");
+        let mut diverged = r;
+        diverged.objective = f64::INFINITY;
+        spec(1, Method::Psi)
+            .check_output(&TaskOutput::Guess(Box::new(diverged)))
+            .unwrap();
+    }
+
+    #[test]
+    fn a_worker_holding_several_stragglers_gets_nothing_and_the_lease_returns() {
+        let s = Scheduler::new(SchedulerConfig {
+            speculation_factor: 2.0,
+            ..SchedulerConfig::default()
+        });
+        let a = s.register("a", 8);
+        let _b = s.register("b", 8);
+        for _ in 0..5 {
+            let _rx = s.submit("j", eval());
+            let t = s.try_lease(&a, 1).unwrap().pop().unwrap();
+            assert!(s.complete(&a, &t.task_id, t.attempt, done()));
+        }
+        // `a` runs three tasks past the median: all three are queued again as stragglers.
+        let _rx: Vec<_> = (0..3).map(|_| s.submit("j", eval())).collect();
+        assert_eq!(s.try_lease(&a, 8).unwrap().len(), 3);
+        std::thread::sleep(Duration::from_millis(150));
+        s.tick();
+        assert_eq!(s.snapshot().counters.attempts_speculative, 3);
+        // `a` asks again: every queued task is one it runs already. This used to spin for
+        // ever with the scheduler locked; run it on a thread so a regression fails, not hangs.
+        let s2 = s.clone();
+        let a2 = a.clone();
+        let (tx, rx) = std::sync::mpsc::channel();
+        std::thread::spawn(move || {
+            let _ = tx.send(s2.try_lease(&a2, 8).unwrap().len());
+        });
+        assert_eq!(rx.recv_timeout(Duration::from_secs(30)), Ok(0));
+        // The three keep their places, for `b`.
+        assert_eq!(s.try_lease(&_b, 8).unwrap().len(), 3);
+    }
+
+    #[test]
+    fn a_cancelled_report_puts_the_task_back_at_no_cost() {
+        let s = Scheduler::new(SchedulerConfig::default());
+        let w = s.register("w", 1);
+        let mut rx = s.submit("j", eval());
+        for k in 0..5 {
+            let t = s.try_lease(&w, 1).unwrap().pop().expect("queued again");
+            assert_eq!(t.attempt, k);
+            s.complete(
+                &w,
+                &t.task_id,
+                t.attempt,
+                Err((FailureKind::Cancelled, "worker shut down".into())),
+            );
+        }
+        let t = s.try_lease(&w, 1).unwrap().pop().expect("queued again");
+        assert!(s.complete(&w, &t.task_id, t.attempt, done()));
+        assert!(matches!(rx.try_recv(), Ok(Ok(_))));
+    }
+
+    #[test]
+    fn task_ids_differ_between_two_starts() {
+        let one = Scheduler::new(SchedulerConfig::default());
+        let two = Scheduler::new(SchedulerConfig::default());
+        let (a, b) = (one.register("w", 1), two.register("w", 1));
+        let _r1 = one.submit("j", eval());
+        let _r2 = two.submit("j", eval());
+        let t1 = one.try_lease(&a, 1).unwrap().pop().unwrap();
+        let t2 = two.try_lease(&b, 1).unwrap().pop().unwrap();
+        assert_ne!(t1.task_id, t2.task_id);
+        assert_ne!(a, b);
     }
 
     #[test]

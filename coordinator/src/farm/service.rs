@@ -77,7 +77,9 @@ impl WorkerService for Workers {
                         out.objective_hash = context.clone();
                         out.params = params.clone();
                     }
-                    TaskSpec::Guess { context, task_json } => {
+                    TaskSpec::Guess {
+                        context, task_json, ..
+                    } => {
                         out.kind = pb::TaskKind::Guess as i32;
                         out.objective_hash = context.clone();
                         out.guess_json = task_json.clone();
@@ -124,11 +126,11 @@ impl WorkerService for Workers {
         let r = req.into_inner();
         let outcome = match r.outcome {
             Some(pb::complete_request::Outcome::Output(o)) => {
-                if o.result_json.is_empty() {
+                if o.result_cbor.is_empty() {
                     Ok(TaskOutput::Eval(o.values))
                 } else {
-                    let res = serde_json::from_slice(&o.result_json)
-                        .map_err(|e| Status::invalid_argument(format!("result_json: {e}")))?;
+                    let res = fetalfarm_shared::codec::from_bytes(&o.result_cbor, "result")
+                        .map_err(|e| Status::invalid_argument(e.to_string()))?;
                     Ok(TaskOutput::Guess(Box::new(res)))
                 }
             }
@@ -171,6 +173,7 @@ fn state_pb(s: JobState) -> pb::JobState {
         JobState::Done => pb::JobState::Done,
         JobState::Failed => pb::JobState::Failed,
         JobState::Cancelled => pb::JobState::Cancelled,
+        JobState::Parked => pb::JobState::Parked,
     }
 }
 
@@ -240,7 +243,7 @@ impl ClientService for Clients {
         let farm = self.farm.clone();
         let mut rx = farm.events.subscribe();
         let first = status_of(&farm, &row);
-        let done_already = row.state.is_final();
+        let done_already = row.state.is_idle();
         let stream = async_stream(move |tx| async move {
             if tx
                 .send(Ok(pb::JobEvent {
@@ -279,7 +282,7 @@ impl ClientService for Clients {
                         ..Default::default()
                     },
                 };
-                if tx.send(Ok(msg)).await.is_err() || row.state.is_final() {
+                if tx.send(Ok(msg)).await.is_err() || row.state.is_idle() {
                     return;
                 }
             }

@@ -5,12 +5,17 @@
 //! content-addressed blobs (objectives). Tasks and leases are not stored: they are derived
 //! from this state, so a restarted coordinator re-creates exactly the work still missing.
 //! Every write is committed before the RPC that caused it is answered.
+//!
+//! Jobs, PSI states and results are CBOR (`fetalfarm_shared::codec`), which keeps NaN and
+//! ±∞; rows written as JSON by earlier versions are still read. A row that cannot be read is
+//! an error, never taken for a missing one.
 
 use std::path::Path;
 use std::sync::Mutex;
 
 use rusqlite::{Connection, OptionalExtension, params};
 
+use fetalfarm_shared::codec;
 use fetalfarm_shared::job::{Job, Method};
 use fetalfarm_shared::methods::psi::Psi;
 use fetalfarm_shared::methods::study::RunResult;
@@ -23,6 +28,9 @@ pub enum JobState {
     Done,
     Failed,
     Cancelled,
+    /// Not run, with its reason in `error`: beyond the farm's caps, or its driver kept
+    /// failing. Looked at again when the coordinator starts.
+    Parked,
 }
 
 impl JobState {
@@ -33,19 +41,55 @@ impl JobState {
             Self::Done => "done",
             Self::Failed => "failed",
             Self::Cancelled => "cancelled",
+            Self::Parked => "parked",
         }
     }
-    pub fn parse(s: &str) -> Self {
-        match s {
+    pub fn parse(s: &str) -> Option<Self> {
+        Some(match s {
+            "queued" => Self::Queued,
             "running" => Self::Running,
             "done" => Self::Done,
             "failed" => Self::Failed,
             "cancelled" => Self::Cancelled,
-            _ => Self::Queued,
-        }
+            "parked" => Self::Parked,
+            _ => return None,
+        })
     }
     pub fn is_final(self) -> bool {
         matches!(self, Self::Done | Self::Failed | Self::Cancelled)
+    }
+    /// Final, or parked: nothing happens to it until someone acts.
+    pub fn is_idle(self) -> bool {
+        self.is_final() || self == Self::Parked
+    }
+}
+
+/// A value of a column: CBOR when a blob, JSON (earlier versions) when text.
+fn decode<T: serde::de::DeserializeOwned>(
+    v: rusqlite::types::ValueRef<'_>,
+    col: usize,
+    what: &str,
+) -> Res<T> {
+    use rusqlite::types::{Type, ValueRef};
+    let fail = |ty: Type, e: Box<dyn std::error::Error + Send + Sync>| {
+        rusqlite::Error::FromSqlConversionFailure(col, ty, e)
+    };
+    match v {
+        ValueRef::Blob(b) => codec::from_bytes(b, what).map_err(|e| fail(Type::Blob, Box::new(e))),
+        ValueRef::Text(t) => serde_json::from_slice(t).map_err(|e| {
+            fail(
+                Type::Text,
+                Box::new(codec::DecodeError {
+                    what: what.to_string(),
+                    message: e.to_string(),
+                }),
+            )
+        }),
+        other => Err(rusqlite::Error::InvalidColumnType(
+            col,
+            what.to_string(),
+            other.data_type(),
+        )),
     }
 }
 
@@ -116,7 +160,7 @@ impl Store {
         })?;
         c.execute(
             "INSERT INTO jobs (id, seq, name, spec, job, state, created) VALUES (?1, ?2, ?3, ?4, ?5, 'queued', ?6)",
-            params![id, seq, job.name, spec, serde_json::to_string(job).expect("plain data"), now()],
+            params![id, seq, job.name, spec, codec::to_bytes(job), now()],
         )?;
         Ok(())
     }
@@ -149,18 +193,19 @@ impl Store {
     }
 
     fn row(r: &rusqlite::Row<'_>) -> Res<JobRow> {
-        let job: String = r.get(2)?;
+        let id: String = r.get(0)?;
+        let state: String = r.get(3)?;
         Ok(JobRow {
-            id: r.get(0)?,
-            name: r.get(1)?,
-            job: serde_json::from_str(&job).map_err(|e| {
+            job: decode(r.get_ref(2)?, 2, &format!("job {id}"))?,
+            state: JobState::parse(&state).ok_or_else(|| {
                 rusqlite::Error::FromSqlConversionFailure(
-                    2,
+                    3,
                     rusqlite::types::Type::Text,
-                    Box::new(e),
+                    format!("job {id}: unknown state `{state}`").into(),
                 )
             })?,
-            state: JobState::parse(&r.get::<_, String>(3)?),
+            id,
+            name: r.get(1)?,
             error: r.get(4)?,
             created: r.get(5)?,
             finished: r.get(6)?,
@@ -180,17 +225,50 @@ impl Store {
             .optional()
     }
 
+    /// Every readable job, in submission order (a row that cannot be read is logged and left
+    /// out, so that one bad row does not hide the others).
     pub fn jobs(&self) -> Res<Vec<JobRow>> {
         let c = self.conn();
         let mut st = c.prepare(&format!("SELECT {} FROM jobs ORDER BY seq", Self::COLS))?;
-        st.query_map([], Self::row)?.collect()
+        let rows = st.query_map([], Self::row)?;
+        let mut out = Vec::new();
+        for r in rows {
+            match r {
+                Ok(r) => out.push(r),
+                Err(e @ rusqlite::Error::FromSqlConversionFailure(..)) => {
+                    tracing::error!("a job row cannot be read: {e}")
+                }
+                Err(e) => return Err(e),
+            }
+        }
+        Ok(out)
     }
 
     pub fn unfinished_jobs(&self) -> Res<Vec<JobRow>> {
         Ok(self
-            .jobs()?
+            .unfinished()?
             .into_iter()
-            .filter(|j| !j.state.is_final())
+            .filter_map(Result::ok)
+            .collect())
+    }
+
+    /// Every job not in a final state (parked ones included), each read on its own: a row
+    /// that cannot be read is its id and the error, and does not hide the others.
+    pub fn unfinished(&self) -> Res<Vec<Result<JobRow, (String, rusqlite::Error)>>> {
+        let ids: Vec<(String, String)> = {
+            let c = self.conn();
+            let mut st = c.prepare("SELECT id, state FROM jobs ORDER BY seq")?;
+            st.query_map([], |r| Ok((r.get(0)?, r.get(1)?)))?
+                .collect::<Res<_>>()?
+        };
+        Ok(ids
+            .into_iter()
+            .filter(|(_, state)| JobState::parse(state).is_none_or(|s| !s.is_final()))
+            .filter_map(|(id, _)| match self.job(&id) {
+                Ok(Some(row)) => Some(Ok(row)),
+                Ok(None) => None,
+                Err(e) => Some(Err((id, e))),
+            })
             .collect())
     }
 
@@ -199,7 +277,7 @@ impl Store {
         let tx = c.unchecked_transaction()?;
         tx.execute(
             "INSERT OR REPLACE INTO psi (job, guess, state) VALUES (?1, ?2, ?3)",
-            params![job, guess, serde_json::to_string(psi).expect("plain data")],
+            params![job, guess, codec::to_bytes(psi)],
         )?;
         // The block just told is no longer needed piece by piece.
         tx.execute(
@@ -210,15 +288,13 @@ impl Store {
     }
 
     pub fn psi(&self, job: &str, guess: u32) -> Res<Option<Psi>> {
-        let s: Option<String> = self
-            .conn()
+        self.conn()
             .query_row(
                 "SELECT state FROM psi WHERE job = ?1 AND guess = ?2",
                 params![job, guess],
-                |r| r.get(0),
+                |r| decode(r.get_ref(0)?, 0, &format!("PSI state of job {job} guess {guess}")),
             )
-            .optional()?;
-        Ok(s.and_then(|s| serde_json::from_str(&s).ok()))
+            .optional()
     }
 
     pub fn save_piece(
@@ -260,32 +336,38 @@ impl Store {
                 job,
                 r.guess,
                 r.method.name(),
-                serde_json::to_string(r).expect("plain data")
+                codec::to_bytes(r)
             ],
         )?;
         Ok(())
     }
 
     pub fn result(&self, job: &str, guess: u32, method: Method) -> Res<Option<RunResult>> {
-        let s: Option<String> = self
-            .conn()
+        self.conn()
             .query_row(
                 "SELECT result FROM results WHERE job = ?1 AND guess = ?2 AND method = ?3",
                 params![job, guess, method.name()],
-                |r| r.get(0),
+                |r| {
+                    decode(
+                        r.get_ref(0)?,
+                        0,
+                        &format!("result of job {job} guess {guess} {}", method.name()),
+                    )
+                },
             )
-            .optional()?;
-        Ok(s.and_then(|s| serde_json::from_str(&s).ok()))
+            .optional()
     }
 
     /// Every stage result of a job, by guess then method.
     pub fn results(&self, job: &str) -> Res<Vec<RunResult>> {
         let c = self.conn();
-        let mut st = c.prepare("SELECT result FROM results WHERE job = ?1")?;
+        let mut st = c.prepare("SELECT guess, method, result FROM results WHERE job = ?1")?;
         let mut v: Vec<RunResult> = st
-            .query_map([job], |r| r.get::<_, String>(0))?
-            .filter_map(|s| s.ok().and_then(|s| serde_json::from_str(&s).ok()))
-            .collect();
+            .query_map([job], |r| {
+                let (g, m): (u32, String) = (r.get(0)?, r.get(1)?);
+                decode(r.get_ref(2)?, 2, &format!("result of job {job} guess {g} {m}"))
+            })?
+            .collect::<Res<_>>()?;
         v.sort_by_key(|r| (r.guess, r.method));
         Ok(v)
     }
@@ -304,5 +386,87 @@ impl Store {
                 r.get(0)
             })
             .optional()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use fetalfarm_shared::job::JobSpec;
+    use fetalfarm_shared::methods::study::psi_result;
+
+    fn job() -> Job {
+        JobSpec {
+            case: Some("C".into()),
+            guesses: 2,
+            method: "psi".into(),
+            ..JobSpec::default()
+        }
+        .resolve()
+        .unwrap()
+    }
+
+    #[test]
+    fn nan_and_infinities_survive_the_store_and_a_bad_row_is_an_error() {
+        let dir = tempfile::tempdir().unwrap();
+        let store = Store::open(&dir.path().join("s.db")).unwrap();
+        let job = job();
+        store.insert_job("j1", "", &job).unwrap();
+        assert_eq!(store.job("j1").unwrap().unwrap().job, job);
+        // A PSI state before its first block has an infinite best; a diverged start point
+        // keeps it.
+        let psi = Psi::new(job.psi, &job.starts[1], &job.bounds, job.seed, 1);
+        assert_eq!(psi.best().1, f64::INFINITY);
+        store.save_psi("j1", 1, &psi).unwrap();
+        assert_eq!(store.psi("j1", 1).unwrap(), Some(psi.clone()));
+        let mut r = psi_result(&job, 1, &psi, 0.5);
+        r.objective = f64::INFINITY;
+        r.trace = vec![f64::INFINITY, f64::NAN, 3.0];
+        store.save_result("j1", &r).unwrap();
+        let back = store.result("j1", 1, Method::Psi).unwrap().unwrap();
+        assert_eq!(back.objective, f64::INFINITY);
+        assert!(back.trace[1].is_nan());
+        assert_eq!((back.trace[0], back.trace[2]), (f64::INFINITY, 3.0));
+        assert_eq!(store.results("j1").unwrap().len(), 1);
+        // Rows that do not parse are errors, never "missing".
+        {
+            let c = store.conn();
+            c.execute("UPDATE psi SET state = x'ff'", []).unwrap();
+            c.execute("UPDATE results SET result = '{\"not\": 1}'", [])
+                .unwrap();
+        }
+        let e = store.psi("j1", 1).unwrap_err();
+        assert!(e.to_string().contains("PSI state of job j1 guess 1"), "{e}");
+        let e = store.result("j1", 1, Method::Psi).unwrap_err();
+        assert!(e.to_string().contains("result of job j1 guess 1 psi"), "{e}");
+        assert!(store.results("j1").is_err());
+        assert_eq!(store.psi("j1", 0).unwrap(), None, "absent is still absent");
+    }
+
+    #[test]
+    fn rows_written_as_json_by_earlier_versions_are_read() {
+        let dir = tempfile::tempdir().unwrap();
+        let store = Store::open(&dir.path().join("s.db")).unwrap();
+        let job = job();
+        let psi = Psi::new(job.psi, &job.starts[0], &job.bounds, job.seed, 0);
+        let r = psi_result(&job, 0, &psi, 0.5);
+        {
+            let c = store.conn();
+            c.execute(
+                "INSERT INTO jobs (id, seq, name, spec, job, state, created) VALUES ('j', 1, 'n', '', ?1, 'running', 0)",
+                [serde_json::to_string(&job).unwrap()],
+            )
+            .unwrap();
+            let mut finite = r.clone();
+            finite.objective = 2.0;
+            finite.trace = vec![2.0];
+            c.execute(
+                "INSERT INTO results (job, guess, method, result) VALUES ('j', 0, 'psi', ?1)",
+                [serde_json::to_string(&finite).unwrap()],
+            )
+            .unwrap();
+        }
+        assert_eq!(store.job("j").unwrap().unwrap().job, job);
+        assert_eq!(store.results("j").unwrap()[0].objective, 2.0);
     }
 }
