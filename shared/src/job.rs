@@ -232,9 +232,13 @@ impl JobLimits {
             return over("guesses", guesses.to_string(), self.max_guesses.to_string());
         }
         if sim.cycles > self.max_cycles {
-            return over("cycles", sim.cycles.to_string(), self.max_cycles.to_string());
+            return over(
+                "cycles",
+                sim.cycles.to_string(),
+                self.max_cycles.to_string(),
+            );
         }
-        if !(sim.dt >= self.min_dt) {
+        if sim.dt.is_nan() || sim.dt < self.min_dt {
             return bad(
                 "dt",
                 format!(
@@ -248,7 +252,11 @@ impl JobLimits {
         let uses_enkf = method.is_none_or(|m| matches!(m, Method::Enkf | Method::EnkfLm));
         if uses_psi {
             if psi.block > self.max_psi_block {
-                return over("psi.block", psi.block.to_string(), self.max_psi_block.to_string());
+                return over(
+                    "psi.block",
+                    psi.block.to_string(),
+                    self.max_psi_block.to_string(),
+                );
             }
             if psi.budget > self.max_psi_budget {
                 return over(
@@ -413,7 +421,9 @@ fn forward_runs(
 ) -> f64 {
     let first = match method {
         Method::Psi | Method::PsiLm => psi.budget as f64,
-        Method::Enkf | Method::EnkfLm => enkf.members as f64 * (sim.cycles as f64 + enkf.cycles as f64),
+        Method::Enkf | Method::EnkfLm => {
+            enkf.members as f64 * (sim.cycles as f64 + enkf.cycles as f64)
+        }
     };
     let second = match method {
         Method::PsiLm | Method::EnkfLm => {

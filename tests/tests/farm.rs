@@ -102,32 +102,33 @@ fn a_coordinator_killed_mid_job_resumes_on_the_same_store() {
 }
 
 #[test]
-fn with_every_worker_gone_a_job_fails_after_the_grace_unless_one_returns() {
+fn with_every_worker_gone_a_job_waits_past_the_grace_until_one_returns() {
     let _g = serial();
     let spec = small_job();
     let dir = tempfile::tempdir().unwrap();
     let coord = Coordinator::start(
         &dir.path().join("f.db"),
         0,
-        &["--lease-ttl", "1", "--no-worker-grace", "3"],
+        &["--lease-ttl", "1", "--no-worker-grace", "1"],
     );
     runtime().block_on(async {
         let mut c = connect(&coord.url()).await;
-        // No worker ever: the job fails with the reason.
+        // No worker yet, for three graces: the job waits (a gap between two allocations
+        // of a batch system must not fail it).
         let id = client::submit(&mut c, &spec).await.unwrap();
-        let st = wait_for(&mut c, &id, Duration::from_secs(30), is_final).await;
-        assert_eq!(st.state, pb::JobState::Failed as i32);
-        assert!(st.error.contains("no worker alive"), "{}", st.error);
+        tokio::time::sleep(Duration::from_secs(3)).await;
+        let st = status(&mut c, &id).await;
+        assert_eq!(st.state, pb::JobState::Running as i32, "{st:?}");
+        assert!(coord.metric("fetalfarm_no_worker_seconds") >= 1.0);
 
-        // A worker dies, another comes back within the grace: the job finishes.
+        // A worker comes, dies mid-job, another comes back later: the job finishes.
         let mut w = worker(&coord.url(), 1, 1, "first");
-        let id = client::submit(&mut c, &spec).await.unwrap();
         wait_for(&mut c, &id, Duration::from_secs(60), |s| {
             s.evaluations > 0 || s.stages_done > 0
         })
         .await;
         w.kill();
-        tokio::time::sleep(Duration::from_millis(1500)).await;
+        tokio::time::sleep(Duration::from_millis(2500)).await;
         let _w2 = worker(&coord.url(), 1, 1, "second");
         let st = wait_for(&mut c, &id, Duration::from_secs(120), is_final).await;
         assert_eq!(st.state, pb::JobState::Done as i32, "{st:?}");
@@ -198,7 +199,10 @@ fn bad_input_gets_clear_errors_and_the_coordinator_stays_healthy() {
             (submit("case = \"B\"\ncycles = 100000", ""), "cycles"),
             (submit("case = \"B\"\ndt = 1e-6", ""), "dt"),
             (
-                submit("case = \"B\"\nmethod = \"enkf\"\n[enkf]\nmembers = 90000", ""),
+                submit(
+                    "case = \"B\"\nmethod = \"enkf\"\n[enkf]\nmembers = 90000",
+                    "",
+                ),
                 "enkf.members",
             ),
             (submit("case = \"Q\"", ""), "case"),

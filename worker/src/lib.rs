@@ -111,7 +111,7 @@ impl Interceptor for Token {
 type Client = WorkerServiceClient<InterceptedService<Channel, Token>>;
 
 /// Settings of a worker.
-#[derive(Debug, Clone)]
+#[derive(Clone)]
 pub struct WorkerConfig {
     /// `http://host:port` or `https://host:port`.
     pub coordinator: String,
@@ -126,6 +126,44 @@ pub struct WorkerConfig {
     /// On shutdown, how long running tasks may take before they are handed back.
     pub drain_timeout: Duration,
 }
+
+/// The token is never printed.
+impl std::fmt::Debug for WorkerConfig {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("WorkerConfig")
+            .field("coordinator", &self.coordinator)
+            .field("name", &self.name)
+            .field("slots", &self.slots)
+            .field("threads", &self.threads)
+            .field("token", &self.token.as_ref().map(|_| "<redacted>"))
+            .field("ca_pem", &self.ca_pem.as_ref().map(|c| c.len()))
+            .field("drain_timeout", &self.drain_timeout)
+            .finish()
+    }
+}
+
+/// Every call but a lease's wait ends within this (a coordinator that stopped answering
+/// is noticed, not waited on for ever).
+pub const RPC_DEADLINE: Duration = Duration::from_secs(30);
+
+/// The wait before reconnecting after `failures` sessions in a row ended in an error:
+/// doubling from 200 ms up to 10 s, with ±50% jitter so that a farm of workers does not
+/// come back in lockstep after a coordinator restart.
+pub fn reconnect_backoff(failures: u32) -> Duration {
+    use std::hash::{BuildHasher, Hasher};
+    let base = Duration::from_millis(200)
+        .saturating_mul(1 << failures.min(6))
+        .min(Duration::from_secs(10));
+    let mut h = std::collections::hash_map::RandomState::new().build_hasher();
+    h.write_u32(failures);
+    let jitter = 0.5 + (h.finish() % 1000) as f64 / 1000.0; // in [0.5, 1.5)
+    base.mul_f64(jitter)
+}
+
+/// Why a worker stops trying: the coordinator refused it for good (another version).
+#[derive(Debug, thiserror::Error)]
+#[error("{0}")]
+pub struct Refused(String);
 
 impl WorkerConfig {
     pub fn new(coordinator: &str, slots: usize) -> Self {
@@ -153,6 +191,7 @@ fn hostname() -> String {
 async fn connect(cfg: &WorkerConfig) -> anyhow::Result<Client> {
     let mut ep = Endpoint::from_shared(cfg.coordinator.clone())?
         .connect_timeout(Duration::from_secs(5))
+        .timeout(RPC_DEADLINE)
         .http2_keep_alive_interval(Duration::from_secs(10))
         .keep_alive_timeout(Duration::from_secs(20))
         .keep_alive_while_idle(true)
@@ -190,11 +229,12 @@ pub async fn run(cfg: WorkerConfig, shutdown: impl Future<Output = ()>) -> anyho
         let finished = finished.clone();
         let stop_rx = stop_rx.clone();
         async move {
-            let mut backoff = Duration::from_millis(200);
+            let mut failures = 0u32;
             loop {
                 if *stop_rx.borrow() {
-                    return;
+                    return Ok(());
                 }
+                let started = tokio::time::Instant::now();
                 match session(
                     &cfg,
                     &contexts,
@@ -205,17 +245,24 @@ pub async fn run(cfg: WorkerConfig, shutdown: impl Future<Output = ()>) -> anyho
                 )
                 .await
                 {
-                    Ok(()) => return,
+                    Ok(()) => return Ok(()),
+                    Err(e) if e.is::<Refused>() => return Err(e),
                     Err(e) => {
+                        // A session that ran a while was a working one: start the backoff
+                        // anew.
+                        if started.elapsed() > Duration::from_secs(30) {
+                            failures = 0;
+                        }
+                        let backoff = reconnect_backoff(failures);
+                        failures = failures.saturating_add(1);
                         tracing::warn!(
                             "coordinator session ended: {e:#}; reconnecting in {backoff:?}"
                         );
                         let mut s = stop_rx.clone();
                         tokio::select! {
                             _ = tokio::time::sleep(backoff) => {}
-                            _ = s.wait_for(|v| *v) => return,
+                            _ = s.wait_for(|v| *v) => return Ok(()),
                         }
-                        backoff = (backoff * 2).min(Duration::from_secs(10));
                     }
                 }
             }
@@ -223,7 +270,7 @@ pub async fn run(cfg: WorkerConfig, shutdown: impl Future<Output = ()>) -> anyho
     };
     tokio::pin!(main);
     tokio::select! {
-        _ = &mut main => {}
+        r = &mut main => r?,
         _ = shutdown => {
             tracing::info!("shutting down: no new tasks; draining {} running", running.lock().unwrap().len());
             let _ = stop_tx.send(true);
@@ -276,14 +323,37 @@ async fn session(
     stop: watch::Receiver<bool>,
 ) -> anyhow::Result<()> {
     let mut client = connect(cfg).await?;
-    let reg = client
+    // After a lost connection: the id it had and what it still runs, which it keeps.
+    let previous_id = current_id.lock().expect("no panics").clone();
+    let still_running: Vec<pb::RunningTask> = running
+        .lock()
+        .expect("no panics")
+        .keys()
+        .map(|(t, a)| pb::RunningTask {
+            task_id: t.clone(),
+            attempt: *a,
+        })
+        .collect();
+    let reg = match client
         .register(pb::RegisterRequest {
             name: cfg.name.clone(),
             slots: cfg.slots as u32,
             version: env!("CARGO_PKG_VERSION").into(),
+            previous_id,
+            running: still_running,
         })
-        .await?
-        .into_inner();
+        .await
+    {
+        Ok(r) => r.into_inner(),
+        Err(e) if e.code() == tonic::Code::FailedPrecondition => {
+            return Err(Refused(format!(
+                "the coordinator refused this worker: {}",
+                e.message()
+            ))
+            .into());
+        }
+        Err(e) => return Err(e.into()),
+    };
     let worker_id = reg.worker_id;
     *current_id.lock().expect("no panics") = worker_id.clone();
     tracing::info!(%worker_id, slots = cfg.slots, threads = cfg.threads, "registered");

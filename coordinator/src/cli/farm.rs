@@ -38,7 +38,8 @@ pub struct ServeArgs {
     /// Seconds a lease lasts without a heartbeat.
     #[arg(long, default_value_t = 10.0)]
     lease_ttl: f64,
-    /// Seconds a job waits with no worker alive before it fails.
+    /// Seconds with no worker alive while work waits before the coordinator warns (the work
+    /// keeps waiting for workers).
     #[arg(long, default_value_t = 60.0)]
     no_worker_grace: f64,
     /// A task running this many times its kind's median time is started again elsewhere.

@@ -15,7 +15,7 @@ use fetalfarm_shared::{NUM_PARAMS, farm_context};
 use sha2::{Digest, Sha256};
 use tokio::sync::broadcast;
 
-use super::scheduler::{Scheduler, SchedulerConfig, TaskError, TaskOutput, TaskSpec};
+use super::scheduler::{Ack, Scheduler, SchedulerConfig, TaskError, TaskOutput, TaskSpec};
 use super::store::{JobRow, JobState, Store};
 
 /// Settings of a coordinator.
@@ -30,6 +30,12 @@ pub struct FarmConfig {
     pub max_targets_bytes: usize,
     /// What one job may ask for.
     pub limits: JobLimits,
+    /// Restarts of a job's drivers after infrastructure failures before it is parked.
+    pub max_restarts: u32,
+    /// Wait before the n-th restart: n times this.
+    pub restart_delay: Duration,
+    /// Longest wait between two tries of a failed store write.
+    pub store_retry_max: Duration,
 }
 
 impl Default for FarmConfig {
@@ -40,6 +46,9 @@ impl Default for FarmConfig {
             max_spec_bytes: 64 << 10,
             max_targets_bytes: 16 << 20,
             limits: JobLimits::default(),
+            max_restarts: 3,
+            restart_delay: Duration::from_secs(2),
+            store_retry_max: Duration::from_secs(5),
         }
     }
 }
@@ -96,7 +105,9 @@ impl Farm {
                 for j in jobs {
                     match j {
                         Ok(j) => farm.resume(j),
-                        Err((id, e)) => farm.park(&id, &format!("its stored row cannot be read: {e}")),
+                        Err((id, e)) => {
+                            farm.park(&id, &format!("its stored row cannot be read: {e}"))
+                        }
                     }
                 }
             }
@@ -214,25 +225,59 @@ impl Farm {
                 .lock()
                 .expect("no panics")
                 .insert(id.clone(), t0);
-            let outcome = self.drive(&id, &job).await;
+            // A failure of the infrastructure (tasks that kept failing, the store) stops
+            // every driver of the job and starts them again from the store, a few times;
+            // then the job is parked with the reason, not retried for ever.
+            let mut restarts = 0;
+            let outcome = loop {
+                self.scheduler.reopen_job(&id);
+                match self.drive(&id, &job).await {
+                    Err(DriveError::Transient(e)) if !self.is_cancelled(&id).await => {
+                        self.scheduler.cancel_job(&id);
+                        restarts += 1;
+                        if restarts > self.config.max_restarts {
+                            break Err(DriveError::Transient(format!(
+                                "{e} (after {} restarts)",
+                                self.config.max_restarts
+                            )));
+                        }
+                        tracing::warn!(job = %id, restarts, "driver failed, restarting: {e}");
+                        tokio::time::sleep(self.config.restart_delay * restarts).await;
+                    }
+                    other => break other,
+                }
+            };
             self.running.lock().expect("no panics").remove(&id);
-            let _ = self.store.add_seconds(&id, t0.elapsed().as_secs_f64());
-            let current = self.store.job(&id).ok().flatten().map(|r| r.state);
-            if current == Some(JobState::Cancelled) {
+            let seconds = t0.elapsed().as_secs_f64();
+            self.write("seconds", {
+                let id = id.clone();
+                move |s| s.add_seconds(&id, seconds)
+            })
+            .await;
+            if self.is_cancelled(&id).await {
                 tracing::info!(job = %id, "cancelled");
             } else {
                 let (state, error) = match &outcome {
                     Ok(()) => (JobState::Done, String::new()),
-                    Err(e) => (JobState::Failed, e.clone()),
+                    Err(DriveError::Final(e)) => (JobState::Failed, e.clone()),
+                    Err(DriveError::Transient(e)) => (JobState::Parked, e.clone()),
+                    Err(DriveError::Stopped) => (JobState::Running, String::new()),
                 };
-                if let Err(e) = self.store.set_state(&id, state, &error) {
-                    tracing::error!(job = %id, "cannot store the final state: {e}");
-                }
-                if let Err(e) = &outcome {
+                if outcome.is_err() {
                     self.scheduler.cancel_job(&id);
-                    tracing::warn!(job = %id, "failed: {e}");
-                } else {
-                    tracing::info!(job = %id, seconds = t0.elapsed().as_secs_f64(), "done");
+                }
+                if !matches!(outcome, Err(DriveError::Stopped)) {
+                    self.write("final state", {
+                        let (id, error) = (id.clone(), error.clone());
+                        move |s| s.set_state(&id, state, &error)
+                    })
+                    .await;
+                }
+                match state {
+                    JobState::Done => tracing::info!(job = %id, seconds, "done"),
+                    JobState::Parked => tracing::warn!(job = %id, "parked: {error}"),
+                    JobState::Failed => tracing::warn!(job = %id, "failed: {error}"),
+                    _ => {}
                 }
             }
             let _ = self.events.send(Event {
@@ -247,64 +292,142 @@ impl Farm {
         });
     }
 
-    async fn drive(self: &Arc<Self>, id: &str, job: &Arc<Job>) -> Result<(), String> {
-        let context = farm_context(job);
+    /// Whether the job was cancelled (or deleted).
+    async fn is_cancelled(self: &Arc<Self>, id: &str) -> bool {
+        let id = id.to_string();
+        self.read(move |s| s.job(&id))
+            .await
+            .is_ok_and(|row| row.is_none_or(|r| r.state == JobState::Cancelled))
+    }
+
+    /// A store write off the async threads, retried until it is written: a full disk or a
+    /// locked file is waited out (and logged), never a reason to fail the job.
+    async fn write<T: Send + 'static>(
+        self: &Arc<Self>,
+        what: &str,
+        f: impl Fn(&Store) -> rusqlite::Result<T> + Send + Sync + 'static,
+    ) -> T {
+        let f = Arc::new(f);
+        let mut wait = Duration::from_millis(100);
+        loop {
+            let (me, g) = (self.clone(), f.clone());
+            match tokio::task::spawn_blocking(move || g(&me.store)).await {
+                Ok(Ok(v)) => return v,
+                Ok(Err(e)) => {
+                    tracing::warn!("store: writing the {what} failed, retrying in {wait:?}: {e}")
+                }
+                Err(e) => tracing::error!("store: writing the {what} panicked: {e}"),
+            }
+            tokio::time::sleep(wait).await;
+            wait = (wait * 2).min(self.config.store_retry_max);
+        }
+    }
+
+    /// A store read off the async threads, tried a few times.
+    async fn read<T: Send + 'static>(
+        self: &Arc<Self>,
+        f: impl Fn(&Store) -> rusqlite::Result<T> + Send + Sync + 'static,
+    ) -> Result<T, DriveError> {
+        let f = Arc::new(f);
+        let mut last = String::new();
+        for k in 0..3 {
+            let (me, g) = (self.clone(), f.clone());
+            match tokio::task::spawn_blocking(move || g(&me.store)).await {
+                Ok(Ok(v)) => return Ok(v),
+                Ok(Err(e)) => last = e.to_string(),
+                Err(e) => last = e.to_string(),
+            }
+            tokio::time::sleep(Duration::from_millis(100 << k)).await;
+        }
+        Err(DriveError::Transient(format!("store: {last}")))
+    }
+
+    async fn drive(self: &Arc<Self>, id: &str, job: &Arc<Job>) -> Result<(), DriveError> {
+        let context = Arc::new(farm_context(job));
         let hash = blob_hash(&context);
-        self.store
-            .put_blob(&hash, &context)
-            .map_err(|e| format!("store: {e}"))?;
-        if !self.store.start(id).map_err(|e| format!("store: {e}"))? {
+        self.write("objective", {
+            let (hash, context) = (hash.clone(), context.clone());
+            move |s| s.put_blob(&hash, &context)
+        })
+        .await;
+        let started = {
+            let id = id.to_string();
+            self.read(move |s| s.start(&id)).await?
+        };
+        if !started {
             return Ok(()); // cancelled before it started: its final state stands
         }
+        // The first guess to fail stops the others (their tasks are dropped, and new ones
+        // refused), and its error is the job's.
+        let first_error: Arc<Mutex<Option<DriveError>>> = Arc::default();
         let guesses = (0..job.starts.len() as u32).map(|g| {
             let me = self.clone();
             let job = job.clone();
             let hash = hash.clone();
             let id = id.to_string();
-            tokio::spawn(async move { me.drive_guess(&id, &job, g, &hash).await })
+            let first_error = first_error.clone();
+            tokio::spawn(async move {
+                let r = me.drive_guess(&id, &job, g, &hash).await;
+                if let Err(e) = &r {
+                    let mut first = first_error.lock().expect("no panics");
+                    if first.is_none() {
+                        *first = Some(e.clone());
+                        drop(first);
+                        me.scheduler.cancel_job(&id);
+                    }
+                }
+                r
+            })
         });
-        let mut first_error = None;
-        for h in futures_join(guesses.collect()).await {
-            if let Err(e) = h {
-                first_error.get_or_insert(e);
+        let handles: Vec<_> = guesses.collect();
+        let mut panicked = None;
+        for h in handles {
+            if let Err(e) = h.await {
+                panicked.get_or_insert(DriveError::Transient(format!("driver panicked: {e}")));
             }
         }
-        match first_error {
+        let first = first_error.lock().expect("no panics").take();
+        match first.or(panicked) {
             None => Ok(()),
             Some(e) => Err(e),
         }
     }
 
-    async fn drive_guess(&self, id: &str, job: &Job, g: u32, hash: &str) -> Result<(), String> {
-        let store_err = |e: rusqlite::Error| format!("store: {e}");
+    async fn drive_guess(
+        self: &Arc<Self>,
+        id: &str,
+        job: &Job,
+        g: u32,
+        hash: &str,
+    ) -> Result<(), DriveError> {
+        let result_of = |m: Method| {
+            let id = id.to_string();
+            move |s: &Store| s.result(&id, g, m)
+        };
         let final_stage = *job.method.stages().last().expect("a stage");
-        if self
-            .store
-            .result(id, g, final_stage)
-            .map_err(store_err)?
-            .is_some()
-        {
+        if self.read(result_of(final_stage)).await?.is_some() {
             return Ok(());
         }
         let t0 = Instant::now();
         let first_stage = job.method.stages()[0];
-        let first = match self.store.result(id, g, first_stage).map_err(store_err)? {
+        let first = match self.read(result_of(first_stage)).await? {
             Some(r) => r,
             None if first_stage == Method::Enkf => {
-                let r = self
+                let (r, ack) = self
                     .run_guess_task(id, hash, GuessTask::enkf(job, g))
                     .await?;
-                self.finish_stage(id, &r)?;
+                self.finish_stage(id, &r).await;
+                ack.stored();
                 r
             }
             None => {
-                let mut psi = self
-                    .store
-                    .psi(id, g)
-                    .map_err(store_err)?
-                    .unwrap_or_else(|| {
-                        Psi::new(job.psi, &job.starts[g as usize], &job.bounds, job.seed, g)
-                    });
+                let stored = {
+                    let id = id.to_string();
+                    self.read(move |s| s.psi(&id, g)).await?
+                };
+                let mut psi = stored.unwrap_or_else(|| {
+                    Psi::new(job.psi, &job.starts[g as usize], &job.bounds, job.seed, g)
+                });
                 loop {
                     // Sampling a block (IHS) and telling it are CPU work: off the async
                     // threads, so RPCs are never kept waiting behind them.
@@ -313,13 +436,17 @@ impl Farm {
                         (psi, b)
                     })
                     .await
-                    .map_err(|e| format!("PSI panicked: {e}"))?;
+                    .map_err(|e| DriveError::Transient(format!("PSI panicked: {e}")))?;
                     psi = p;
                     let Some(block) = block else { break };
                     let key = psi.evaluations() as u32;
                     let values = self.evaluate_block(id, g, key, &block, hash).await?;
                     psi.tell(&values);
-                    self.store.save_psi(id, g, &psi).map_err(store_err)?;
+                    self.write("PSI state", {
+                        let (id, psi) = (id.to_string(), psi.clone());
+                        move |s| s.save_psi(&id, g, &psi)
+                    })
+                    .await;
                     let _ = self.events.send(Event {
                         job_id: id.to_string(),
                         guess: g,
@@ -331,13 +458,14 @@ impl Farm {
                     });
                 }
                 let r = psi_result(job, g, &psi, t0.elapsed().as_secs_f64());
-                self.finish_stage(id, &r)?;
+                self.finish_stage(id, &r).await;
                 r
             }
         };
         if let Some(task) = GuessTask::after(job, &first) {
-            let r = self.run_guess_task(id, hash, task).await?;
-            self.finish_stage(id, &r)?;
+            let (r, ack) = self.run_guess_task(id, hash, task).await?;
+            self.finish_stage(id, &r).await;
+            ack.stored();
         }
         Ok(())
     }
@@ -348,7 +476,7 @@ impl Farm {
         id: &str,
         hash: &str,
         task: GuessTask,
-    ) -> Result<RunResult, String> {
+    ) -> Result<(RunResult, Ack), DriveError> {
         let json = serde_json::to_vec(&task).expect("plain data");
         let rx = self.scheduler.submit(
             id,
@@ -359,26 +487,28 @@ impl Farm {
                 stage: task.stage,
             },
         );
-        let out = rx
-            .await
-            .map_err(|_| "the coordinator is shutting down".to_string())?;
+        let out = rx.await.map_err(|_| DriveError::Stopped)?;
         match out.map_err(|e| task_error(e, task.guess, task.stage))? {
             // The scheduler checked that the answer is of this guess and stage; the store is
             // keyed by the task's own, whatever a worker says.
-            TaskOutput::Guess(mut r) => {
+            (TaskOutput::Guess(mut r), ack) => {
                 r.guess = task.guess;
                 r.method = task.stage;
                 r.start = task.start;
-                Ok(*r)
+                Ok((*r, ack))
             }
-            TaskOutput::Eval(_) => Err("a worker answered a guess task with values".into()),
+            (TaskOutput::Eval(_), _) => Err(DriveError::Transient(
+                "a worker answered a guess task with values".into(),
+            )),
         }
     }
 
-    fn finish_stage(&self, id: &str, r: &RunResult) -> Result<(), String> {
-        self.store
-            .save_result(id, r)
-            .map_err(|e| format!("store: {e}"))?;
+    async fn finish_stage(self: &Arc<Self>, id: &str, r: &RunResult) {
+        self.write("stage result", {
+            let (id, r) = (id.to_string(), r.clone());
+            move |s| s.save_result(&id, &r)
+        })
+        .await;
         let _ = self.events.send(Event {
             job_id: id.to_string(),
             guess: r.guess,
@@ -388,26 +518,25 @@ impl Farm {
             stage_finished: true,
             job_finished: false,
         });
-        Ok(())
     }
 
     /// The objective values of a PSI block: pieces already stored (before a restart) are
-    /// reused, the others go out as tasks, all at once.
+    /// reused, the others go out as tasks, all at once, each stored as it comes back.
     async fn evaluate_block(
-        &self,
+        self: &Arc<Self>,
         id: &str,
         g: u32,
         key: u32,
         block: &[fetalfarm_shared::ParameterSet],
         hash: &str,
-    ) -> Result<Vec<f64>, String> {
+    ) -> Result<Vec<f64>, DriveError> {
         let piece = self.config.piece.max(1);
-        let done: HashMap<u32, Vec<f64>> = self
-            .store
-            .pieces(id, g, key)
-            .map_err(|e| format!("store: {e}"))?
-            .into_iter()
-            .collect();
+        let done: HashMap<u32, Vec<f64>> = {
+            let id = id.to_string();
+            self.read(move |s| s.pieces(&id, g, key)).await?
+        }
+        .into_iter()
+        .collect();
         let mut waits = Vec::new();
         for (k, chunk) in block.chunks(piece).enumerate() {
             let k = k as u32;
@@ -425,22 +554,45 @@ impl Farm {
                     params,
                 },
             );
-            waits.push((k, chunk.len(), rx));
+            let me = self.clone();
+            let id = id.to_string();
+            let n = chunk.len();
+            waits.push(tokio::spawn(async move {
+                let out = rx.await.map_err(|_| DriveError::Stopped)?;
+                match out.map_err(|e| task_error(e, g, Method::Psi))? {
+                    (TaskOutput::Eval(v), ack) if v.len() == n => {
+                        let v = Arc::new(v);
+                        me.write("block piece", {
+                            let v = v.clone();
+                            move |s| s.save_piece(&id, g, key, k, &v)
+                        })
+                        .await;
+                        ack.stored();
+                        Ok((k, Arc::try_unwrap(v).unwrap_or_else(|v| (*v).clone())))
+                    }
+                    _ => Err(DriveError::Transient(
+                        "a worker returned the wrong number of values".into(),
+                    )),
+                }
+            }));
         }
         let mut values: HashMap<u32, Vec<f64>> = done;
-        for (k, n, rx) in waits {
-            let out = rx
-                .await
-                .map_err(|_| "the coordinator is shutting down".to_string())?;
-            match out.map_err(|e| task_error(e, g, Method::Psi))? {
-                TaskOutput::Eval(v) if v.len() == n => {
-                    self.store
-                        .save_piece(id, g, key, k, &v)
-                        .map_err(|e| format!("store: {e}"))?;
+        let mut first_error = None;
+        for w in waits {
+            match w.await {
+                Ok(Ok((k, v))) => {
                     values.insert(k, v);
                 }
-                _ => return Err("a worker returned the wrong number of values".into()),
+                Ok(Err(e)) => {
+                    first_error.get_or_insert(e);
+                }
+                Err(e) => {
+                    first_error.get_or_insert(DriveError::Transient(format!("panicked: {e}")));
+                }
             }
+        }
+        if let Some(e) = first_error {
+            return Err(e);
         }
         let mut out = Vec::with_capacity(block.len());
         for k in 0..block.len().div_ceil(piece) as u32 {
@@ -450,22 +602,34 @@ impl Farm {
     }
 }
 
-fn task_error(e: TaskError, g: u32, m: Method) -> String {
-    format!("guess {g}, {}: {e}", m.name())
+/// How a driver stopped short of the end.
+#[derive(Debug, Clone)]
+enum DriveError {
+    /// The job itself is at fault (its input is invalid for two workers): it fails.
+    Final(String),
+    /// The infrastructure failed (tasks kept failing, the store): start again from the
+    /// store, then park.
+    Transient(String),
+    /// Its tasks were dropped: cancelled, or the coordinator is shutting down.
+    Stopped,
 }
 
-/// Waits for every handle, in order.
-async fn futures_join(
-    handles: Vec<tokio::task::JoinHandle<Result<(), String>>>,
-) -> Vec<Result<(), String>> {
-    let mut out = Vec::with_capacity(handles.len());
-    for h in handles {
-        out.push(
-            h.await
-                .unwrap_or_else(|e| Err(format!("driver panicked: {e}"))),
-        );
+impl std::fmt::Display for DriveError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Self::Final(e) | Self::Transient(e) => f.write_str(e),
+            Self::Stopped => f.write_str("stopped"),
+        }
     }
-    out
+}
+
+fn task_error(e: TaskError, g: u32, m: Method) -> DriveError {
+    let msg = format!("guess {g}, {}: {e}", m.name());
+    match e {
+        TaskError::InvalidInput { .. } => DriveError::Final(msg),
+        TaskError::Exhausted { .. } => DriveError::Transient(msg),
+        TaskError::Cancelled => DriveError::Stopped,
+    }
 }
 
 fn new_job_id() -> String {

@@ -79,6 +79,13 @@ impl Collector for FarmCollector {
             "Workers seen within a lease time.",
             snap.workers.len(),
         )?;
+        let g = ConstGauge::new(farm.scheduler.no_worker_seconds());
+        g.encode(enc.encode_descriptor(
+            "fetalfarm_no_worker_seconds",
+            "Seconds with no worker alive while work waits (0: none waits, or workers are alive).",
+            None,
+            g.metric_type(),
+        )?)?;
         let c = &snap.counters;
         for (name, help, v) in [
             (
@@ -101,6 +108,11 @@ impl Collector for FarmCollector {
                 "fetalfarm_attempts_speculative",
                 "Straggler attempts started again elsewhere.",
                 c.attempts_speculative,
+            ),
+            (
+                "fetalfarm_results_refused",
+                "Worker answers refused (wrong count, guess or stage; NaN or negative values).",
+                c.results_refused,
             ),
             (
                 "fetalfarm_evaluations",

@@ -28,7 +28,9 @@ pub struct SchedulerConfig {
     /// A task still running after this multiple of the median time of its kind is started
     /// again on another worker; the first result wins.
     pub speculation_factor: f64,
-    /// With no worker alive for this long, waiting tasks fail.
+    /// With no worker alive for this long while work waits, the coordinator warns (and
+    /// the `fetalfarm_no_worker_seconds` gauge grows); the work keeps waiting, since a gap
+    /// between two allocations of a batch system is no reason to fail a job.
     pub no_worker_grace: Duration,
 }
 
@@ -121,6 +123,27 @@ pub enum TaskOutput {
     Guess(Box<RunResult>),
 }
 
+/// Tells the worker's Complete call that its result is stored: the call is answered only
+/// then (or when this is dropped, if the result was not needed any more).
+#[derive(Debug)]
+pub struct Ack(Option<oneshot::Sender<()>>);
+
+impl Ack {
+    /// An acknowledgement nobody waits for.
+    pub fn none() -> Self {
+        Self(None)
+    }
+    /// The result is durable.
+    pub fn stored(mut self) {
+        if let Some(tx) = self.0.take() {
+            let _ = tx.send(());
+        }
+    }
+}
+
+/// What a driver gets for a task.
+pub type Outcome = Result<(TaskOutput, Ack), TaskError>;
+
 /// Why a task failed for good.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum TaskError {
@@ -130,8 +153,6 @@ pub enum TaskError {
     Exhausted { attempts: u32, last: String },
     #[error("cancelled")]
     Cancelled,
-    #[error("no worker alive for {0:?}")]
-    NoWorkers(Duration),
 }
 
 /// How an attempt failed, as the worker reports it.
@@ -183,7 +204,7 @@ struct Entry {
     excluded: HashSet<String>,
     /// Workers that reported invalid input.
     invalid_from: HashSet<String>,
-    reply: Option<oneshot::Sender<Result<TaskOutput, TaskError>>>,
+    reply: Option<oneshot::Sender<Outcome>>,
 }
 
 struct WorkerInfo {
@@ -236,6 +257,11 @@ struct Inner {
     /// Recent run times per task kind, s.
     durations: [VecDeque<f64>; 2],
     no_workers_since: Option<Instant>,
+    /// Whether the no-worker warning was given for the current gap.
+    warned_no_workers: bool,
+    /// Jobs whose tasks are refused at submission (cancelled, or stopped after a failure)
+    /// until [`Scheduler::reopen_job`].
+    closed_jobs: HashSet<String>,
     next_id: u64,
     /// Prefix of this scheduler's task and worker ids, different on every start, so that a
     /// worker still running `t12` of a coordinator before a restart never takes it for
@@ -276,6 +302,8 @@ impl Scheduler {
                 cancels: HashMap::new(),
                 durations: [VecDeque::new(), VecDeque::new()],
                 no_workers_since: None,
+                warned_no_workers: false,
+                closed_jobs: HashSet::new(),
                 next_id: 0,
                 epoch: new_epoch(),
                 counters: Counters::default(),
@@ -293,13 +321,13 @@ impl Scheduler {
     }
 
     /// Queues a task; the receiver gets its outcome.
-    pub fn submit(
-        &self,
-        job_id: &str,
-        spec: TaskSpec,
-    ) -> oneshot::Receiver<Result<TaskOutput, TaskError>> {
+    pub fn submit(&self, job_id: &str, spec: TaskSpec) -> oneshot::Receiver<Outcome> {
         let (tx, rx) = oneshot::channel();
         let mut g = self.lock();
+        if g.closed_jobs.contains(job_id) {
+            let _ = tx.send(Err(TaskError::Cancelled));
+            return rx;
+        }
         g.next_id += 1;
         let id = format!("t{}-{}", g.epoch, g.next_id);
         g.tasks.insert(
@@ -326,7 +354,30 @@ impl Scheduler {
     }
 
     pub fn register(&self, name: &str, slots: u32) -> String {
+        self.register_again(name, slots, "", &[])
+    }
+
+    /// Registers a worker that may have been registered before as `previous` and still
+    /// runs `running`: a worker still known keeps its id; one already forgotten gets a new
+    /// id and keeps the attempts it runs whose leases are still held for `previous`. Either
+    /// way those attempts are not cancelled.
+    pub fn register_again(
+        &self,
+        name: &str,
+        slots: u32,
+        previous: &str,
+        running: &[(String, u32)],
+    ) -> String {
         let mut g = self.lock();
+        let now = Instant::now();
+        let known = g.workers.contains_key(previous);
+        if let Some(w) = g.workers.get_mut(previous)
+            && w.name == name
+        {
+            w.last_seen = now;
+            w.slots = slots;
+            return previous.to_string();
+        }
         g.next_id += 1;
         let id = format!("w{}-{}-{}", g.epoch, g.next_id, name);
         g.workers.insert(
@@ -341,6 +392,19 @@ impl Scheduler {
             },
         );
         g.no_workers_since = None;
+        if !previous.is_empty() && !known {
+            for (task, attempt) in running {
+                if let Some(e) = g.tasks.get_mut(task)
+                    && let Some(r) = e
+                        .running
+                        .iter_mut()
+                        .find(|r| r.attempt == *attempt && r.worker == previous)
+                {
+                    r.worker = id.clone();
+                    r.expires = now + self.config.lease_ttl;
+                }
+            }
+        }
         id
     }
 
@@ -372,8 +436,8 @@ impl Scheduler {
             }
             // A duplicate never goes to the worker already running the task; a task never
             // goes back to a worker whose answer was refused while another could take it.
-            let excluded = e.excluded.contains(worker)
-                && workers.keys().any(|w| !e.excluded.contains(w));
+            let excluded =
+                e.excluded.contains(worker) && workers.keys().any(|w| !e.excluded.contains(w));
             if excluded || e.running.iter().any(|r| r.worker == worker) {
                 skipped.push(id);
                 continue;
@@ -451,19 +515,31 @@ impl Scheduler {
         attempt: u32,
         outcome: Result<TaskOutput, (FailureKind, String)>,
     ) -> bool {
+        self.complete_acked(worker, task, attempt, outcome).0
+    }
+
+    /// [`complete`](Self::complete), with a receiver that resolves once the driver has
+    /// stored the result (the report is acknowledged only then).
+    pub fn complete_acked(
+        &self,
+        worker: &str,
+        task: &str,
+        attempt: u32,
+        outcome: Result<TaskOutput, (FailureKind, String)>,
+    ) -> (bool, Option<oneshot::Receiver<()>>) {
         let mut g = self.lock();
         if let Some(w) = g.workers.get_mut(worker) {
             w.last_seen = Instant::now();
         }
         let Some(e) = g.tasks.get_mut(task) else {
-            return false; // finished already (a duplicate lost the race), or cancelled
+            return (false, None); // finished already (a duplicate lost the race), or cancelled
         };
         let Some(pos) = e
             .running
             .iter()
             .position(|r| r.attempt == attempt && r.worker == worker)
         else {
-            return false;
+            return (false, None);
         };
         let run = e.running.remove(pos);
         let outcome = match outcome {
@@ -476,7 +552,7 @@ impl Scheduler {
                     e.excluded.insert(worker.to_string());
                     g.counters.results_refused += 1;
                     self.retry_or_fail(&mut g, task);
-                    return false;
+                    return (false, None);
                 }
             },
             Err(f) => Err(f),
@@ -497,9 +573,14 @@ impl Scheduler {
                     .map(|r| (r.worker.clone(), r.attempt))
                     .collect();
                 let e = g.tasks.remove(task).expect("present");
-                if let Some(tx) = e.reply {
-                    let _ = tx.send(Ok(output));
-                }
+                let (ack_tx, ack_rx) = oneshot::channel();
+                let ack = match e.reply {
+                    Some(tx) => tx
+                        .send(Ok((output, Ack(Some(ack_tx)))))
+                        .is_ok()
+                        .then_some(ack_rx),
+                    None => None,
+                };
                 for (w, a) in others {
                     g.cancels
                         .entry(w)
@@ -520,7 +601,7 @@ impl Scheduler {
                 c.evaluations += evaluations;
                 c.latency_sum += elapsed;
                 c.latency_count += 1;
-                true
+                (true, ack)
             }
             Err((kind, message)) => {
                 if kind == FailureKind::Cancelled {
@@ -531,7 +612,7 @@ impl Scheduler {
                         g.queue.push_front(task.to_string());
                         self.work.notify_waiters();
                     }
-                    return true;
+                    return (true, None);
                 }
                 if !kind.retryable() {
                     // One worker's verdict is not final: it may be the worker that is broken.
@@ -545,17 +626,17 @@ impl Scheduler {
                         if let Some(tx) = e.reply {
                             let _ = tx.send(Err(TaskError::InvalidInput { workers, message }));
                         }
-                        return true;
+                        return (true, None);
                     }
                     e.failures += 1;
                     e.last_failure = format!("InvalidInput from {worker}: {message}");
                     self.retry_or_fail(&mut g, task);
-                    return true;
+                    return (true, None);
                 }
                 e.failures += 1;
                 e.last_failure = format!("{kind:?}: {message}");
                 self.retry_or_fail(&mut g, task);
-                true
+                (true, None)
             }
         }
     }
@@ -583,10 +664,12 @@ impl Scheduler {
         }
     }
 
-    /// Drops every task of `job`: their awaiting drivers get `Cancelled`, and the workers
-    /// running them are told to stop.
+    /// Drops every task of `job`: their awaiting drivers get `Cancelled`, the workers
+    /// running them are told to stop, and tasks the job submits later are refused the same
+    /// way (so that every driver of the job stops) until [`reopen_job`](Self::reopen_job).
     pub fn cancel_job(&self, job: &str) {
         let mut g = self.lock();
+        g.closed_jobs.insert(job.to_string());
         let ids: Vec<String> = g
             .tasks
             .iter()
@@ -607,7 +690,20 @@ impl Scheduler {
         }
     }
 
-    /// Periodic housekeeping: lost leases and workers, stragglers, the no-worker grace.
+    /// Lets `job` submit tasks again (its drivers are started anew).
+    pub fn reopen_job(&self, job: &str) {
+        self.lock().closed_jobs.remove(job);
+    }
+
+    /// Seconds since the last worker was seen while work waits (0: workers are alive, or
+    /// nothing waits).
+    pub fn no_worker_seconds(&self) -> f64 {
+        self.lock()
+            .no_workers_since
+            .map_or(0.0, |t| t.elapsed().as_secs_f64())
+    }
+
+    /// Periodic housekeeping: lost leases and workers, stragglers, the no-worker warning.
     pub fn tick(&self) {
         let mut g = self.lock();
         let now = Instant::now();
@@ -673,23 +769,20 @@ impl Scheduler {
             g.counters.attempts_speculative += 1;
             self.work.notify_waiters();
         }
-        // No worker at all while work waits: after the grace, give up on it.
+        // No worker at all while work waits: warn after the grace; the work waits.
         if g.workers.is_empty() && !g.tasks.is_empty() {
             let since = *g.no_workers_since.get_or_insert(now);
             let grace = self.config.no_worker_grace;
-            if now.duration_since(since) >= grace {
-                let ids: Vec<String> = g.tasks.keys().cloned().collect();
-                for id in ids {
-                    let e = g.tasks.remove(&id).expect("present");
-                    g.counters.tasks_failed += 1;
-                    if let Some(tx) = e.reply {
-                        let _ = tx.send(Err(TaskError::NoWorkers(grace)));
-                    }
-                }
-                g.no_workers_since = None;
+            if now.duration_since(since) >= grace && !g.warned_no_workers {
+                g.warned_no_workers = true;
+                tracing::warn!(
+                    tasks = g.tasks.len(),
+                    "no worker alive for {grace:?}; the work waits for one"
+                );
             }
-        } else if !g.workers.is_empty() {
+        } else {
             g.no_workers_since = None;
+            g.warned_no_workers = false;
         }
     }
 
@@ -803,7 +896,7 @@ mod tests {
             (slow.task_id.as_str(), 1)
         );
         assert!(s.complete(&b, &dup.task_id, dup.attempt, done()));
-        assert!(matches!(rx.try_recv(), Ok(Ok(TaskOutput::Eval(_)))));
+        assert!(matches!(rx.try_recv(), Ok(Ok((TaskOutput::Eval(_), _)))));
         // The loser is told to stop, and its late result is not used.
         let cancel = s
             .heartbeat(&a, &[(slow.task_id.clone(), slow.attempt)])
@@ -850,7 +943,11 @@ mod tests {
         assert!(rx.try_recv().is_err(), "one worker's verdict is not final");
         // Not back to `a` while `b` is alive.
         assert!(s.try_lease(&a, 1).unwrap().is_empty());
-        let t = s.try_lease(&b, 1).unwrap().pop().expect("retried elsewhere");
+        let t = s
+            .try_lease(&b, 1)
+            .unwrap()
+            .pop()
+            .expect("retried elsewhere");
         s.complete(
             &b,
             &t.task_id,
@@ -901,7 +998,7 @@ mod tests {
             Ok(TaskOutput::Eval(honest.clone()))
         ));
         match rx.try_recv() {
-            Ok(Ok(TaskOutput::Eval(v))) => assert_eq!(v, honest),
+            Ok(Ok((TaskOutput::Eval(v), _))) => assert_eq!(v, honest),
             other => panic!("{other:?}"),
         }
     }
@@ -1022,6 +1119,38 @@ mod tests {
         let t = s.try_lease(&w, 1).unwrap().pop().expect("queued again");
         assert!(s.complete(&w, &t.task_id, t.attempt, done()));
         assert!(matches!(rx.try_recv(), Ok(Ok(_))));
+    }
+
+    #[test]
+    fn registering_again_keeps_the_running_attempts() {
+        let s = Scheduler::new(SchedulerConfig::default());
+        let w = s.register("w", 2);
+        let mut rx = s.submit("j", eval());
+        let t = s.try_lease(&w, 1).unwrap().pop().unwrap();
+        let running = [(t.task_id.clone(), t.attempt)];
+        // A transient Lease error: the worker registers again, still known.
+        let again = s.register_again("w", 2, &w, &running);
+        assert_eq!(again, w);
+        assert!(
+            s.heartbeat(&again, &running).unwrap().is_empty(),
+            "not cancelled"
+        );
+        // Forgotten meanwhile (its last_seen long ago): a new id, the lease moves with it.
+        s.lock().workers.remove(&w);
+        let new = s.register_again("w", 2, &w, &running);
+        assert_ne!(new, w);
+        assert!(
+            s.heartbeat(&new, &running).unwrap().is_empty(),
+            "not cancelled"
+        );
+        assert!(s.complete(&new, &t.task_id, t.attempt, done()));
+        assert!(matches!(rx.try_recv(), Ok(Ok(_))));
+        // Another worker cannot take over a lease by naming an id it does not hold.
+        let _rx = s.submit("j", eval());
+        let t = s.try_lease(&new, 1).unwrap().pop().unwrap();
+        let thief = s.register_again("thief", 1, &new, &[(t.task_id.clone(), t.attempt)]);
+        assert_ne!(thief, new);
+        assert!(!s.complete(&thief, &t.task_id, t.attempt, done()));
     }
 
     #[test]

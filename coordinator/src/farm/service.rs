@@ -14,6 +14,12 @@ use super::Farm;
 use super::scheduler::{FailureKind, TaskOutput, TaskSpec};
 use super::store::{JobRow, JobState};
 
+/// Longest wait for a result to be stored before its report is answered.
+const ACK_WAIT: Duration = Duration::from_secs(20);
+
+/// The version a worker must run.
+pub const VERSION: &str = env!("CARGO_PKG_VERSION");
+
 pub struct Workers {
     pub farm: Arc<Farm>,
 }
@@ -24,6 +30,14 @@ pub struct Clients {
 
 fn internal<E: std::fmt::Display>(e: E) -> Status {
     Status::internal(e.to_string())
+}
+
+/// Runs store work (SQLite) on the blocking pool, so that a slow list, watch or metrics
+/// scrape never keeps heartbeats and leases waiting on the async threads.
+async fn blocking<T: Send + 'static>(
+    f: impl FnOnce() -> Result<T, Status> + Send + 'static,
+) -> Result<T, Status> {
+    tokio::task::spawn_blocking(f).await.map_err(internal)?
 }
 
 #[tonic::async_trait]
@@ -39,7 +53,27 @@ impl WorkerService for Workers {
         if r.name.len() > 200 {
             return Err(Status::invalid_argument("name: at most 200 bytes"));
         }
-        let id = self.farm.scheduler.register(&r.name, r.slots);
+        if r.version.len() > 64 || r.previous_id.len() > 300 || r.running.len() > 4096 {
+            return Err(Status::invalid_argument(
+                "version, previous_id or running: too long",
+            ));
+        }
+        // Results are bit-identical only within one version: a farm is of one version.
+        if r.version != VERSION {
+            return Err(Status::failed_precondition(format!(
+                "worker version {:?} is not the coordinator's {VERSION}",
+                r.version
+            )));
+        }
+        let running: Vec<(String, u32)> = r
+            .running
+            .into_iter()
+            .map(|t| (t.task_id, t.attempt))
+            .collect();
+        let id = self
+            .farm
+            .scheduler
+            .register_again(&r.name, r.slots, &r.previous_id, &running);
         tracing::info!(worker = %id, slots = r.slots, version = %r.version, "worker registered");
         let c = self.farm.scheduler.config;
         Ok(Response::new(pb::RegisterResponse {
@@ -147,10 +181,16 @@ impl WorkerService for Workers {
             }
             None => return Err(Status::invalid_argument("outcome: missing")),
         };
-        let accepted = self
-            .farm
-            .scheduler
-            .complete(&r.worker_id, &r.task_id, r.attempt, outcome);
+        let (accepted, stored) =
+            self.farm
+                .scheduler
+                .complete_acked(&r.worker_id, &r.task_id, r.attempt, outcome);
+        // Answered once the result is stored (or no longer needed): an acknowledged result
+        // is durable. A store that stays stuck (a full disk) is not waited on beyond the
+        // worker's deadline; the driver keeps the result and goes on writing it.
+        if let Some(stored) = stored {
+            let _ = tokio::time::timeout(ACK_WAIT, stored).await;
+        }
         Ok(Response::new(pb::CompleteResponse { accepted }))
     }
 
@@ -159,7 +199,12 @@ impl WorkerService for Workers {
         req: Request<pb::GetBlobRequest>,
     ) -> Result<Response<pb::GetBlobResponse>, Status> {
         let hash = req.into_inner().hash;
-        match self.farm.store.blob(&hash).map_err(internal)? {
+        if hash.len() > 128 {
+            return Err(Status::invalid_argument("hash: too long"));
+        }
+        let farm = self.farm.clone();
+        let h = hash.clone();
+        match blocking(move || farm.store.blob(&h).map_err(internal)).await? {
             Some(data) => Ok(Response::new(pb::GetBlobResponse { data })),
             None => Err(Status::not_found(format!("no blob {hash}"))),
         }
@@ -197,6 +242,16 @@ pub fn status_of(farm: &Farm, row: &JobRow) -> pb::JobStatus {
         evaluations,
         seconds: farm.seconds(row),
     }
+}
+
+async fn job_row_async(farm: &Arc<Farm>, id: &str) -> Result<JobRow, Status> {
+    let (farm, id) = (farm.clone(), id.to_string());
+    blocking(move || job_row(&farm, &id)).await
+}
+
+async fn status_async(farm: &Arc<Farm>, row: JobRow) -> Result<pb::JobStatus, Status> {
+    let farm = farm.clone();
+    blocking(move || Ok(status_of(&farm, &row))).await
 }
 
 fn job_row(farm: &Farm, id: &str) -> Result<JobRow, Status> {
@@ -239,11 +294,11 @@ impl ClientService for Clients {
         req: Request<pb::WatchRequest>,
     ) -> Result<Response<Self::WatchStream>, Status> {
         let id = req.into_inner().job_id;
-        let row = job_row(&self.farm, &id)?;
         let farm = self.farm.clone();
         let mut rx = farm.events.subscribe();
-        let first = status_of(&farm, &row);
+        let row = job_row_async(&farm, &id).await?;
         let done_already = row.state.is_idle();
+        let first = status_async(&farm, row).await?;
         let stream = async_stream(move |tx| async move {
             if tx
                 .send(Ok(pb::JobEvent {
@@ -264,10 +319,13 @@ impl ClientService for Clients {
                     Ok(Err(_)) => return,
                     Err(_) => None, // a periodic status
                 };
-                let Ok(Some(row)) = farm.store.job(&id) else {
+                let Ok(row) = job_row_async(&farm, &id).await else {
                     return;
                 };
-                let status = status_of(&farm, &row);
+                let idle = row.state.is_idle();
+                let Ok(status) = status_async(&farm, row).await else {
+                    return;
+                };
                 let msg = match &ev {
                     Some(ev) => pb::JobEvent {
                         status: Some(status),
@@ -282,7 +340,7 @@ impl ClientService for Clients {
                         ..Default::default()
                     },
                 };
-                if tx.send(Ok(msg)).await.is_err() || row.state.is_idle() {
+                if tx.send(Ok(msg)).await.is_err() || idle {
                     return;
                 }
             }
@@ -291,15 +349,15 @@ impl ClientService for Clients {
     }
 
     async fn status(&self, req: Request<pb::JobRef>) -> Result<Response<pb::JobStatus>, Status> {
-        let row = job_row(&self.farm, &req.into_inner().job_id)?;
-        Ok(Response::new(status_of(&self.farm, &row)))
+        let row = job_row_async(&self.farm, &req.into_inner().job_id).await?;
+        Ok(Response::new(status_async(&self.farm, row).await?))
     }
 
     async fn results(
         &self,
         req: Request<pb::JobRef>,
     ) -> Result<Response<pb::ResultsResponse>, Status> {
-        let row = job_row(&self.farm, &req.into_inner().job_id)?;
+        let row = job_row_async(&self.farm, &req.into_inner().job_id).await?;
         let farm = self.farm.clone();
         let study = tokio::task::spawn_blocking(move || farm.study(&row))
             .await
@@ -312,20 +370,28 @@ impl ClientService for Clients {
 
     async fn cancel(&self, req: Request<pb::JobRef>) -> Result<Response<pb::JobStatus>, Status> {
         let id = req.into_inner().job_id;
-        job_row(&self.farm, &id)?;
-        self.farm.cancel(&id).map_err(Status::failed_precondition)?;
-        let row = job_row(&self.farm, &id)?;
-        Ok(Response::new(status_of(&self.farm, &row)))
+        let farm = self.farm.clone();
+        let status = blocking(move || {
+            job_row(&farm, &id)?;
+            farm.cancel(&id).map_err(Status::failed_precondition)?;
+            let row = job_row(&farm, &id)?;
+            Ok(status_of(&farm, &row))
+        })
+        .await?;
+        Ok(Response::new(status))
     }
 
     async fn list(
         &self,
         _req: Request<pb::ListRequest>,
     ) -> Result<Response<pb::ListResponse>, Status> {
-        let rows = self.farm.store.jobs().map_err(internal)?;
-        Ok(Response::new(pb::ListResponse {
-            jobs: rows.iter().map(|r| status_of(&self.farm, r)).collect(),
-        }))
+        let farm = self.farm.clone();
+        let jobs = blocking(move || {
+            let rows = farm.store.jobs().map_err(internal)?;
+            Ok(rows.iter().map(|r| status_of(&farm, r)).collect())
+        })
+        .await?;
+        Ok(Response::new(pb::ListResponse { jobs }))
     }
 }
 

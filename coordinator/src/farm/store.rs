@@ -292,7 +292,13 @@ impl Store {
             .query_row(
                 "SELECT state FROM psi WHERE job = ?1 AND guess = ?2",
                 params![job, guess],
-                |r| decode(r.get_ref(0)?, 0, &format!("PSI state of job {job} guess {guess}")),
+                |r| {
+                    decode(
+                        r.get_ref(0)?,
+                        0,
+                        &format!("PSI state of job {job} guess {guess}"),
+                    )
+                },
             )
             .optional()
     }
@@ -332,12 +338,7 @@ impl Store {
     pub fn save_result(&self, job: &str, r: &RunResult) -> Res<()> {
         self.conn().execute(
             "INSERT OR REPLACE INTO results (job, guess, method, result) VALUES (?1, ?2, ?3, ?4)",
-            params![
-                job,
-                r.guess,
-                r.method.name(),
-                codec::to_bytes(r)
-            ],
+            params![job, r.guess, r.method.name(), codec::to_bytes(r)],
         )?;
         Ok(())
     }
@@ -365,7 +366,11 @@ impl Store {
         let mut v: Vec<RunResult> = st
             .query_map([job], |r| {
                 let (g, m): (u32, String) = (r.get(0)?, r.get(1)?);
-                decode(r.get_ref(2)?, 2, &format!("result of job {job} guess {g} {m}"))
+                decode(
+                    r.get_ref(2)?,
+                    2,
+                    &format!("result of job {job} guess {g} {m}"),
+                )
             })?
             .collect::<Res<_>>()?;
         v.sort_by_key(|r| (r.guess, r.method));
@@ -438,7 +443,10 @@ mod tests {
         let e = store.psi("j1", 1).unwrap_err();
         assert!(e.to_string().contains("PSI state of job j1 guess 1"), "{e}");
         let e = store.result("j1", 1, Method::Psi).unwrap_err();
-        assert!(e.to_string().contains("result of job j1 guess 1 psi"), "{e}");
+        assert!(
+            e.to_string().contains("result of job j1 guess 1 psi"),
+            "{e}"
+        );
         assert!(store.results("j1").is_err());
         assert_eq!(store.psi("j1", 0).unwrap(), None, "absent is still absent");
     }

@@ -110,7 +110,7 @@ pub fn metrics_router(farm: Arc<Farm>) -> Router {
             "/metrics",
             get(move || {
                 let r = registry.clone();
-                async move { metrics_response(&r) }
+                async move { metrics_response(r).await }
             }),
         )
         .route("/healthz", get(healthz))
@@ -132,16 +132,16 @@ async fn security_headers(mut r: Response) -> Response {
     r
 }
 
-fn metrics_response(r: &prometheus_client::registry::Registry) -> Response {
-    (
-        [(header::CONTENT_TYPE, metrics::CONTENT_TYPE)],
-        metrics::render(r),
-    )
-        .into_response()
+/// The metrics text, rendered off the async threads (it reads the store).
+async fn metrics_response(r: Arc<prometheus_client::registry::Registry>) -> Response {
+    match tokio::task::spawn_blocking(move || metrics::render(&r)).await {
+        Ok(text) => ([(header::CONTENT_TYPE, metrics::CONTENT_TYPE)], text).into_response(),
+        Err(e) => (StatusCode::INTERNAL_SERVER_ERROR, e.to_string()).into_response(),
+    }
 }
 
 async fn metrics_handler(axum::extract::State(app): axum::extract::State<App>) -> Response {
-    metrics_response(&app.metrics)
+    metrics_response(app.metrics.clone()).await
 }
 
 async fn healthz() -> &'static str {
