@@ -74,6 +74,8 @@ pub struct Farm {
     pub events: broadcast::Sender<Event>,
     /// Per running job: wall-clock start in this process, to add to its stored seconds.
     running: Mutex<HashMap<String, Instant>>,
+    /// Store writes that failed and were tried again.
+    pub store_write_failures: std::sync::atomic::AtomicU64,
 }
 
 /// Content hash of a blob.
@@ -91,6 +93,7 @@ impl Farm {
             config,
             events,
             running: Mutex::new(HashMap::new()),
+            store_write_failures: Default::default(),
         });
         let f = farm.clone();
         tokio::spawn(async move {
@@ -314,6 +317,8 @@ impl Farm {
             match tokio::task::spawn_blocking(move || g(&me.store)).await {
                 Ok(Ok(v)) => return v,
                 Ok(Err(e)) => {
+                    self.store_write_failures
+                        .fetch_add(1, std::sync::atomic::Ordering::Relaxed);
                     tracing::warn!("store: writing the {what} failed, retrying in {wait:?}: {e}")
                 }
                 Err(e) => tracing::error!("store: writing the {what} panicked: {e}"),

@@ -115,6 +115,12 @@ impl Collector for FarmCollector {
                 c.results_refused,
             ),
             (
+                "fetalfarm_store_write_failures",
+                "Store writes that failed (a full disk, a locked file) and were tried again.",
+                farm.store_write_failures
+                    .load(std::sync::atomic::Ordering::Relaxed),
+            ),
+            (
                 "fetalfarm_evaluations",
                 "Forward runs completed by workers.",
                 c.evaluations,

@@ -377,6 +377,24 @@ impl Store {
         Ok(v)
     }
 
+    /// Caps the store file at its present size (`PRAGMA max_page_count`, this connection),
+    /// so that any write needing a new page fails as on a full disk; `None` lifts the cap.
+    /// For fault drills: a coordinator must wait out a full disk and go on once space
+    /// returns.
+    pub fn cap_size(&self, cap: Option<u64>) -> Res<u64> {
+        let c = self.conn();
+        let pages: u64 = match cap {
+            Some(extra) => {
+                let n: u64 = c.query_row("PRAGMA page_count", [], |r| r.get(0))?;
+                n + extra
+            }
+            None => 4_294_967_294,
+        };
+        c.query_row(&format!("PRAGMA max_page_count = {pages}"), [], |r| {
+            r.get::<_, u64>(0)
+        })
+    }
+
     pub fn put_blob(&self, hash: &str, data: &[u8]) -> Res<()> {
         self.conn().execute(
             "INSERT OR IGNORE INTO blobs (hash, data) VALUES (?1, ?2)",
