@@ -46,14 +46,21 @@ pub async fn connect(
     )
 }
 
-/// The request for `spec`: the spec as TOML plus the contents of the files it names.
+/// The request for `spec`: the spec as TOML plus the contents of the files it names (the
+/// recordings' inside the spec, as each `[[recording]]`'s `content`).
 pub fn submit_request(spec: &JobSpec) -> anyhow::Result<pb::SubmitRequest> {
     let read = |p: &Path, field: &str| {
         std::fs::read_to_string(p)
             .with_context(|| format!("job field `{field}`: cannot read {}", p.display()))
     };
+    let mut shipped = spec.clone();
+    for r in &mut shipped.recordings {
+        if r.content.is_none() {
+            r.content = Some(read(&r.file, "recording")?);
+        }
+    }
     Ok(pb::SubmitRequest {
-        spec_toml: toml::to_string(spec).context("writing the job spec")?,
+        spec_toml: toml::to_string(&shipped).context("writing the job spec")?,
         truth_toml: match &spec.truth {
             Some(p) => read(p, "truth")?,
             None => String::new(),

@@ -12,6 +12,9 @@ use crate::fit::bounds::Bounds;
 use crate::fit::guesses::initial_guess;
 use crate::fit::objective::{Metric, Objective, Targets};
 use crate::fit::prior::PriorSpec;
+use crate::fit::recordings::{
+    self, HeartRateEstimate, IndexSpec, RecordingError, RecordingSpec, RecordingSummary,
+};
 use crate::methods::lm::LmConfig;
 use crate::methods::psi::PsiConfig;
 use crate::model::params::index_of;
@@ -127,6 +130,15 @@ pub struct JobSpec {
     pub psi: PsiConfig,
     pub lm: LmConfig,
     pub enkf: crate::methods::enkf::EnkfConfig,
+    /// Recordings from a scanner, one tracing per file (`[[recording]]`, fit::recordings).
+    #[serde(rename = "recording", skip_serializing_if = "Vec::is_empty")]
+    pub recordings: Vec<RecordingSpec>,
+    /// Clinical index targets (`[[index]]`): PI, RI, SD, mean or peak of a tracing, with sd.
+    #[serde(rename = "index", skip_serializing_if = "Vec::is_empty")]
+    pub indices: Vec<IndexSpec>,
+    /// The job file this spec was read from (errors name it).
+    #[serde(skip)]
+    pub source: Option<PathBuf>,
 }
 
 impl Default for JobSpec {
@@ -154,6 +166,9 @@ impl Default for JobSpec {
             psi: PsiConfig::default(),
             lm: LmConfig::default(),
             enkf: crate::methods::enkf::EnkfConfig::default(),
+            recordings: Vec::new(),
+            indices: Vec::new(),
+            source: None,
         }
     }
 }
@@ -353,6 +368,7 @@ impl JobLimits {
         let sim = SimConfig {
             cycles: spec.cycles,
             dt: spec.dt,
+            heart_rate: spec.heart_rate,
             ..SimConfig::default()
         };
         let free = spec.free.as_ref().map_or(crate::NUM_PARAMS, |f| f.len());
@@ -432,6 +448,10 @@ fn forward_runs(
         _ => 0.0,
     };
     guesses as f64 * (first + second)
+}
+
+fn recording_bad<T>(field: &str, e: RecordingError) -> Result<T, JobError> {
+    bad(field, e.to_string())
 }
 
 /// A job refused: the field at fault and why.
@@ -537,6 +557,18 @@ impl JobSpec {
                 *p = dir.join(&*p);
             }
         }
+        let lines = recordings::table_lines(&text, "recording");
+        for (k, r) in spec.recordings.iter_mut().enumerate() {
+            if r.file.is_relative() && r.content.is_none() {
+                r.file = dir.join(&r.file);
+            }
+            r.job_line = lines.get(k).copied();
+        }
+        let lines = recordings::table_lines(&text, "index");
+        for (k, r) in spec.indices.iter_mut().enumerate() {
+            r.job_line = lines.get(k).copied();
+        }
+        spec.source = Some(path.to_path_buf());
         Ok(spec)
     }
 
@@ -620,10 +652,57 @@ impl JobSpec {
                 format!("must be above 1, got {}", self.bounds_factor),
             );
         }
+        let job_file = self
+            .source
+            .as_ref()
+            .map_or("the job".to_string(), |p| p.display().to_string());
+        let mut loaded = recordings::load_all(&self.recordings, &job_file, &|p| {
+            std::fs::read_to_string(p).map_err(|e| format!("cannot read: {e}"))
+        })
+        .or_else(|e| recording_bad("recording", e))?;
+        loaded.sort_by_key(|r| r.tracing);
+        let mut index_targets = Vec::new();
+        for (k, spec) in self.indices.iter().enumerate() {
+            let (tracing, kind) = recordings::check_index(spec, &job_file, k)
+                .or_else(|e| recording_bad("index", e))?;
+            if index_targets
+                .iter()
+                .any(|&(t, k2, _, _)| t == tracing && k2 == kind)
+            {
+                return bad(
+                    "index",
+                    format!(
+                        "{job_file}{}: the {} of {} is given twice",
+                        spec.job_line
+                            .map_or(String::new(), |l| format!(", line {l}")),
+                        kind.name(),
+                        TRACING_NAMES[tracing]
+                    ),
+                );
+            }
+            index_targets.push((tracing, kind, spec.value, spec.sd));
+        }
+        let measured = !loaded.is_empty() || !index_targets.is_empty();
+        if measured && matches!(method, Method::Enkf | Method::EnkfLm) {
+            return bad(
+                "method",
+                "the EnKF assimilates target tracings on the model's clock; recordings and \
+                 indices are fitted by psi or psi+lm",
+            );
+        }
+        let heart_rate_estimate = match (self.heart_rate, loaded.is_empty()) {
+            (None, false) => Some(
+                recordings::estimate_heart_rate(&loaded)
+                    .or_else(|e| recording_bad("recording", e))?,
+            ),
+            _ => None,
+        };
         let sim = SimConfig {
             cycles: self.cycles,
             dt: self.dt,
-            heart_rate: self.heart_rate,
+            heart_rate: self
+                .heart_rate
+                .or(heart_rate_estimate.as_ref().map(|e| e.bpm)),
             ..SimConfig::default()
         };
         if self.cycles < 2 {
@@ -663,7 +742,54 @@ impl JobSpec {
             (Some(_), p) => Some(p.clone().unwrap_or_else(|| "targets.csv".into())),
             (None, p) => p.clone(),
         };
+        let mut summaries = Vec::new();
+        let mut averaged = Vec::new();
         let targets = match (&targets_path, &case) {
+            _ if !loaded.is_empty() => {
+                if targets_path.is_some() {
+                    return bad(
+                        "recording",
+                        "give either a targets CSV or recordings, not both",
+                    );
+                }
+                if let Some(c) = &self.case {
+                    return bad(
+                        "case",
+                        format!(
+                            "case {c} with recordings: the recordings name what is observed; \
+                             leave case out"
+                        ),
+                    );
+                }
+                if self.noise > 0.0 {
+                    return bad(
+                        "noise",
+                        "noise is added to synthetic targets; recordings are measured",
+                    );
+                }
+                let n = sim
+                    .steps_per_cycle()
+                    .or_else(|e| bad("dt", e.to_string()))?;
+                let period = 60.0 / sim.heart_rate.expect("given or estimated");
+                for rec in &loaded {
+                    averaged.push(
+                        recordings::average_beats(rec, period, n)
+                            .or_else(|e| recording_bad("recording", e))?,
+                    );
+                }
+                Targets {
+                    observed: loaded.iter().map(|r| r.tracing).collect(),
+                    samples: n,
+                    values: averaged.iter().map(|a| a.cycle.clone()).collect(),
+                }
+            }
+            (None, None) if !index_targets.is_empty() => Targets {
+                observed: Vec::new(),
+                samples: sim
+                    .steps_per_cycle()
+                    .or_else(|e| bad("dt", e.to_string()))?,
+                values: Vec::new(),
+            },
             (Some(path), case) => {
                 let t = match targets_text {
                     Some(text) => Targets::from_csv_str(text, &path.display().to_string(), &sim),
@@ -703,16 +829,95 @@ impl JobSpec {
                 let patient = truth.unwrap_or_else(ParameterSet::reference);
                 Targets::synthetic(&patient, set, &sim).or_else(|e| bad("truth", e.to_string()))?
             }
-            (None, None) => return bad("case", "give a case (A, B or C) or a targets CSV"),
+            (None, None) => {
+                return bad(
+                    "case",
+                    "give a case (A, B or C), a targets CSV, [[recording]]s or [[index]] targets",
+                );
+            }
         };
         let targets = targets
             .with_noise(self.noise, self.seed)
             .or_else(|e| bad("noise", e.to_string()))?;
-        let observed_label = match (&case, &targets_path) {
+        let mut observed_label = match (&case, &targets_path) {
+            _ if !loaded.is_empty() => format!("recordings({})", loaded.len()),
             (Some(c), _) => c.label(),
-            (None, _) => format!("custom({})", targets.observed.len()),
+            (None, Some(_)) => format!("custom({})", targets.observed.len()),
+            (None, None) => String::new(),
         };
-        let sigma = self.noise_levels(&targets)?;
+        if !index_targets.is_empty() {
+            if !observed_label.is_empty() {
+                observed_label.push('+');
+            }
+            observed_label.push_str(&format!("indices({})", index_targets.len()));
+        }
+        let mut sigma = self.noise_levels(&targets)?;
+        let mut given_sigma: Vec<Option<f64>> = Vec::with_capacity(loaded.len());
+        if !loaded.is_empty() {
+            // Each recording's σ (its own, else the job's), turned into the averaged cycle's.
+            let given = &mut given_sigma;
+            for (j, rec) in loaded.iter().enumerate() {
+                let s = match rec.sigma {
+                    Some(v) if v.is_finite() && v > 0.0 && v <= 1.0 => Some(v),
+                    Some(v) => {
+                        return bad(
+                            "recording",
+                            format!(
+                                "{}: sigma must be a relative noise level in (0, 1], got {v}",
+                                rec.file
+                            ),
+                        );
+                    }
+                    None => sigma.as_ref().map(|s| s[j]),
+                };
+                given.push(s);
+            }
+            if given.iter().any(Option::is_some) && given.iter().any(Option::is_none) {
+                let j = given.iter().position(Option::is_none).expect("one");
+                return bad(
+                    "sigma",
+                    format!(
+                        "{} has no σ while other recordings have one: give it `sigma`, or the \
+                         job a `sigma` for all",
+                        loaded[j].file
+                    ),
+                );
+            }
+            let eff: Option<Vec<f64>> = given
+                .iter()
+                .zip(&loaded)
+                .zip(&averaged)
+                .map(|((s, rec), avg)| {
+                    s.map(|s| {
+                        // L2 compares the recording's own samples (their σ as given); the
+                        // FFT metric the mean beat's spectrum.
+                        let compared = match metric {
+                            Metric::L2 => 0,
+                            Metric::Fft => avg.cycle.len(),
+                        };
+                        recordings::averaged_sigma(s, rec.peak(), avg, compared)
+                    })
+                })
+                .collect();
+            for (j, (rec, avg)) in loaded.iter().zip(&averaged).enumerate() {
+                let e = eff.as_ref().map(|e| e[j]);
+                summaries.push(RecordingSummary::of(rec, avg, given[j], e));
+            }
+            sigma = eff;
+        }
+        if !index_targets.is_empty() {
+            match &sigma {
+                None if targets.observed.is_empty() => sigma = Some(Vec::new()),
+                None => {
+                    return bad(
+                        "sigma",
+                        "[[index]] targets are weighed by their sd: the tracings fitted with \
+                         them need a noise level σ too",
+                    );
+                }
+                Some(_) => {}
+            }
+        }
         // Synthetic patients: guesses around the truth, as in the paper; measured targets:
         // around the reference fetus (or the given truth). With a prior: around its median.
         let free = self.free_indices()?;
@@ -742,7 +947,23 @@ impl JobSpec {
                     .or_else(|e| bad("prior", e.to_string()))?;
             }
         }
-        let objective = Objective::bayesian(targets, metric, sigma, prior);
+        let aligned: Vec<usize> = loaded.iter().map(|r| r.tracing).collect();
+        let n_cycle = targets.samples;
+        let mut objective =
+            Objective::bayesian(targets, metric, sigma.clone(), prior).with_alignment(&aligned);
+        if metric == Metric::L2 && !loaded.is_empty() {
+            let period = 60.0 / sim.heart_rate.expect("given or estimated");
+            for (j, (rec, avg)) in loaded.iter().zip(&averaged).enumerate() {
+                let points = recordings::phase_points(rec, period, n_cycle, avg.beats);
+                let count: usize = points.iter().map(|p| p.2).sum();
+                let weight = match given_sigma.get(j).copied().flatten() {
+                    Some(s) => 1.0 / (s * rec.peak()),
+                    None => 1.0 / (rec.peak() * (count.max(1) as f64).sqrt()),
+                };
+                objective = objective.with_recording_points(rec.tracing, &points, weight);
+            }
+        }
+        let objective = objective.with_indices(&index_targets);
         if objective.data_residual_count() == 0 {
             return bad(
                 "targets",
@@ -795,7 +1016,7 @@ impl JobSpec {
             metric,
             observed_label,
             seed: self.seed,
-            truth: if targets_path.is_some() {
+            truth: if targets_path.is_some() || measured {
                 truth
             } else {
                 Some(truth.unwrap_or_else(ParameterSet::reference))
@@ -807,6 +1028,8 @@ impl JobSpec {
             lm: self.lm,
             enkf: self.enkf,
             objective: Arc::new(objective),
+            recordings: summaries,
+            heart_rate_estimate,
         })
     }
 }
@@ -831,6 +1054,12 @@ pub struct Job {
     #[serde(default)]
     pub enkf: crate::methods::enkf::EnkfConfig,
     pub objective: Arc<Objective>,
+    /// The recordings fitted, as a report shows them.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub recordings: Vec<RecordingSummary>,
+    /// The heart rate estimated from the recordings, when the job did not give it.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub heart_rate_estimate: Option<HeartRateEstimate>,
 }
 
 /// What every task of a job needs besides its own numbers: the objective (with the target

@@ -146,7 +146,8 @@ impl Farm {
         truth: Option<&str>,
         targets: Option<&str>,
     ) -> Result<String, String> {
-        if spec_toml.len() > self.config.max_spec_bytes {
+        // Recordings travel inside the spec and count against the targets' limit.
+        if spec_toml.len() > self.config.max_spec_bytes + self.config.max_targets_bytes {
             return Err(format!(
                 "job field `job`: the spec is {} bytes, more than {}",
                 spec_toml.len(),
@@ -161,6 +162,24 @@ impl Farm {
         }
         let spec: JobSpec =
             toml::from_str(spec_toml).map_err(|e| format!("job field `job`: {e}"))?;
+        let recorded: usize = spec
+            .recordings
+            .iter()
+            .filter_map(|r| r.content.as_ref().map(String::len))
+            .sum();
+        if recorded > self.config.max_targets_bytes {
+            return Err(format!(
+                "job field `recording`: more than {} bytes of recordings",
+                self.config.max_targets_bytes
+            ));
+        }
+        if spec_toml.len() - recorded.min(spec_toml.len()) > self.config.max_spec_bytes {
+            return Err(format!(
+                "job field `job`: the spec is {} bytes, more than {}",
+                spec_toml.len() - recorded,
+                self.config.max_spec_bytes
+            ));
+        }
         let job = spec
             .resolve_limited(&self.config.limits, truth, targets)
             .map_err(|e| e.to_string())?;

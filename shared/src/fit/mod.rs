@@ -9,3 +9,4 @@ pub mod objective;
 pub mod observation;
 pub mod patients;
 pub mod prior;
+pub mod recordings;

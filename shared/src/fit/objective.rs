@@ -12,6 +12,7 @@ use rand_distr::{Distribution, StandardNormal};
 use serde::{Deserialize, Serialize};
 
 use crate::fit::prior::Prior;
+use crate::fit::recordings::IndexKind;
 use crate::model::tracings::{TRACING_NAMES, tracing_index};
 use crate::model::{ConfigOrDiverged, DualTrace};
 use crate::{ObservationSet, ParameterSet, SimConfig, Tracings};
@@ -277,6 +278,16 @@ fn resample_periodic(t: &[f64], values: &[f64], period: f64, n: usize, t0: f64) 
         .collect()
 }
 
+/// The samples of a target cycle the L2 metric compares: every `L2_STRIDE`-th, leaving out
+/// the naturally-zero ones.
+pub fn compared_samples(cycle: &[f64]) -> Vec<usize> {
+    let peak = cycle.iter().fold(0.0f64, |m, v| m.max(v.abs()));
+    (0..cycle.len())
+        .step_by(L2_STRIDE)
+        .filter(|&k| cycle[k].abs() > ZERO_FRACTION * peak)
+        .collect()
+}
+
 /// Per observed tracing: what its residuals compare.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 struct Term {
@@ -292,6 +303,94 @@ struct Term {
     /// FFT with σ: the weight of the mean (k = 0), whose noise sd is half a harmonic's.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     dc_weight: Option<f64>,
+    /// L2 of a recording whose start is unknown: the trial cycle is first shifted
+    /// circularly by the shift that fits the target best ([`best_shift`]).
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    align: bool,
+    /// A clinical index of the trial cycle against `target[0]`, weighed by 1/sd.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    index: Option<IndexKind>,
+    /// Recordings: each compared point lies this fraction of a step after its sample (the
+    /// trial cycle is interpolated linearly there).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    frac: Vec<f64>,
+    /// Recordings: each point's own weight factor (√ of the samples averaged into it).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    point_weight: Vec<f64>,
+}
+
+impl Term {
+    /// Point `p`'s trial value at shift `s` (interpolated for recordings) and the weights of
+    /// the two samples it reads.
+    #[inline]
+    fn at(&self, p: usize, s: usize, n: usize) -> (usize, usize, f64, f64) {
+        let mut i = self.samples[p] + s;
+        if i >= n {
+            i -= n;
+        }
+        let j = if i + 1 == n { 0 } else { i + 1 };
+        let w = self.point_weight.get(p).copied().unwrap_or(1.0) * self.weight;
+        let f = self.frac.get(p).copied().unwrap_or(0.0);
+        (i, j, f, w)
+    }
+}
+
+/// The circular shift s (in samples) that minimises Σ_k (cycle[(k + s) mod n] − target_k)²
+/// over the compared samples k: every `L2_STRIDE`-th shift first, then every shift within a
+/// stride of the best two. Ties go to the smaller shift, so the result is a function of the
+/// numbers only.
+pub fn best_shift(cycle: &[f64], samples: &[usize], target: &[f64]) -> usize {
+    let n = cycle.len();
+    let sse = |s: usize| -> f64 {
+        let mut e = 0.0;
+        for (&k, &y) in samples.iter().zip(target) {
+            let mut i = k + s;
+            if i >= n {
+                i -= n;
+            }
+            let d = cycle[i] - y;
+            e += d * d;
+        }
+        e
+    };
+    let better = |a: (f64, usize), b: (f64, usize)| a.0 < b.0 || (a.0 == b.0 && a.1 < b.1);
+    let mut top = [(f64::INFINITY, 0usize); 2];
+    for s in (0..n).step_by(L2_STRIDE) {
+        let c = (sse(s), s);
+        if better(c, top[0]) {
+            top[1] = top[0];
+            top[0] = c;
+        } else if better(c, top[1]) {
+            top[1] = c;
+        }
+    }
+    let mut best = (f64::INFINITY, 0usize);
+    for &(_, centre) in &top {
+        for d in 0..=2 * L2_STRIDE {
+            let s = (centre + n + d - L2_STRIDE) % n;
+            let c = (sse(s), s);
+            if better(c, best) {
+                best = c;
+            }
+        }
+    }
+    best.1
+}
+
+/// How one compared target fits a trial run.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TermFit {
+    pub tracing: &'static str,
+    /// `tracing`, `recording` or the index kind (`PI`, …).
+    pub kind: String,
+    /// Recordings: the circular shift of the trial cycle that fits best, in samples.
+    pub shift: Option<usize>,
+    /// Sum of squared residuals and their number.
+    pub chi2: f64,
+    pub n: usize,
+    /// RMS of (trial − target) over the compared samples relative to the target's largest
+    /// |value| (indices: the trial's index).
+    pub rms: f64,
 }
 
 /// A calibration objective: targets and metric, as residuals; with a noise level σ per
@@ -333,10 +432,7 @@ impl Objective {
             let term = match metric {
                 Metric::L2 => {
                     let peak = cycle.iter().fold(0.0f64, |m, v| m.max(v.abs()));
-                    let samples: Vec<usize> = (0..cycle.len())
-                        .step_by(L2_STRIDE)
-                        .filter(|&k| cycle[k].abs() > ZERO_FRACTION * peak)
-                        .collect();
+                    let samples = compared_samples(cycle);
                     if samples.is_empty() {
                         continue; // a tracing that is zero throughout carries no shape
                     }
@@ -351,6 +447,10 @@ impl Objective {
                         target,
                         weight,
                         dc_weight: None,
+                        align: false,
+                        index: None,
+                        frac: Vec::new(),
+                        point_weight: Vec::new(),
                     }
                 }
                 Metric::Fft => {
@@ -375,6 +475,10 @@ impl Objective {
                         target: amp.to_vec(),
                         weight,
                         dc_weight,
+                        align: false,
+                        index: None,
+                        frac: Vec::new(),
+                        point_weight: Vec::new(),
                     }
                 }
             };
@@ -389,6 +493,145 @@ impl Objective {
             sigma,
             prior,
         }
+    }
+
+    /// Marks the L2 terms of `tracings` as recordings of unknown start: each is compared
+    /// after the circular shift of the trial cycle that fits it best, found afresh at every
+    /// evaluation (the FFT metric's amplitudes do not depend on the shift).
+    pub fn with_alignment(mut self, tracings: &[usize]) -> Self {
+        for t in &mut self.terms {
+            if self.metric == Metric::L2 && tracings.contains(&t.tracing) {
+                t.align = true;
+            }
+        }
+        self
+    }
+
+    /// Compares tracing `tracing` (L2) at the phases of a recording's own samples instead of
+    /// the model's grid: `points` are (position in model steps within the cycle, value,
+    /// number of samples averaged into it); residual (m(position + shift) − value) ·
+    /// √count · `weight`, with m the trial cycle interpolated linearly between steps and the
+    /// shift fitted at each evaluation. No interpolation of the data: its own sampling
+    /// neither smooths the peaks nor biases the fit.
+    pub fn with_recording_points(
+        mut self,
+        tracing: usize,
+        points: &[(f64, f64, usize)],
+        weight: f64,
+    ) -> Self {
+        if self.metric != Metric::L2 {
+            return self;
+        }
+        let n = self.targets.samples;
+        if let Some(t) = self.terms.iter_mut().find(|t| t.tracing == tracing) {
+            t.samples = points
+                .iter()
+                .map(|p| (p.0.floor() as usize).min(n - 1))
+                .collect();
+            t.frac = points
+                .iter()
+                .map(|p| (p.0 - p.0.floor()).clamp(0.0, 1.0))
+                .collect();
+            t.target = points.iter().map(|p| p.1).collect();
+            t.point_weight = points.iter().map(|p| (p.2 as f64).sqrt()).collect();
+            t.weight = weight;
+            t.align = true;
+        }
+        self.residual_count = self.terms.iter().map(|t| t.target.len()).sum();
+        self
+    }
+
+    /// Adds clinical index targets: (tracing, kind, value, sd); residual (I − value)/sd.
+    pub fn with_indices(mut self, indices: &[(usize, IndexKind, f64, f64)]) -> Self {
+        for &(tracing, kind, value, sd) in indices {
+            self.terms.push(Term {
+                tracing,
+                samples: Vec::new(),
+                target: vec![value],
+                weight: 1.0 / sd,
+                dc_weight: None,
+                align: false,
+                index: Some(kind),
+                frac: Vec::new(),
+                point_weight: Vec::new(),
+            });
+        }
+        self.residual_count = self.terms.iter().map(|t| t.target.len()).sum();
+        self
+    }
+
+    /// Whether any target is a recording aligned at each evaluation.
+    pub fn has_alignment(&self) -> bool {
+        self.terms.iter().any(|t| t.align)
+    }
+
+    /// How each target fits the run `t`: shifts, χ² and RMS, in the order of the terms.
+    pub fn fits(&self, t: &Tracings) -> Vec<TermFit> {
+        let r = self.residuals(t);
+        let mut at = 0;
+        self.terms
+            .iter()
+            .map(|term| {
+                let m = term.target.len();
+                let rows = &r[at..at + m];
+                at += m;
+                let cycle = t.last_cycle(term.tracing);
+                let chi2 = sum_of_squares(rows);
+                let (kind, shift, rms) = match term.index {
+                    Some(kind) => (kind.name().to_string(), None, kind.of(cycle).0),
+                    None => {
+                        let shift = term
+                            .align
+                            .then(|| best_shift(cycle, &term.samples, &term.target));
+                        let j = self
+                            .targets
+                            .observed
+                            .iter()
+                            .position(|&o| o == term.tracing)
+                            .expect("a term of an observed tracing");
+                        let target = &self.targets.values[j];
+                        let peak = target.iter().fold(0.0f64, |a, v| a.max(v.abs()));
+                        let n = cycle.len();
+                        let s = shift.unwrap_or(0);
+                        let ss: f64 = (0..n)
+                            .map(|k| {
+                                let d = cycle[(k + s) % n] - target[k];
+                                d * d
+                            })
+                            .sum();
+                        let kind = if term.align { "recording" } else { "tracing" };
+                        (kind.to_string(), shift, (ss / n as f64).sqrt() / peak)
+                    }
+                };
+                TermFit {
+                    tracing: TRACING_NAMES[term.tracing],
+                    kind,
+                    shift,
+                    chi2,
+                    n: m,
+                    rms,
+                }
+            })
+            .collect()
+    }
+
+    /// The targets on the clock of run `t`: each recording shifted by its best shift (for
+    /// plots of target against fit).
+    pub fn targets_on_run(&self, t: &Tracings) -> Targets {
+        let mut out = self.targets.clone();
+        for term in self.terms.iter().filter(|t| t.align) {
+            let cycle = t.last_cycle(term.tracing);
+            let s = best_shift(cycle, &term.samples, &term.target);
+            if let Some(j) = out.observed.iter().position(|&o| o == term.tracing) {
+                let n = out.values[j].len();
+                let mut v = vec![0.0; n];
+                for (k, &y) in self.targets.values[j].iter().enumerate() {
+                    v[(k + s) % n] = y;
+                }
+                out.values[j] = v;
+            }
+        }
+        out
     }
 
     /// Length of the residual vector (the data's, then the prior's).
@@ -428,10 +671,27 @@ impl Objective {
         let mut r = Vec::with_capacity(self.residual_count);
         for term in &self.terms {
             let cycle = t.last_cycle(term.tracing);
+            if let Some(kind) = term.index {
+                r.push((kind.of(cycle).0 - term.target[0]) * term.weight);
+                continue;
+            }
             match self.metric {
                 Metric::L2 => {
-                    for (&k, &y) in term.samples.iter().zip(&term.target) {
-                        r.push((cycle[k] - y) * term.weight);
+                    let n = cycle.len();
+                    let s = if term.align {
+                        best_shift(cycle, &term.samples, &term.target)
+                    } else {
+                        0
+                    };
+                    if term.frac.is_empty() {
+                        for (&k, &y) in term.samples.iter().zip(&term.target) {
+                            r.push((cycle[(k + s) % n] - y) * term.weight);
+                        }
+                    } else {
+                        for (p, &y) in term.target.iter().enumerate() {
+                            let (i, j, f, w) = term.at(p, s, n);
+                            r.push((cycle[i] + f * (cycle[j] - cycle[i]) - y) * w);
+                        }
                     }
                 }
                 Metric::Fft => {
@@ -469,11 +729,45 @@ impl Objective {
                 .position(|&i| i == term.tracing)
                 .expect("the pass records every tracing of the objective");
             let (cycle, tangents) = (&trace.values[row], &trace.tangents[row]);
+            if let Some(kind) = term.index {
+                let (v, [wmax, wmin, wmean], kmax, kmin) = kind.of(cycle);
+                let n = cycle.len() as f64;
+                let mut d = [0.0; K];
+                for (l, dl) in d.iter_mut().enumerate() {
+                    let mean: f64 = tangents.iter().map(|t| t[l]).sum::<f64>() / n;
+                    *dl = (wmax * tangents[kmax][l] + wmin * tangents[kmin][l] + wmean * mean)
+                        * term.weight;
+                }
+                r.push((v - term.target[0]) * term.weight);
+                dr.push(d);
+                continue;
+            }
             match self.metric {
                 Metric::L2 => {
-                    for (&k, &y) in term.samples.iter().zip(&term.target) {
-                        r.push((cycle[k] - y) * term.weight);
-                        dr.push(tangents[k].map(|d| d * term.weight));
+                    // The shift is that of the values (the derivative at a fixed shift: the
+                    // best shift is piecewise constant in the parameters).
+                    let n = cycle.len();
+                    let s = if term.align {
+                        best_shift(cycle, &term.samples, &term.target)
+                    } else {
+                        0
+                    };
+                    if term.frac.is_empty() {
+                        for (&k, &y) in term.samples.iter().zip(&term.target) {
+                            let i = (k + s) % n;
+                            r.push((cycle[i] - y) * term.weight);
+                            dr.push(tangents[i].map(|d| d * term.weight));
+                        }
+                    } else {
+                        for (p, &y) in term.target.iter().enumerate() {
+                            let (i, j, f, w) = term.at(p, s, n);
+                            r.push((cycle[i] + f * (cycle[j] - cycle[i]) - y) * w);
+                            let mut d = [0.0; K];
+                            for (l, dl) in d.iter_mut().enumerate() {
+                                *dl = (tangents[i][l] + f * (tangents[j][l] - tangents[i][l])) * w;
+                            }
+                            dr.push(d);
+                        }
                     }
                 }
                 Metric::Fft => {

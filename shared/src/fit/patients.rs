@@ -31,6 +31,25 @@ pub fn growth_restricted(seed: u64) -> ParameterSet {
     ps
 }
 
+/// The patient of the scanner studies (docs/RECORDINGS.md): a growth-restricted fetus
+/// ([`growth_restricted`] of `seed + 100`) whose heart works harder, as at a rate of
+/// 150 bpm: the ventricles' systolic elastances E_sysL and E_sysR raised by factors drawn in
+/// [1.1, 1.25] and the right ventricle's diastolic elastance E_diaR by one in [1.1, 1.3]. The
+/// heart rate itself is not a parameter: the studies run this patient at 150 bpm.
+pub fn scanner_patient(seed: u64) -> ParameterSet {
+    let mut ps = growth_restricted(seed + 100);
+    let mut rng = seeds::rng(seed, seeds::PATIENT + 1);
+    for (i, lo, hi) in [
+        (p::E_sysL, 1.1, 1.25),
+        (p::E_sysR, 1.1, 1.25),
+        (p::E_diaR, 1.1, 1.3),
+    ] {
+        let f = rng.random_range(lo..hi);
+        ps.set(i, ps.get(i) * f).expect("a positive factor");
+    }
+    ps
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -109,6 +109,126 @@ pub fn coverage_by_method(study: &Study) -> Vec<(Method, f64, usize, usize)> {
         .collect()
 }
 
+/// Where the job's heart rate came from.
+fn heart_rate_source(job: &Job) -> &'static str {
+    match (&job.heart_rate_estimate, job.sim.heart_rate) {
+        (Some(_), _) => "estimated from the recordings",
+        (None, Some(_)) => "job",
+        (None, None) => "reference (0.43 s cycle)",
+    }
+}
+
+/// The best final run (lowest objective of the last stage).
+fn best_final(study: &Study) -> Option<&RunResult> {
+    let final_method = *study
+        .job
+        .method
+        .stages()
+        .last()
+        .expect("one stage at least");
+    study
+        .runs
+        .iter()
+        .filter(|r| r.method == final_method)
+        .min_by(|a, b| a.objective.total_cmp(&b.objective))
+}
+
+/// How every target fits the best final estimate's run (shifts of the recordings, χ², RMS).
+pub fn best_fits(study: &Study) -> Option<Vec<crate::fit::objective::TermFit>> {
+    let best = best_final(study)?;
+    let sim = Simulator::new(study.job.sim).ok()?;
+    let run = sim.run(&best.estimate).ok()?;
+    Some(study.job.objective.fits(&run))
+}
+
+/// Each recording: what was read, averaged and fitted.
+fn recordings_json(study: &Study) -> Vec<serde_json::Value> {
+    let job = &study.job;
+    let fits = best_fits(study).unwrap_or_default();
+    let dt = job.sim.dt;
+    job.recordings
+        .iter()
+        .map(|r| {
+            let f = fits
+                .iter()
+                .find(|f| f.tracing == r.tracing && f.kind == "recording");
+            serde_json::json!({
+                "summary": r,
+                "shift_samples": f.and_then(|f| f.shift),
+                "shift_s": f.and_then(|f| f.shift).map(|s| s as f64 * dt),
+                "fit_rms": f.map(|f| f.rms),
+                "fit_chi2_per_n": f.map(|f| f.chi2 / f.n.max(1) as f64),
+            })
+        })
+        .collect()
+}
+
+/// The report's section on recordings and index targets.
+fn recordings_section(study: &Study) -> String {
+    let job = &study.job;
+    let fits = best_fits(study).unwrap_or_default();
+    let mut md = String::new();
+    if !job.recordings.is_empty() {
+        writeln!(md, "## Recordings\n").unwrap();
+        writeln!(md, "Each recording cut into beats at the heart period from its first sample, averaged onto the model's cycle; its start is found at every evaluation as the circular shift of the trial cycle that fits it best. Shift and fit at the best final estimate; spread = beat-to-beat sd about the mean beat, % of its peak; σ = the samples' noise level given, σ̄ = that of the mean beat the objective uses.\n").unwrap();
+        md.push_str("| tracing | file | unit | samples | Hz | own period s | beats | spread % | σ % | σ̄ % | shift ms | fit RMS % | χ²/n |\n|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n");
+        for r in &job.recordings {
+            let f = fits
+                .iter()
+                .find(|f| f.tracing == r.tracing && f.kind == "recording");
+            let pct = |v: Option<f64>| v.map_or("–".to_string(), |v| format!("{:.2}", 100.0 * v));
+            writeln!(
+                md,
+                "| {} | {} | {} | {} | {:.0} | {} | {} | {:.2} | {} | {} | {} | {} | {} |",
+                r.tracing,
+                r.file,
+                r.unit,
+                r.samples,
+                r.sampling_hz,
+                r.own_period_s.map_or("–".into(), |p| format!("{p:.4}")),
+                r.beats,
+                100.0 * r.spread,
+                pct(r.sigma),
+                pct(r.sigma_averaged),
+                f.and_then(|f| f.shift).map_or("–".into(), |s| format!(
+                    "{:.1}",
+                    1e3 * s as f64 * job.sim.dt
+                )),
+                pct(f.map(|f| f.rms)),
+                f.map_or("–".into(), |f| format!(
+                    "{:.2}",
+                    f.chi2 / f.n.max(1) as f64
+                )),
+            )
+            .unwrap();
+        }
+        md.push('\n');
+    }
+    let indices: Vec<_> = fits
+        .iter()
+        .filter(|f| f.shift.is_none() && f.kind != "recording" && f.kind != "tracing")
+        .collect();
+    if !indices.is_empty() {
+        writeln!(md, "## Index targets\n").unwrap();
+        md.push_str(
+            "| tracing | index | fitted | \\|fitted − target\\|/sd |\n|---|---|---:|---:|\n",
+        );
+        for f in indices {
+            writeln!(
+                md,
+                "| {} | {} | {:.4} | {:.2} |",
+                f.tracing,
+                f.kind,
+                f.rms,
+                f.chi2.sqrt()
+            )
+            .unwrap();
+        }
+        md.push('\n');
+    }
+    md
+}
+
 /// `results.json`.
 pub fn results_json(study: &Study) -> String {
     let job = &study.job;
@@ -203,7 +323,8 @@ pub fn results_json(study: &Study) -> String {
                 "period_s": timing.t_c,
                 "steps_per_cycle": job.sim.steps_per_cycle().expect("validated"),
                 "asked_bpm": job.sim.heart_rate,
-                "source": if job.sim.heart_rate.is_some() { "job" } else { "reference (0.43 s cycle)" },
+                "source": heart_rate_source(job),
+                "estimated": job.heart_rate_estimate,
                 "t_s": timing.t_s,
                 "t_sa": timing.t_sa,
                 "tau": timing.tau,
@@ -217,6 +338,8 @@ pub fn results_json(study: &Study) -> String {
             })),
         },
         "truth": job.truth,
+        "recordings": recordings_json(study),
+        "targets_fit": best_fits(study),
         "wall_seconds": study.wall_seconds,
         "threads": study.threads,
         "pi_spread": study.pi_spread,
@@ -382,9 +505,13 @@ pub fn write_study(dir: &Path, study: &Study) -> Result<(), String> {
         md,
         "Heart rate {:.2} bpm ({}): the model's cycle is {} steps of {} s = {:.4} s, systole {:.4} s, atrial systole {:.4} s from {:.4} s before the ventricular one.",
         timing.bpm(),
-        match job.sim.heart_rate {
-            Some(hr) => format!("job: {hr} bpm, period rounded to whole steps"),
-            None => "the paper's 0.43 s cycle".to_string(),
+        match (&job.heart_rate_estimate, job.sim.heart_rate) {
+            (Some(e), _) => format!(
+                "estimated from the recordings: {:.2} ± {:.2} bpm, period rounded to whole steps",
+                e.bpm, e.standard_error_bpm
+            ),
+            (None, Some(hr)) => format!("job: {hr} bpm, period rounded to whole steps"),
+            (None, None) => "the paper's 0.43 s cycle".to_string(),
         },
         sim.activation().steps_per_cycle(),
         job.sim.dt,
@@ -409,6 +536,8 @@ pub fn write_study(dir: &Path, study: &Study) -> Result<(), String> {
     .unwrap();
     writeln!(md, "PSI: blocks of {}, budget {} runs per guess, box half-width {} → {} (log units), bounds ×/÷ as set. LM: {:?} Jacobian, step {}, at most {} iterations.\n",
         job.psi.block, job.psi.budget, job.psi.initial_width, job.psi.min_width, job.lm.jacobian, job.lm.step, job.lm.max_iterations).unwrap();
+
+    md.push_str(&recordings_section(study));
 
     if !study.pi_spread.is_empty() {
         writeln!(md, "## Initial guesses (Table 1)\n").unwrap();
@@ -584,7 +713,8 @@ pub fn write_study(dir: &Path, study: &Study) -> Result<(), String> {
             let fitted: Vec<Vec<f64>> = (0..NUM_TRACINGS)
                 .map(|i| fit.last_cycle(i).to_vec())
                 .collect();
-            let targets = &job.objective.targets;
+            // Recordings on the fit's clock: each shifted by the shift that fits it best.
+            let targets = &job.objective.targets_on_run(fit);
             let truth_run = job
                 .truth
                 .and_then(|t| map_runs(&sim, &[t], 1, &|t| t.clone()).pop()?.ok());
