@@ -21,7 +21,7 @@ use crate::web;
 pub const MAX_MESSAGE: usize = 32 << 20;
 
 /// How to serve.
-#[derive(Debug, Clone)]
+#[derive(Clone)]
 pub struct ServeConfig {
     pub listen: SocketAddr,
     pub db: PathBuf,
@@ -36,6 +36,44 @@ pub struct ServeConfig {
     /// The token the web page asks for (`fetalfarm serve`: the client token).
     pub http_token: Option<String>,
     pub farm: FarmConfig,
+}
+
+/// The tokens and the TLS key are never printed.
+impl std::fmt::Debug for ServeConfig {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let hidden = |t: &Option<String>| t.as_ref().map(|_| "<redacted>");
+        f.debug_struct("ServeConfig")
+            .field("listen", &self.listen)
+            .field("db", &self.db)
+            .field("worker_token", &hidden(&self.worker_token))
+            .field("client_token", &hidden(&self.client_token))
+            .field("tls", &self.tls.as_ref().map(|_| "<certificate and key>"))
+            .field("metrics", &self.metrics)
+            .field("http", &self.http)
+            .field("http_token", &hidden(&self.http_token))
+            .field("farm", &self.farm)
+            .finish()
+    }
+}
+
+/// Shortest token accepted.
+pub const MIN_TOKEN_LEN: usize = 16;
+
+/// Refuses a token that is empty, short, or one of the examples shipped in `deploy/`.
+pub fn check_token(name: &str, token: &str) -> anyhow::Result<()> {
+    if token.trim().is_empty() {
+        anyhow::bail!("{name} is empty");
+    }
+    if token.len() < MIN_TOKEN_LEN {
+        anyhow::bail!(
+            "{name} is {} characters long: use at least {MIN_TOKEN_LEN} (e.g. `openssl rand -hex 16`)",
+            token.len()
+        );
+    }
+    if token.to_ascii_lowercase().starts_with("change-me") {
+        anyhow::bail!("{name} is the example token of deploy/: set a secret of your own");
+    }
+    Ok(())
 }
 
 /// A started coordinator.
@@ -58,6 +96,26 @@ pub async fn start(
         anyhow::bail!(
             "refusing to serve on {} without tokens: set FETALFARM_WORKER_TOKEN and FETALFARM_CLIENT_TOKEN (or listen on a loopback address)",
             cfg.listen
+        );
+    }
+    for (name, t) in [
+        ("FETALFARM_WORKER_TOKEN", &cfg.worker_token),
+        ("FETALFARM_CLIENT_TOKEN", &cfg.client_token),
+        ("the web page's token", &cfg.http_token),
+    ] {
+        if let Some(t) = t {
+            check_token(name, t)?;
+        }
+    }
+    if cfg.worker_token.is_none() || cfg.client_token.is_none() {
+        tracing::warn!(
+            listen = %cfg.listen,
+            "serving without {}: anyone who can reach this loopback address may use it",
+            match (&cfg.worker_token, &cfg.client_token) {
+                (None, None) => "tokens",
+                (None, Some(_)) => "a worker token",
+                _ => "a client token",
+            }
         );
     }
     if let Some(h) = cfg.http

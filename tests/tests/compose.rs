@@ -85,11 +85,11 @@ fn compose_two_workers_one_killed_identical_results() {
     assert_eq!(built.trim(), tag);
     let dir = tempfile::tempdir().unwrap();
     let env_file = dir.path().join("fetalfarm.env");
-    let client_token = format!("client-{}", std::process::id());
+    let client_token = format!("compose-client-{}", std::process::id());
     std::fs::write(
         &env_file,
         format!(
-            "FETALFARM_WORKER_TOKEN=worker-{}\nFETALFARM_CLIENT_TOKEN={client_token}\n",
+            "FETALFARM_WORKER_TOKEN=compose-worker-{}\nFETALFARM_CLIENT_TOKEN={client_token}\n",
             std::process::id()
         ),
     )

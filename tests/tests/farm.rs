@@ -302,6 +302,30 @@ fn a_stored_job_beyond_the_caps_is_parked_and_an_unreadable_one_does_not_stop_th
 }
 
 #[test]
+fn empty_short_and_example_tokens_are_refused() {
+    for (token, why) in [
+        ("change-me-worker-0000", "example token"),
+        ("short-token", "characters long"),
+    ] {
+        let out = std::process::Command::new(bin_dir().join("fetalfarm"))
+            .args(["serve", "--listen", "127.0.0.1:0", "--db"])
+            .arg(tempfile::tempdir().unwrap().path().join("f.db"))
+            .env("FETALFARM_WORKER_TOKEN", token)
+            .env("FETALFARM_CLIENT_TOKEN", CLIENT_TOKEN)
+            .output()
+            .unwrap();
+        assert!(!out.status.success());
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(
+            err.contains("FETALFARM_WORKER_TOKEN") && err.contains(why),
+            "{err}"
+        );
+    }
+    let e = fetalfarm_coordinator::server::check_token("T", "   ").unwrap_err();
+    assert!(e.to_string().contains("T is empty"), "{e}");
+}
+
+#[test]
 fn serving_beyond_loopback_without_tokens_is_refused() {
     let out = std::process::Command::new(bin_dir().join("fetalfarm"))
         .args(["serve", "--listen", "0.0.0.0:0", "--db"])
