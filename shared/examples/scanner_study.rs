@@ -11,7 +11,7 @@
 //! cargo run --release -p fetalfarm-shared --example scanner_study -- record /tmp/sim/tracings.csv examples/scanner
 //! # The study: case B's 15 tracings as separate recordings against clean one-cycle targets
 //! # with the same noise, the same patient, PSI+LM with GUESSES guesses per route.
-//! cargo run --release -p fetalfarm-shared --example scanner_study -- study [GUESSES] [PATIENT]
+//! cargo run --release -p fetalfarm-shared --example scanner_study -- study [GUESSES] [PATIENT] [steady]
 //! ```
 
 use std::path::Path;
@@ -208,8 +208,10 @@ fn fit(label: &str, job: &Job) -> Vec<f64> {
     out
 }
 
-/// `study [GUESSES] [PATIENT]`: the must-show comparison.
-fn study(guesses: u32, patient: u64) {
+/// `study [GUESSES] [PATIENT] [steady]`: the must-show comparison. With `steady` the
+/// recordings are taken from the model's 20th cycle repeated (the very cycle the one-cycle
+/// targets are), instead of the run's cycles 18–21 as they come.
+fn study(guesses: u32, patient: u64, steady: bool) {
     let truth = scanner_patient(patient);
     let text = truth_toml(&truth);
     let cfg = SimConfig {
@@ -225,7 +227,14 @@ fn study(guesses: u32, patient: u64) {
         .iter()
         .map(|&i| {
             let file = format!("{}.csv", TRACING_NAMES[i].to_lowercase());
-            let text = synthesize(&t, run.series(i), unit_of(i), &take(&mut rng), &mut rng);
+            let n = run.samples_per_cycle;
+            let series: Vec<f64> = if steady {
+                let s = run.series(i);
+                (0..run.samples).map(|k| s[19 * n + k % n]).collect()
+            } else {
+                run.series(i).to_vec()
+            };
+            let text = synthesize(&t, &series, unit_of(i), &take(&mut rng), &mut rng);
             spec_of(i, &file, Some(text))
         })
         .collect();
@@ -295,6 +304,7 @@ fn main() {
         Some("study") => study(
             args.get(1).map_or(2, |s| s.parse().expect("GUESSES")),
             args.get(2).map_or(1, |s| s.parse().expect("PATIENT")),
+            args.get(3).is_some_and(|s| s == "steady"),
         ),
         _ => {
             eprintln!(
