@@ -73,11 +73,13 @@ fn forged(task: &GuessTask, guess: u32, objective: f64) -> Vec<u8> {
 #[test]
 fn a_hostile_worker_cannot_spoil_a_job() {
     let _g = serial();
-    let spec = small_job();
+    let mut spec = small_job();
+    spec.psi.budget = 601; // 10 blocks: enough tasks for both workers
     let want = reference(&spec);
     let dir = tempfile::tempdir().unwrap();
     let coord = Coordinator::start(&dir.path().join("f.db"), 0, &["--lease-ttl", "2"]);
-    let _honest = worker(&coord.url(), 2, 1, "honest");
+    // One slot to the hostile worker's four, so that it gets a good share of the tasks.
+    let _honest = worker(&coord.url(), 1, 1, "honest");
     runtime().block_on(async {
         let mut c = connect(&coord.url()).await;
         let mut h = worker_client(&coord.url()).await;
@@ -155,7 +157,7 @@ fn a_hostile_worker_cannot_spoil_a_job() {
             }
         }
         assert!(
-            evals >= 5 && guesses >= 1,
+            evals >= 3 && lies >= 4,
             "the hostile worker got too little work: {evals} evaluations, {guesses} stages"
         );
         let st = wait_for(&mut c, &id, Duration::from_secs(60), is_final).await;

@@ -275,15 +275,11 @@ impl Store {
     pub fn save_psi(&self, job: &str, guess: u32, psi: &Psi) -> Res<()> {
         let c = self.conn();
         let tx = c.unchecked_transaction()?;
-        tx.execute(
-            "INSERT OR REPLACE INTO psi (job, guess, state) VALUES (?1, ?2, ?3)",
-            params![job, guess, codec::to_bytes(psi)],
-        )?;
+        tx.prepare_cached("INSERT OR REPLACE INTO psi (job, guess, state) VALUES (?1, ?2, ?3)")?
+            .execute(params![job, guess, codec::to_bytes(psi)])?;
         // The block just told is no longer needed piece by piece.
-        tx.execute(
-            "DELETE FROM pieces WHERE job = ?1 AND guess = ?2",
-            params![job, guess],
-        )?;
+        tx.prepare_cached("DELETE FROM pieces WHERE job = ?1 AND guess = ?2")?
+            .execute(params![job, guess])?;
         tx.commit()
     }
 
@@ -312,10 +308,12 @@ impl Store {
         values: &[f64],
     ) -> Res<()> {
         let bytes: Vec<u8> = values.iter().flat_map(|v| v.to_le_bytes()).collect();
-        self.conn().execute(
-            "INSERT OR REPLACE INTO pieces (job, guess, iteration, piece, vals) VALUES (?1, ?2, ?3, ?4, ?5)",
-            params![job, guess, iteration, piece, bytes],
-        )?;
+        // The hottest write of a PSI job (one per evaluation task): a cached statement.
+        self.conn()
+            .prepare_cached(
+                "INSERT OR REPLACE INTO pieces (job, guess, iteration, piece, vals) VALUES (?1, ?2, ?3, ?4, ?5)",
+            )?
+            .execute(params![job, guess, iteration, piece, bytes])?;
         Ok(())
     }
 
