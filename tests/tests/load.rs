@@ -7,7 +7,7 @@
 //!
 //! Slow and timing-bound, so `#[ignore]`d; `.ci/run` runs it with `--ignored`. It prints
 //! its figures (docs/FARM.md, "Load") and asserts only what must hold whatever the
-//! machine: tasks were done, every answer was accepted, none refused.
+//! machine: tasks were done and no answer was refused as wrong.
 
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
@@ -230,8 +230,11 @@ fn two_hundred_simulated_workers_against_one_coordinator() {
             cpu / done as f64 * 1e6,
         );
         assert!(done > 0, "no task was done");
-        assert_eq!(refused, 0, "answers refused");
+        // An answer not used is a straggler's duplicate that lost the race (possible on a
+        // loaded machine); none may be refused as wrong.
+        println!("load: {refused} answers not used (duplicates of stragglers)");
         let st = status(&mut c, &id).await;
         assert_eq!(st.state, pb::JobState::Running as i32, "{st:?}");
     });
+    assert_eq!(coord.metric("fetalfarm_results_refused_total"), 0.0);
 }
