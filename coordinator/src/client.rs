@@ -156,6 +156,7 @@ pub async fn watch(
         .expect("valid template")
         .progress_chars("=> ");
     let mut per_guess: std::collections::BTreeMap<u32, ProgressBar> = Default::default();
+    let mut lm_seen: std::collections::BTreeMap<u32, u32> = Default::default();
     let mut last = None;
     while let Some(ev) = stream
         .message()
@@ -176,7 +177,20 @@ pub async fn watch(
             });
             bar.set_prefix(format!("g{} {}", ev.guess, ev.method));
             bar.set_position((ev.fraction * 1000.0) as u64);
-            bar.set_message(format!("objective {:.3e}", ev.best));
+            if ev.lm_max_iterations > 0 {
+                let msg = format!(
+                    "iteration {}/{}  objective {:.3e}  lambda {:.2e}",
+                    ev.lm_iteration, ev.lm_max_iterations, ev.best, ev.lm_lambda
+                );
+                // Off a terminal (no bars), each new iteration is a line.
+                let seen = lm_seen.insert(ev.guess, ev.lm_iteration);
+                if !quiet && bars.is_hidden() && seen != Some(ev.lm_iteration) {
+                    eprintln!("guess {:>3} {:<7} {msg}", ev.guess, ev.method);
+                }
+                bar.set_message(msg);
+            } else {
+                bar.set_message(format!("objective {:.3e}", ev.best));
+            }
             if ev.stage_finished {
                 let msg = format!(
                     "guess {:>3} {:<7} objective {:.3e}",

@@ -6,6 +6,7 @@ use std::time::Duration;
 
 use fetalfarm_coordinator::client;
 use fetalfarm_proto::v1 as pb;
+use fetalfarm_shared::job::Method;
 use fetalfarm_tests::*;
 
 /// The scenarios share two cores and time leases: one at a time.
@@ -504,4 +505,112 @@ fn tls_carries_a_whole_job() {
         assert_eq!(st.state, pb::JobState::Done as i32, "{st:?}");
         assert_identical(&want, &farm_results(&mut c, &id).await);
     });
+}
+
+/// A one-guess job whose LM stage has many Jacobians of 64 runs (8 free parameters on the
+/// 9-point stencil): each Jacobian is cut into several tasks.
+fn lm_heavy_job() -> fetalfarm_shared::job::JobSpec {
+    let mut spec = small_job();
+    spec.guesses = 1;
+    spec.free = Some(
+        [
+            "R_BR", "R_PLAC", "C_PLAC", "E_sysL", "R_DV", "K_DV", "C_BR", "E_diaR",
+        ]
+        .iter()
+        .map(|s| s.to_string())
+        .collect(),
+    );
+    spec.psi.budget = 121;
+    spec.lm.max_iterations = 10;
+    spec
+}
+
+#[test]
+fn lm_fanned_out_over_one_or_three_workers_matches_the_library_bit_for_bit() {
+    let _g = serial();
+    let spec = lm_heavy_job();
+    let want = reference(&spec);
+    let lm = want.iter().find(|r| r.method != Method::Psi).unwrap();
+    assert!(lm.iterations >= 4, "{}", lm.termination);
+    for workers in [1, 3] {
+        let dir = tempfile::tempdir().unwrap();
+        // Pieces of at most 20 runs: a Jacobian of 64 runs goes out as 4 tasks of 16.
+        let coord = Coordinator::start(&dir.path().join("f.db"), 0, &["--piece", "20"]);
+        let _ws: Vec<Proc> = (0..workers)
+            .map(|k| worker(&coord.url(), 1, 1, &format!("w{k}")))
+            .collect();
+        runtime().block_on(async {
+            let mut c = connect(&coord.url()).await;
+            let id = client::submit(&mut c, &spec).await.unwrap();
+            let st = client::watch(&mut c, &id, true).await.unwrap();
+            assert_eq!(st.state, pb::JobState::Done as i32, "{st:?}");
+            assert_identical(&want, &farm_results(&mut c, &id).await);
+        });
+        // PSI's 121 runs in 3 blocks, LM's Jacobians in 4 tasks each, its trial steps.
+        let tasks = coord.metric("fetalfarm_tasks_done_total");
+        assert!(
+            tasks >= (4 * lm.iterations) as f64,
+            "{tasks} tasks for {} Jacobians",
+            lm.iterations
+        );
+    }
+}
+
+#[test]
+fn a_coordinator_killed_during_lm_resumes_bit_for_bit_redoing_at_most_one_jacobian() {
+    let _g = serial();
+    let spec = lm_heavy_job();
+    let want = reference(&spec);
+    let dir = tempfile::tempdir().unwrap();
+    let db = dir.path().join("f.db");
+    let port = free_port();
+    let mut coord = Coordinator::start(&db, port, &["--piece", "20"]);
+    let url = coord.url();
+    let mut w = worker(&url, 2, 1, "w");
+    let (id, iteration) = runtime().block_on(async {
+        let mut c = connect(&url).await;
+        let id = client::submit(&mut c, &spec).await.unwrap();
+        // Follow the job's events until LM is a few Jacobians in.
+        let mut events = c
+            .watch(pb::WatchRequest { job_id: id.clone() })
+            .await
+            .unwrap()
+            .into_inner();
+        let mut iteration = 0;
+        while let Some(ev) = events.message().await.unwrap() {
+            if ev.lm_max_iterations > 0 {
+                assert_eq!(ev.lm_max_iterations, 10);
+                assert!(ev.best.is_finite() && ev.lm_lambda >= 0.0, "{ev:?}");
+                iteration = ev.lm_iteration;
+                if iteration >= 3 {
+                    break;
+                }
+            }
+        }
+        (id, iteration)
+    });
+    assert!(
+        iteration >= 3,
+        "watch showed LM up to iteration {iteration}"
+    );
+    // The worker first, so that the runs the coordinator counted are all the runs done.
+    w.kill();
+    let before = coord.metric("fetalfarm_evaluations_total");
+    coord.proc.kill();
+    coord = Coordinator::start(&db, port, &["--piece", "20"]);
+    let _w = worker(&coord.url(), 2, 1, "w2");
+    runtime().block_on(async {
+        let mut c = connect(&coord.url()).await;
+        let st = wait_for(&mut c, &id, Duration::from_secs(180), is_final).await;
+        assert_eq!(st.state, pb::JobState::Done as i32, "{st:?}");
+        assert_identical(&want, &farm_results(&mut c, &id).await);
+    });
+    let after = coord.metric("fetalfarm_evaluations_total");
+    let needed = want.iter().map(|r| r.evaluations).max().unwrap() as f64;
+    let redone = before + after - needed;
+    // 8 free parameters × 8 stencil runs: one Jacobian.
+    assert!(
+        (0.0..=64.0).contains(&redone),
+        "{before} + {after} runs for {needed}: {redone} redone"
+    );
 }

@@ -20,21 +20,74 @@ use tonic::codegen::InterceptedService;
 use tonic::service::Interceptor;
 use tonic::transport::{Channel, ClientTlsConfig, Endpoint};
 
-/// Objective values of the parameter vectors `params` (72 values each).
-pub fn execute_eval(ctx: &TaskContext, params: &[f64], threads: usize) -> Result<Vec<f64>, String> {
+/// The parameter vectors of a task (72 values each).
+fn parameter_sets(params: &[f64]) -> Result<Vec<ParameterSet>, String> {
     if params.is_empty() || !params.len().is_multiple_of(NUM_PARAMS) {
         return Err(format!(
-            "{} values is not a whole number of 72-parameter vectors",
+            "{} values is not a whole number of {NUM_PARAMS}-parameter vectors",
             params.len()
         ));
     }
-    let sets: Vec<ParameterSet> = params
+    params
         .chunks(NUM_PARAMS)
         .map(ParameterSet::from_slice)
         .collect::<Result<_, _>>()
-        .map_err(|e| e.to_string())?;
+        .map_err(|e| e.to_string())
+}
+
+/// Objective values of the parameter vectors `params` (72 values each).
+pub fn execute_eval(ctx: &TaskContext, params: &[f64], threads: usize) -> Result<Vec<f64>, String> {
+    let sets = parameter_sets(params)?;
     let ev = LocalEvaluator::new(Arc::new(ctx.objective.clone()), ctx.sim, threads);
     Ok(ev.objectives(&sets))
+}
+
+/// Residual vectors of the parameter vectors `params`, concatenated; NaN throughout for a
+/// run that diverged.
+pub fn execute_residuals(
+    ctx: &TaskContext,
+    params: &[f64],
+    threads: usize,
+) -> Result<Vec<f64>, String> {
+    let sets = parameter_sets(params)?;
+    let m = ctx.objective.residual_count();
+    let ev = LocalEvaluator::new(Arc::new(ctx.objective.clone()), ctx.sim, threads);
+    let mut out = Vec::with_capacity(sets.len() * m);
+    for r in ev.residuals(&sets) {
+        match r {
+            Some(r) => out.extend_from_slice(&r),
+            None => out.extend(std::iter::repeat_n(f64::NAN, m)),
+        }
+    }
+    Ok(out)
+}
+
+/// The residuals at `point`, then the exact Jacobian's columns of the parameters `free`;
+/// empty when the run diverged.
+pub fn execute_jacobian(
+    ctx: &TaskContext,
+    point: &[f64],
+    free: &[u32],
+    threads: usize,
+) -> Result<Vec<f64>, String> {
+    let point = ParameterSet::from_slice(point).map_err(|e| e.to_string())?;
+    if let Some(&i) = free.iter().find(|&&i| i as usize >= NUM_PARAMS) {
+        return Err(format!(
+            "free: parameter index {i} is not below {NUM_PARAMS}"
+        ));
+    }
+    let free: Vec<usize> = free.iter().map(|&i| i as usize).collect();
+    let ev = LocalEvaluator::new(Arc::new(ctx.objective.clone()), ctx.sim, threads);
+    Ok(match ev.jacobian(&point, &free) {
+        Some(j) => {
+            let mut out = j.residuals;
+            for c in j.columns {
+                out.extend(c);
+            }
+            out
+        }
+        None => Vec::new(),
+    })
 }
 
 /// Runs a per-guess stage.
@@ -517,6 +570,18 @@ async fn run_task(
     let task = task.clone();
     tokio::task::spawn_blocking(move || match kind {
         pb::TaskKind::Eval => execute_eval(&ctx, &task.params, threads)
+            .map(|values| pb::TaskOutput {
+                values,
+                result_cbor: vec![],
+            })
+            .map_err(|m| fail(pb::FailureKind::InvalidInput, m)),
+        pb::TaskKind::Residuals => execute_residuals(&ctx, &task.params, threads)
+            .map(|values| pb::TaskOutput {
+                values,
+                result_cbor: vec![],
+            })
+            .map_err(|m| fail(pb::FailureKind::InvalidInput, m)),
+        pb::TaskKind::Jacobian => execute_jacobian(&ctx, &task.params, &task.free, threads)
             .map(|values| pb::TaskOutput {
                 values,
                 result_cbor: vec![],

@@ -1,15 +1,17 @@
-//! Job drivers: one async task per job turns its method into tasks. PSI runs here, as the
-//! ask/tell machine it is: each block is cut into evaluation tasks, their values told back,
-//! the state stored; the LM stage of a guess is one task. All guesses of a job advance at
-//! once, so that every worker has work.
+//! Job drivers: one async task per job turns its method into tasks. Each guess runs its
+//! `methods::driver::GuessDriver` here: a PSI block, LM's Jacobian runs and trial steps are
+//! cut into tasks, their values told back, the state stored; the EnKF stage of a guess is
+//! one task. All guesses of a job advance at once, so that every worker has work.
 
 use std::collections::HashMap;
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
+use fetalfarm_shared::fit::jacobian::{CHUNK, Jacobian};
 use fetalfarm_shared::job::{Job, JobLimits, JobSpec, Method};
-use fetalfarm_shared::methods::psi::Psi;
-use fetalfarm_shared::methods::study::{GuessTask, RunResult, psi_result};
+use fetalfarm_shared::methods::driver::{GuessDriver, Reply, Request, Step};
+use fetalfarm_shared::methods::lm::{LmAnswer, LmAsk};
+use fetalfarm_shared::methods::study::{GuessTask, Progress, RunResult};
 use fetalfarm_shared::report::study::{Study, guess_pi_spread};
 use fetalfarm_shared::{NUM_PARAMS, farm_context};
 use sha2::{Digest, Sha256};
@@ -64,6 +66,18 @@ pub struct Event {
     pub stage_finished: bool,
     /// The job reached a final state.
     pub job_finished: bool,
+    /// An LM stage's progress.
+    pub lm: Option<LmEvent>,
+}
+
+/// Where an LM stage is.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct LmEvent {
+    /// Jacobians so far, and the budget.
+    pub iteration: u32,
+    pub max_iterations: u32,
+    /// The damping λ.
+    pub lambda: f64,
 }
 
 /// The coordinator's state: store, scheduler, running drivers.
@@ -310,6 +324,7 @@ impl Farm {
                 best: f64::NAN,
                 stage_finished: false,
                 job_finished: true,
+                lm: None,
             });
         });
     }
@@ -417,81 +432,220 @@ impl Farm {
         }
     }
 
+    /// Runs the driver of guess `g` (`methods::driver`) to the end: its batches go out as
+    /// tasks, its state is stored after every tell, before the next batch goes out, so that
+    /// a restart resumes where the last tell left it (at most the batch in flight, a PSI
+    /// block's missing pieces or one LM Jacobian, is redone).
     async fn drive_guess(
         self: &Arc<Self>,
         id: &str,
-        job: &Job,
+        job: &Arc<Job>,
         g: u32,
         hash: &str,
     ) -> Result<(), DriveError> {
-        let result_of = |m: Method| {
-            let id = id.to_string();
-            move |s: &Store| s.result(&id, g, m)
-        };
         let final_stage = *job.method.stages().last().expect("a stage");
-        if self.read(result_of(final_stage)).await?.is_some() {
+        let done = {
+            let id = id.to_string();
+            self.read(move |s| s.result(&id, g, final_stage)).await?
+        };
+        if done.is_some() {
             return Ok(());
         }
-        let t0 = Instant::now();
-        let first_stage = job.method.stages()[0];
-        let first = match self.read(result_of(first_stage)).await? {
-            Some(r) => r,
-            None if first_stage == Method::Enkf => {
-                let (r, ack) = self
-                    .run_guess_task(id, hash, GuessTask::enkf(job, g))
-                    .await?;
-                self.finish_stage(id, &r).await;
-                ack.stored();
-                r
-            }
-            None => {
-                let stored = {
-                    let id = id.to_string();
-                    self.read(move |s| s.psi(&id, g)).await?
-                };
-                let mut psi = stored.unwrap_or_else(|| {
-                    Psi::new(job.psi, &job.starts[g as usize], &job.bounds, job.seed, g)
-                });
-                loop {
-                    // Sampling a block (IHS) and telling it are CPU work: off the async
-                    // threads, so RPCs are never kept waiting behind them.
-                    let (p, block) = tokio::task::spawn_blocking(move || {
-                        let b = psi.ask();
-                        (psi, b)
-                    })
-                    .await
-                    .map_err(|e| DriveError::Transient(format!("PSI panicked: {e}")))?;
-                    psi = p;
-                    let Some(block) = block else { break };
-                    let key = psi.evaluations() as u32;
-                    let values = self.evaluate_block(id, g, key, &block, hash).await?;
-                    psi.tell(&values);
-                    self.write("PSI state", {
-                        let (id, psi) = (id.to_string(), psi.clone());
-                        move |s| s.save_psi(&id, g, &psi)
-                    })
-                    .await;
-                    let _ = self.events.send(Event {
-                        job_id: id.to_string(),
-                        guess: g,
-                        method: Method::Psi,
-                        fraction: psi.progress(),
-                        best: psi.best().1,
-                        stage_finished: false,
-                        job_finished: false,
-                    });
-                }
-                let r = psi_result(job, g, &psi, t0.elapsed().as_secs_f64());
-                self.finish_stage(id, &r).await;
-                r
-            }
+        let stored = {
+            let id = id.to_string();
+            self.read(move |s| Ok((s.driver(&id, g)?, s.psi(&id, g)?)))
+                .await?
         };
-        if let Some(task) = GuessTask::after(job, &first) {
-            let (r, ack) = self.run_guess_task(id, hash, task).await?;
-            self.finish_stage(id, &r).await;
-            ack.stored();
+        let mut driver = match stored {
+            (Some(d), _) => d,
+            (None, Some(psi)) => GuessDriver::from_psi(job, g, psi),
+            (None, None) => GuessDriver::new(job, g),
+        };
+        loop {
+            let t0 = Instant::now();
+            let mut stage_ack = None;
+            // Asking (PSI samples its block by IHS) and telling (LM factorises its
+            // Jacobian) are CPU work: off the async threads, so RPCs never wait behind them.
+            let (d, step) = {
+                let job = job.clone();
+                tokio::task::spawn_blocking(move || {
+                    let s = driver.next(&job);
+                    (driver, s)
+                })
+                .await
+                .map_err(|e| DriveError::Transient(format!("guess driver panicked: {e}")))?
+            };
+            driver = d;
+            let stage = driver.stage().unwrap_or(final_stage);
+            let reply = match step {
+                Step::Done => return Ok(()),
+                Step::Evaluate(Request::Objectives(block)) => {
+                    let key = driver.psi().map_or(0, |p| p.evaluations()) as u32;
+                    Reply::Objectives(self.evaluate_block(id, g, key, &block, hash).await?)
+                }
+                Step::Evaluate(Request::Lm(ask)) => {
+                    Reply::Lm(self.evaluate_lm(id, g, stage, &ask, hash, job).await?)
+                }
+                Step::RunStage(task) => {
+                    let (r, ack) = self.run_guess_task(id, hash, *task).await?;
+                    // Acknowledged once its result is stored (below).
+                    stage_ack = Some(ack);
+                    Reply::Stage(Box::new(r))
+                }
+            };
+            let seconds = t0.elapsed().as_secs_f64();
+            let (d, finished) = {
+                let job = job.clone();
+                tokio::task::spawn_blocking(move || {
+                    let f = driver.tell(&job, reply, seconds);
+                    (driver, f)
+                })
+                .await
+                .map_err(|e| DriveError::Transient(format!("guess driver panicked: {e}")))?
+            };
+            driver = d;
+            if let Some(r) = &finished {
+                // A stage's result is stored before anything after it is asked.
+                self.finish_stage(id, r).await;
+            }
+            // Stored before the next batch goes out (a store write is a few milliseconds, a
+            // batch far longer).
+            self.write("driver state", {
+                let (id, d) = (id.to_string(), driver.clone());
+                move |s| s.save_driver(&id, g, &d)
+            })
+            .await;
+            if let Some(ack) = stage_ack {
+                ack.stored();
+            }
+            if finished.is_none() {
+                self.report_progress(id, &driver);
+            }
         }
-        Ok(())
+    }
+
+    /// A progress event of the stage in flight: PSI after every block, LM at every tell
+    /// (its iteration, best objective and λ).
+    fn report_progress(&self, id: &str, driver: &GuessDriver) {
+        let (method, fraction, best, lm) = match driver.progress() {
+            Some(Progress::Psi { fraction, best, .. }) => (Method::Psi, fraction, best, None),
+            Some(Progress::Lm {
+                iteration,
+                max_iterations,
+                best,
+                ..
+            }) => (
+                driver.stage().unwrap_or(Method::PsiLm),
+                iteration as f64 / max_iterations.max(1) as f64,
+                best,
+                Some(LmEvent {
+                    iteration: iteration as u32,
+                    max_iterations: max_iterations as u32,
+                    lambda: driver.lm().map_or(f64::NAN, |lm| lm.lambda()),
+                }),
+            ),
+            _ => return,
+        };
+        let _ = self.events.send(Event {
+            job_id: id.to_string(),
+            guess: driver.guess(),
+            method,
+            fraction,
+            best,
+            stage_finished: false,
+            job_finished: false,
+            lm,
+        });
+    }
+
+    /// The answer to an LM ask: its runs cut into tasks of at most `piece` runs, of equal
+    /// size, so that every worker gets an equal share (the exact Jacobian: a dual pass of
+    /// [`CHUNK`] columns per task), all out at once. The answers are not stored piece by
+    /// piece (a restart redoes the ask), so each is acknowledged at once.
+    async fn evaluate_lm(
+        &self,
+        id: &str,
+        g: u32,
+        stage: Method,
+        ask: &LmAsk,
+        hash: &str,
+        job: &Job,
+    ) -> Result<LmAnswer, DriveError> {
+        let m = job.objective.residual_count();
+        let err = |e| task_error(e, g, stage);
+        let wrong = |what: &str| DriveError::Transient(format!("a worker returned {what}"));
+        match ask {
+            LmAsk::Residuals(points) => {
+                let pieces = points.len().div_ceil(self.config.piece.max(1));
+                let per = points.len().div_ceil(pieces.max(1)).max(1);
+                let waits: Vec<_> = points
+                    .chunks(per)
+                    .map(|chunk| {
+                        let mut params = Vec::with_capacity(chunk.len() * NUM_PARAMS);
+                        for ps in chunk {
+                            params.extend_from_slice(ps.values());
+                        }
+                        let rx = self.scheduler.submit(
+                            id,
+                            TaskSpec::Residuals {
+                                context: hash.to_string(),
+                                params,
+                                residuals: m,
+                            },
+                        );
+                        (chunk.len(), rx)
+                    })
+                    .collect();
+                let mut out = Vec::with_capacity(points.len());
+                for (n, rx) in waits {
+                    let out_of = rx.await.map_err(|_| DriveError::Stopped)?.map_err(err)?;
+                    match out_of {
+                        (TaskOutput::Eval(v), _ack) if v.len() == n * m => out.extend(
+                            v.chunks(m.max(1))
+                                .map(|r| (!r.iter().any(|x| x.is_nan())).then(|| r.to_vec())),
+                        ),
+                        _ => return Err(wrong("the wrong number of residuals")),
+                    }
+                }
+                Ok(LmAnswer::Residuals(out))
+            }
+            LmAsk::Jacobian { point, free } => {
+                let waits: Vec<_> = free
+                    .chunks(CHUNK)
+                    .map(|chunk| {
+                        let rx = self.scheduler.submit(
+                            id,
+                            TaskSpec::Jacobian {
+                                context: hash.to_string(),
+                                point: point.values().to_vec(),
+                                free: chunk.iter().map(|&i| i as u32).collect(),
+                                residuals: m,
+                            },
+                        );
+                        (chunk.len(), rx)
+                    })
+                    .collect();
+                let mut residuals = Vec::new();
+                let mut columns = Vec::with_capacity(free.len());
+                let mut diverged = false;
+                for (n, rx) in waits {
+                    let out_of = rx.await.map_err(|_| DriveError::Stopped)?.map_err(err)?;
+                    match out_of {
+                        (TaskOutput::Eval(v), _ack) if v.is_empty() => diverged = true,
+                        (TaskOutput::Eval(v), _ack) if v.len() == (n + 1) * m => {
+                            residuals = v[..m].to_vec();
+                            columns.extend(v[m..].chunks(m.max(1)).map(<[f64]>::to_vec));
+                        }
+                        _ => return Err(wrong("a Jacobian of the wrong size")),
+                    }
+                }
+                Ok(LmAnswer::Jacobian((!diverged).then(|| Jacobian {
+                    residuals,
+                    free: free.clone(),
+                    columns,
+                })))
+            }
+        }
     }
 
     /// A per-guess stage as one task.
@@ -541,6 +695,7 @@ impl Farm {
             best: r.objective,
             stage_finished: true,
             job_finished: false,
+            lm: None,
         });
     }
 

@@ -59,13 +59,32 @@ pub enum TaskSpec {
         guess: u32,
         stage: Method,
     },
+    /// Residual vectors (`residuals` values each) of parameter vectors (72 values each,
+    /// concatenated).
+    Residuals {
+        context: String,
+        params: Vec<f64>,
+        residuals: usize,
+    },
+    /// Columns `free` of the exact Jacobian at `point` (one dual pass), of `residuals` rows.
+    Jacobian {
+        context: String,
+        point: Vec<f64>,
+        free: Vec<u32>,
+        residuals: usize,
+    },
 }
+
+/// Kinds of task, for their duration statistics.
+const TASK_KINDS: usize = 4;
 
 impl TaskSpec {
     fn kind(&self) -> usize {
         match self {
             Self::Eval { .. } => 0,
             Self::Guess { .. } => 1,
+            Self::Residuals { .. } => 2,
+            Self::Jacobian { .. } => 3,
         }
     }
 
@@ -110,7 +129,37 @@ impl TaskSpec {
                 }
                 Ok(())
             }
-            (Self::Eval { .. }, TaskOutput::Guess(_)) => Err("a stage result for values".into()),
+            (
+                Self::Residuals {
+                    params, residuals, ..
+                },
+                TaskOutput::Eval(values),
+            ) => {
+                let want = params.len() / NUM_PARAMS * residuals;
+                if values.len() != want {
+                    return Err(format!("{} residuals, not {want}", values.len()));
+                }
+                // NaN marks a diverged run; an infinite residual is no answer.
+                if let Some(v) = values.iter().find(|v| v.is_infinite()) {
+                    return Err(format!("a residual is {v}"));
+                }
+                Ok(())
+            }
+            (Self::Jacobian { free, .. }, TaskOutput::Eval(values)) => {
+                // Empty: the run diverged; else the residuals and one column per parameter.
+                if !values.is_empty() && !values.len().is_multiple_of(free.len() + 1) {
+                    return Err(format!(
+                        "{} values for {} columns",
+                        values.len(),
+                        free.len()
+                    ));
+                }
+                if let Some(v) = values.iter().find(|v| !v.is_finite()) {
+                    return Err(format!("a Jacobian value is {v}"));
+                }
+                Ok(())
+            }
+            (_, TaskOutput::Guess(_)) => Err("a stage result for values".into()),
             (Self::Guess { .. }, TaskOutput::Eval(_)) => Err("values for a stage".into()),
         }
     }
@@ -255,7 +304,7 @@ struct Inner {
     /// Attempts the workers must stop, per worker.
     cancels: HashMap<String, HashSet<(String, u32)>>,
     /// Recent run times per task kind, s.
-    durations: [VecDeque<f64>; 2],
+    durations: [VecDeque<f64>; TASK_KINDS],
     no_workers_since: Option<Instant>,
     /// Whether the no-worker warning was given for the current gap.
     warned_no_workers: bool,
@@ -300,7 +349,7 @@ impl Scheduler {
                 queue: VecDeque::new(),
                 workers: HashMap::new(),
                 cancels: HashMap::new(),
-                durations: [VecDeque::new(), VecDeque::new()],
+                durations: Default::default(),
                 no_workers_since: None,
                 warned_no_workers: false,
                 closed_jobs: HashSet::new(),
@@ -562,7 +611,9 @@ impl Scheduler {
                 let elapsed = run.started.elapsed().as_secs_f64();
                 let kind = e.spec.kind();
                 let evaluations = match (&*e.spec, &output) {
-                    (TaskSpec::Eval { params, .. }, _) => (params.len() / 72) as u64,
+                    (TaskSpec::Eval { params, .. }, _)
+                    | (TaskSpec::Residuals { params, .. }, _) => (params.len() / NUM_PARAMS) as u64,
+                    (TaskSpec::Jacobian { .. }, _) => 1,
                     (_, TaskOutput::Guess(r)) => r.evaluations,
                     _ => 0,
                 };

@@ -118,6 +118,24 @@ impl WorkerService for Workers {
                         out.objective_hash = context.clone();
                         out.guess_json = task_json.clone();
                     }
+                    TaskSpec::Residuals {
+                        context, params, ..
+                    } => {
+                        out.kind = pb::TaskKind::Residuals as i32;
+                        out.objective_hash = context.clone();
+                        out.params = params.clone();
+                    }
+                    TaskSpec::Jacobian {
+                        context,
+                        point,
+                        free,
+                        ..
+                    } => {
+                        out.kind = pb::TaskKind::Jacobian as i32;
+                        out.objective_hash = context.clone();
+                        out.params = point.clone();
+                        out.free = free.clone();
+                    }
                 }
                 out
             })
@@ -334,6 +352,9 @@ impl ClientService for Clients {
                         fraction: ev.fraction,
                         best: ev.best,
                         stage_finished: ev.stage_finished,
+                        lm_iteration: ev.lm.map_or(0, |l| l.iteration),
+                        lm_max_iterations: ev.lm.map_or(0, |l| l.max_iterations),
+                        lm_lambda: ev.lm.map_or(0.0, |l| l.lambda),
                     },
                     None => pb::JobEvent {
                         status: Some(status),

@@ -1,7 +1,8 @@
 //! The durable job store: SQLite (bundled), WAL journal, one file.
 //!
-//! What is kept: accepted jobs (spec and resolved job), the PSI state of every guess after
-//! each block, the finished pieces of the block in flight, every finished stage result, and
+//! What is kept: accepted jobs (spec and resolved job), the driver state of every guess
+//! (`methods::driver`: PSI or LM mid-stage) after each batch, the finished pieces of the
+//! PSI block in flight, every finished stage result, and
 //! content-addressed blobs (objectives). Tasks and leases are not stored: they are derived
 //! from this state, so a restarted coordinator re-creates exactly the work still missing.
 //! Every write is committed before the RPC that caused it is answered.
@@ -17,6 +18,7 @@ use rusqlite::{Connection, OptionalExtension, params};
 
 use fetalfarm_shared::codec;
 use fetalfarm_shared::job::{Job, Method};
+use fetalfarm_shared::methods::driver::GuessDriver;
 use fetalfarm_shared::methods::psi::Psi;
 use fetalfarm_shared::methods::study::RunResult;
 
@@ -134,6 +136,9 @@ impl Store {
                  seconds REAL NOT NULL DEFAULT 0);
              CREATE TABLE IF NOT EXISTS psi (
                  job TEXT NOT NULL, guess INTEGER NOT NULL, state TEXT NOT NULL,
+                 PRIMARY KEY (job, guess));
+             CREATE TABLE IF NOT EXISTS drivers (
+                 job TEXT NOT NULL, guess INTEGER NOT NULL, state BLOB NOT NULL,
                  PRIMARY KEY (job, guess));
              CREATE TABLE IF NOT EXISTS pieces (
                  job TEXT NOT NULL, guess INTEGER NOT NULL, iteration INTEGER NOT NULL,
@@ -283,7 +288,12 @@ impl Store {
         tx.commit()
     }
 
+    /// The PSI state of a guess in its PSI stage: its driver's, or a PSI row stored by an
+    /// earlier version.
     pub fn psi(&self, job: &str, guess: u32) -> Res<Option<Psi>> {
+        if let Some(d) = self.driver(job, guess)? {
+            return Ok(d.psi().cloned());
+        }
         self.conn()
             .query_row(
                 "SELECT state FROM psi WHERE job = ?1 AND guess = ?2",
@@ -293,6 +303,40 @@ impl Store {
                         r.get_ref(0)?,
                         0,
                         &format!("PSI state of job {job} guess {guess}"),
+                    )
+                },
+            )
+            .optional()
+    }
+
+    /// Stores the state of a guess's driver (after a tell), and forgets the pieces of the
+    /// batch it answered.
+    pub fn save_driver(&self, job: &str, guess: u32, driver: &GuessDriver) -> Res<()> {
+        let c = self.conn();
+        let tx = c.unchecked_transaction()?;
+        tx.execute(
+            "INSERT OR REPLACE INTO drivers (job, guess, state) VALUES (?1, ?2, ?3)",
+            params![job, guess, codec::to_bytes(driver)],
+        )?;
+        tx.execute(
+            "DELETE FROM pieces WHERE job = ?1 AND guess = ?2",
+            params![job, guess],
+        )?;
+        tx.commit()
+    }
+
+    /// The stored driver of a guess. A row that does not parse is an error, not a miss:
+    /// starting the guess over would hide it.
+    pub fn driver(&self, job: &str, guess: u32) -> Res<Option<GuessDriver>> {
+        self.conn()
+            .query_row(
+                "SELECT state FROM drivers WHERE job = ?1 AND guess = ?2",
+                params![job, guess],
+                |r| {
+                    decode(
+                        r.get_ref(0)?,
+                        0,
+                        &format!("driver state of job {job} guess {guess}"),
                     )
                 },
             )

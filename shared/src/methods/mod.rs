@@ -2,6 +2,7 @@
 //! seeded random streams, and the studies that run them guess by guess.
 
 pub mod design;
+pub mod driver;
 pub mod enkf;
 pub mod lm;
 pub mod posterior;

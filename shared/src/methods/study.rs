@@ -80,8 +80,9 @@ pub fn psi_result(job: &Job, g: u32, psi: &Psi, seconds: f64) -> RunResult {
     }
 }
 
-/// A per-guess stage that runs as one piece (the EnKF, or LM from the previous stage's
-/// estimate): everything it needs besides the objective.
+/// A per-guess stage that runs as one piece on one evaluator (the EnKF; LM from the
+/// previous stage's estimate too, though the drivers run LM ask by ask): everything it needs
+/// besides the objective.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct GuessTask {
     pub stage: Method,
@@ -129,16 +130,6 @@ impl GuessTask {
     /// The EnKF stage of guess `g`.
     pub fn enkf(job: &Job, g: u32) -> Self {
         Self::new(job, Method::Enkf, g, job.starts[g as usize], None)
-    }
-
-    /// The stage after `prev`, if the job's method has one (LM after PSI or the EnKF).
-    pub fn after(job: &Job, prev: &RunResult) -> Option<Self> {
-        let next = match (prev.method, job.method) {
-            (Method::Psi, Method::PsiLm) => Method::PsiLm,
-            (Method::Enkf, Method::EnkfLm) => Method::EnkfLm,
-            _ => return None,
-        };
-        Some(Self::new(job, next, prev.guess, prev.estimate, Some(prev)))
     }
 
     /// Runs the stage. `cancel`, when set, stops it early (the result is then not used).
@@ -213,39 +204,15 @@ impl GuessTask {
     }
 }
 
-/// Runs guess `g` of `job` through its method on one evaluator; returns a result per stage.
+/// Runs guess `g` of `job` through its method on one evaluator; returns a result per stage
+/// (the stages are those of [`crate::methods::driver::GuessDriver`]).
 pub fn run_guess(
     job: &Job,
     g: u32,
     evaluator: &dyn Evaluator,
     progress: &(dyn Fn(Progress) + Sync),
 ) -> Vec<RunResult> {
-    let first = if matches!(job.method, Method::Enkf | Method::EnkfLm) {
-        GuessTask::enkf(job, g).run(evaluator, progress, None)
-    } else {
-        let start = job.starts[g as usize];
-        let t0 = Instant::now();
-        let mut psi = Psi::new(job.psi, &start, &job.bounds, job.seed, g);
-        while let Some(block) = psi.ask() {
-            let values = evaluator.objectives(&block);
-            psi.tell(&values);
-            progress(Progress::Psi {
-                guess: g,
-                evaluations: psi.evaluations(),
-                fraction: psi.progress(),
-                best: psi.best().1,
-            });
-        }
-        psi_result(job, g, &psi, t0.elapsed().as_secs_f64())
-    };
-    progress(Progress::Finished(Box::new(first.clone())));
-    let mut out = vec![first];
-    if let Some(task) = GuessTask::after(job, &out[0]) {
-        let r = task.run(evaluator, progress, None);
-        progress(Progress::Finished(Box::new(r.clone())));
-        out.push(r);
-    }
-    out
+    crate::methods::driver::run_local(job, g, evaluator, progress)
 }
 
 /// Runs every guess of `job`, one after the other (each uses all of the evaluator's

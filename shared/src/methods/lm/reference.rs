@@ -1,120 +1,16 @@
-//! Levenberg–Marquardt local search (the paper's §2.4.2) with the `levenberg-marquardt`
-//! crate (a port of MINPACK's `lmder`), in log-parameters held inside the bounds.
-//!
-//! The Jacobian is exact (forward-mode dual numbers through the model kernel,
-//! `fit::jacobian`: ⌈n/8⌉ dual passes for n free parameters), or the paper's smoothed 9-point
-//! central stencil (the default): for each parameter the
-//! residuals at offsets −4h…+4h (8 extra runs), smoothed across the offsets by a Gaussian
-//! kernel (¼, ½, ¼), the extreme points dropped, and the slope taken by least squares from
-//! the remaining seven; or plain central differences (2 runs per parameter). All the runs of
-//! one Jacobian (576 for the stencil) go to the evaluator as one batch. A trial point whose
-//! run diverges gets a residual vector far above any real one, so LM rejects the step and
-//! shrinks its trust region: a diverged run is never a crash.
+//! The LM search as it was written on the `levenberg-marquardt` crate: the reference the
+//! ask/tell machine is tested against, bit for bit.
 
 use std::cell::{Cell, RefCell};
 
 use levenberg_marquardt::{LeastSquaresProblem, LevenbergMarquardt};
 use nalgebra::{DMatrix, DVector, Dyn, Owned};
-use serde::{Deserialize, Serialize};
 
+use super::{JacobianScheme, LmConfig, LmOutcome, LmProgress, smoothed_slope};
 use crate::fit::bounds::{Bounds, from_log, to_log};
 use crate::fit::evaluator::Evaluator;
 use crate::fit::objective::sum_of_squares;
 use crate::{NUM_PARAMS, ParameterSet};
-
-/// How the Jacobian is estimated.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
-#[serde(rename_all = "lowercase")]
-pub enum JacobianScheme {
-    /// The paper's smoothed 9-point stencil (8 runs per parameter).
-    #[default]
-    Stencil9,
-    /// Exact, by dual numbers (the derivative of the discrete scheme; one pass per 8
-    /// parameters). Not the default yet: see docs/RESULTS.md, "Exact Jacobians".
-    Exact,
-    /// Central differences (2 runs per parameter).
-    Central,
-}
-
-/// Settings of an LM search.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-#[serde(default, deny_unknown_fields)]
-pub struct LmConfig {
-    pub jacobian: JacobianScheme,
-    /// Stencil step h in log-parameter units (1e-3: 0.1%); unused by `exact`.
-    pub step: f64,
-    /// Jacobians at most (each is one LM iteration).
-    pub max_iterations: usize,
-    /// MINPACK's tolerances.
-    pub ftol: f64,
-    pub xtol: f64,
-    pub gtol: f64,
-    /// MINPACK's column scaling of the trust region. Off by default: with it, parameters the
-    /// tracings hardly see take huge steps and drift to the bounds.
-    pub scale_diag: bool,
-    /// MINPACK's `factor`: the first trust region is this times the norm of the start
-    /// (log-parameters). Small, so the first steps cannot throw parameters to the bounds.
-    pub stepbound: f64,
-}
-
-impl Default for LmConfig {
-    fn default() -> Self {
-        Self {
-            jacobian: JacobianScheme::Stencil9,
-            step: 1e-3,
-            max_iterations: 50,
-            ftol: 1e-12,
-            xtol: 1e-10,
-            gtol: 1e-12,
-            scale_diag: false,
-            stepbound: 0.01,
-        }
-    }
-}
-
-impl LmConfig {
-    pub fn check(&self) -> Result<(), (&'static str, String)> {
-        if !(self.step > 0.0 && self.step < 0.1) {
-            return Err(("lm.step", "must be in (0, 0.1)".into()));
-        }
-        if !(self.stepbound > 0.0 && self.stepbound.is_finite()) {
-            return Err(("lm.stepbound", "must be positive".into()));
-        }
-        if self.max_iterations == 0 {
-            return Err(("lm.max_iterations", "must be at least 1".into()));
-        }
-        for (f, v) in [
-            ("lm.ftol", self.ftol),
-            ("lm.xtol", self.xtol),
-            ("lm.gtol", self.gtol),
-        ] {
-            if !(v >= 0.0 && v.is_finite()) {
-                return Err((f, "must be a finite number ≥ 0".into()));
-            }
-        }
-        Ok(())
-    }
-}
-
-/// What an LM search ended with.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct LmOutcome {
-    /// The best point seen.
-    pub estimate: ParameterSet,
-    /// Its sum of squared residuals.
-    pub objective: f64,
-    /// Forward runs.
-    pub evaluations: usize,
-    /// Jacobians computed.
-    pub iterations: usize,
-    /// Why MINPACK stopped.
-    pub termination: String,
-    /// Best objective after each Jacobian.
-    pub trace: Vec<f64>,
-}
-
-/// Progress of an LM search: iteration, best objective so far.
-pub type LmProgress<'a> = &'a (dyn Fn(usize, f64) + Sync);
 
 /// Residual penalty for a diverged trial point (the normalised residuals of a real run are
 /// of order 1 at worst).
@@ -282,20 +178,8 @@ impl LeastSquaresProblem<f64, Dyn, Dyn> for Problem<'_> {
     }
 }
 
-/// The slope of nine equally spaced values f(−4h)…f(4h): Gaussian smoothing (¼, ½, ¼) at
-/// the seven inner points, then the least-squares slope through them. Exact for lines.
-pub fn smoothed_slope(f: &[f64; 9], h: f64) -> f64 {
-    let mut num = 0.0;
-    for k in -3i32..=3 {
-        let c = (k + 4) as usize;
-        let s = 0.25 * f[c - 1] + 0.5 * f[c] + 0.25 * f[c + 1];
-        num += k as f64 * s;
-    }
-    num / (28.0 * h) // Σ k² over −3…3 = 28
-}
-
 /// Minimises the evaluator's objective from `start` by LM.
-pub fn fit(
+pub fn fit_with_crate(
     evaluator: &dyn Evaluator,
     start: &ParameterSet,
     bounds: &Bounds,
@@ -353,19 +237,5 @@ pub fn fit(
         iterations: problem.iterations.get(),
         termination,
         trace,
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn smoothed_slope_is_exact_for_lines_and_smooths_noise() {
-        let f: [f64; 9] = std::array::from_fn(|k| 2.0 + 3.0 * (k as f64 - 4.0) * 0.1);
-        assert!((smoothed_slope(&f, 0.1) - 3.0).abs() < 1e-12);
-        // A quadratic adds no slope (symmetric weights).
-        let q: [f64; 9] = std::array::from_fn(|k| ((k as f64 - 4.0) * 0.1).powi(2));
-        assert!(smoothed_slope(&q, 0.1).abs() < 1e-12);
     }
 }
