@@ -47,7 +47,7 @@ run() {
     t0=$(date +%s.%N)
     id=$("$bin/fetalfarm" submit --coordinator "$url" --job "$tmp/job.toml" --wait 2>"$tmp/$2.submit.log")
     t1=$(date +%s.%N)
-    "$bin/fetalfarm" results --coordinator "$url" "$id" --out "$tmp/$2" 2>/dev/null
+    "$bin/fetalfarm" results --coordinator "$url" "$id" --out "$tmp/$2" >/dev/null 2>&1
     for p in $ws $coord; do kill "$p" 2>/dev/null || true; wait "$p" 2>/dev/null || true; done
     python3 -c "print(f'{$t1 - $t0:.2f}')"
 }
