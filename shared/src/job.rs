@@ -240,19 +240,19 @@ impl JobLimits {
         enkf: &crate::methods::enkf::EnkfConfig,
         free: usize,
     ) -> Result<(), JobError> {
-        let over = |field: &str, got: String, cap: String| {
-            bad::<()>(field, format!("{got} is beyond this farm's cap of {cap}"))
+        // (field, value, this farm's cap), refused at the first one beyond its cap.
+        let check = |caps: &[(&str, u64, u64)]| {
+            for &(field, got, cap) in caps {
+                if got > cap {
+                    return bad::<()>(field, format!("{got} is beyond this farm's cap of {cap}"));
+                }
+            }
+            Ok(())
         };
-        if guesses > self.max_guesses {
-            return over("guesses", guesses.to_string(), self.max_guesses.to_string());
-        }
-        if sim.cycles > self.max_cycles {
-            return over(
-                "cycles",
-                sim.cycles.to_string(),
-                self.max_cycles.to_string(),
-            );
-        }
+        check(&[
+            ("guesses", guesses as u64, self.max_guesses as u64),
+            ("cycles", sim.cycles as u64, self.max_cycles as u64),
+        ])?;
         if sim.dt.is_nan() || sim.dt < self.min_dt {
             return bad(
                 "dt",
@@ -266,50 +266,36 @@ impl JobLimits {
         let uses_lm = method.is_none_or(|m| matches!(m, Method::PsiLm | Method::EnkfLm));
         let uses_enkf = method.is_none_or(|m| matches!(m, Method::Enkf | Method::EnkfLm));
         if uses_psi {
-            if psi.block > self.max_psi_block {
-                return over(
-                    "psi.block",
-                    psi.block.to_string(),
-                    self.max_psi_block.to_string(),
-                );
-            }
-            if psi.budget > self.max_psi_budget {
-                return over(
-                    "psi.budget",
-                    psi.budget.to_string(),
-                    self.max_psi_budget.to_string(),
-                );
-            }
-            if psi.candidates > self.max_psi_candidates {
-                return over(
+            check(&[
+                ("psi.block", psi.block as u64, self.max_psi_block as u64),
+                ("psi.budget", psi.budget as u64, self.max_psi_budget as u64),
+                (
                     "psi.candidates",
-                    psi.candidates.to_string(),
-                    self.max_psi_candidates.to_string(),
-                );
-            }
+                    psi.candidates as u64,
+                    self.max_psi_candidates as u64,
+                ),
+            ])?;
         }
-        if uses_lm && lm.max_iterations > self.max_lm_iterations {
-            return over(
+        if uses_lm {
+            check(&[(
                 "lm.max_iterations",
-                lm.max_iterations.to_string(),
-                self.max_lm_iterations.to_string(),
-            );
+                lm.max_iterations as u64,
+                self.max_lm_iterations as u64,
+            )])?;
         }
         if uses_enkf {
-            if enkf.members > self.max_enkf_members {
-                return over(
+            check(&[
+                (
                     "enkf.members",
-                    enkf.members.to_string(),
-                    self.max_enkf_members.to_string(),
-                );
-            }
-            if enkf.cycles > self.max_enkf_cycles {
-                return over(
+                    enkf.members as u64,
+                    self.max_enkf_members as u64,
+                ),
+                (
                     "enkf.cycles",
-                    enkf.cycles.to_string(),
-                    self.max_enkf_cycles.to_string(),
-                );
-            }
+                    enkf.cycles as u64,
+                    self.max_enkf_cycles as u64,
+                ),
+            ])?;
         }
         let Some(method) = method else {
             return Ok(());
