@@ -11,6 +11,7 @@ use std::time::Duration;
 
 use fetalfarm_proto::v1 as pb;
 use fetalfarm_proto::v1::worker_service_client::WorkerServiceClient;
+use fetalfarm_shared::ParamError;
 use fetalfarm_shared::fit::evaluator::{Evaluator, LocalEvaluator};
 use fetalfarm_shared::job::TaskContext;
 use fetalfarm_shared::methods::study::{GuessTask, RunResult};
@@ -20,23 +21,69 @@ use tonic::codegen::InterceptedService;
 use tonic::service::Interceptor;
 use tonic::transport::{Channel, ClientTlsConfig, Endpoint};
 
-/// The parameter vectors of a task (72 values each).
-fn parameter_sets(params: &[f64]) -> Result<Vec<ParameterSet>, String> {
-    if params.is_empty() || !params.len().is_multiple_of(NUM_PARAMS) {
-        return Err(format!(
-            "{} values is not a whole number of {NUM_PARAMS}-parameter vectors",
-            params.len()
-        ));
+/// Why a task could not be run: the task's fault (invalid input: another worker would
+/// fail alike) or this worker's (worth another attempt elsewhere).
+#[derive(Debug, thiserror::Error)]
+pub enum TaskFailure {
+    #[error("{0} values is not a whole number of {NUM_PARAMS}-parameter vectors")]
+    ParameterCount(usize),
+    #[error("parameters: {0}")]
+    Parameters(#[from] ParamError),
+    #[error("free: parameter index {0} is not below {NUM_PARAMS}")]
+    FreeIndex(u32),
+    #[error("task context: {0}")]
+    Context(serde_json::Error),
+    #[error("guess task: {0}")]
+    GuessTask(serde_json::Error),
+    #[error("unknown task kind {0}")]
+    UnknownKind(i32),
+    #[error("fetching the task context: {0}")]
+    Fetch(tonic::Status),
+    #[error("task panicked: {0}")]
+    Panicked(String),
+}
+
+impl TaskFailure {
+    /// The kind the coordinator is told: this is the one place it is decided.
+    pub fn kind(&self) -> pb::FailureKind {
+        match self {
+            Self::ParameterCount(_)
+            | Self::Parameters(_)
+            | Self::FreeIndex(_)
+            | Self::Context(_)
+            | Self::GuessTask(_)
+            | Self::UnknownKind(_) => pb::FailureKind::InvalidInput,
+            Self::Fetch(_) | Self::Panicked(_) => pb::FailureKind::Internal,
+        }
     }
-    params
+}
+
+impl From<TaskFailure> for pb::Failure {
+    fn from(e: TaskFailure) -> Self {
+        Self {
+            kind: e.kind() as i32,
+            message: e.to_string(),
+        }
+    }
+}
+
+/// The parameter vectors of a task (NUM_PARAMS values each).
+fn parameter_sets(params: &[f64]) -> Result<Vec<ParameterSet>, TaskFailure> {
+    if params.is_empty() || !params.len().is_multiple_of(NUM_PARAMS) {
+        return Err(TaskFailure::ParameterCount(params.len()));
+    }
+    Ok(params
         .chunks(NUM_PARAMS)
         .map(ParameterSet::from_slice)
-        .collect::<Result<_, _>>()
-        .map_err(|e| e.to_string())
+        .collect::<Result<_, _>>()?)
 }
 
 /// Objective values of the parameter vectors `params` (72 values each).
-pub fn execute_eval(ctx: &TaskContext, params: &[f64], threads: usize) -> Result<Vec<f64>, String> {
+pub fn execute_eval(
+    ctx: &TaskContext,
+    params: &[f64],
+    threads: usize,
+) -> Result<Vec<f64>, TaskFailure> {
     let sets = parameter_sets(params)?;
     let ev = LocalEvaluator::new(Arc::new(ctx.objective.clone()), ctx.sim, threads);
     Ok(ev.objectives(&sets))
@@ -48,7 +95,7 @@ pub fn execute_residuals(
     ctx: &TaskContext,
     params: &[f64],
     threads: usize,
-) -> Result<Vec<f64>, String> {
+) -> Result<Vec<f64>, TaskFailure> {
     let sets = parameter_sets(params)?;
     let m = ctx.objective.residual_count();
     let ev = LocalEvaluator::new(Arc::new(ctx.objective.clone()), ctx.sim, threads);
@@ -69,12 +116,10 @@ pub fn execute_jacobian(
     point: &[f64],
     free: &[u32],
     threads: usize,
-) -> Result<Vec<f64>, String> {
-    let point = ParameterSet::from_slice(point).map_err(|e| e.to_string())?;
+) -> Result<Vec<f64>, TaskFailure> {
+    let point = ParameterSet::from_slice(point)?;
     if let Some(&i) = free.iter().find(|&&i| i as usize >= NUM_PARAMS) {
-        return Err(format!(
-            "free: parameter index {i} is not below {NUM_PARAMS}"
-        ));
+        return Err(TaskFailure::FreeIndex(i));
     }
     let free: Vec<usize> = free.iter().map(|&i| i as usize).collect();
     let ev = LocalEvaluator::new(Arc::new(ctx.objective.clone()), ctx.sim, threads);
@@ -101,8 +146,21 @@ pub fn execute_guess(
     task.run(&ev, &|_| {}, Some(cancel))
 }
 
+/// Why no token could be read.
+#[derive(Debug, thiserror::Error)]
+pub enum TokenError {
+    #[error("{var}={path}: {error}")]
+    Read {
+        var: String,
+        path: String,
+        error: std::io::Error,
+    },
+    #[error("{var}={path}: the file is empty")]
+    Empty { var: String, path: String },
+}
+
 /// A token from the environment variable `var`, or from the file named by `var_FILE`.
-pub fn token_from_env(var: &str) -> Result<Option<String>, String> {
+pub fn token_from_env(var: &str) -> Result<Option<String>, TokenError> {
     if let Ok(t) = std::env::var(var)
         && !t.trim().is_empty()
     {
@@ -110,10 +168,22 @@ pub fn token_from_env(var: &str) -> Result<Option<String>, String> {
     }
     let file_var = format!("{var}_FILE");
     if let Ok(path) = std::env::var(&file_var) {
-        let t = std::fs::read_to_string(&path).map_err(|e| format!("{file_var}={path}: {e}"))?;
+        let t = match std::fs::read_to_string(&path) {
+            Ok(t) => t,
+            Err(error) => {
+                return Err(TokenError::Read {
+                    var: file_var,
+                    path,
+                    error,
+                });
+            }
+        };
         let t = t.trim();
         if t.is_empty() {
-            return Err(format!("{file_var}={path}: the file is empty"));
+            return Err(TokenError::Empty {
+                var: file_var,
+                path,
+            });
         }
         return Ok(Some(t.to_string()));
     }
@@ -529,11 +599,7 @@ async fn run_task(
     contexts: &Mutex<HashMap<String, Arc<TaskContext>>>,
     task: &pb::Task,
     cancel: Arc<AtomicBool>,
-) -> Result<pb::TaskOutput, pb::Failure> {
-    let fail = |kind: pb::FailureKind, message: String| pb::Failure {
-        kind: kind as i32,
-        message,
-    };
+) -> Result<pb::TaskOutput, TaskFailure> {
     let cached = contexts
         .lock()
         .expect("no panics")
@@ -547,16 +613,10 @@ async fn run_task(
                     hash: task.objective_hash.clone(),
                 })
                 .await
-                .map_err(|e| {
-                    fail(
-                        pb::FailureKind::Internal,
-                        format!("fetching the task context: {e}"),
-                    )
-                })?
+                .map_err(TaskFailure::Fetch)?
                 .into_inner()
                 .data;
-            let c: TaskContext = serde_json::from_slice(&blob)
-                .map_err(|e| fail(pb::FailureKind::InvalidInput, format!("task context: {e}")))?;
+            let c: TaskContext = serde_json::from_slice(&blob).map_err(TaskFailure::Context)?;
             let c = Arc::new(c);
             contexts
                 .lock()
@@ -566,54 +626,51 @@ async fn run_task(
         }
     };
     let threads = cfg.threads;
-    let kind = pb::TaskKind::try_from(task.kind).unwrap_or(pb::TaskKind::Unspecified);
     let task = task.clone();
-    tokio::task::spawn_blocking(move || match kind {
-        pb::TaskKind::Eval => execute_eval(&ctx, &task.params, threads)
-            .map(|values| pb::TaskOutput {
-                values,
-                result_cbor: vec![],
-            })
-            .map_err(|m| fail(pb::FailureKind::InvalidInput, m)),
-        pb::TaskKind::Residuals => execute_residuals(&ctx, &task.params, threads)
-            .map(|values| pb::TaskOutput {
-                values,
-                result_cbor: vec![],
-            })
-            .map_err(|m| fail(pb::FailureKind::InvalidInput, m)),
-        pb::TaskKind::Jacobian => execute_jacobian(&ctx, &task.params, &task.free, threads)
-            .map(|values| pb::TaskOutput {
-                values,
-                result_cbor: vec![],
-            })
-            .map_err(|m| fail(pb::FailureKind::InvalidInput, m)),
-        pb::TaskKind::Guess => {
-            let gt: GuessTask = serde_json::from_slice(&task.guess_json)
-                .map_err(|e| fail(pb::FailureKind::InvalidInput, format!("guess task: {e}")))?;
-            let r = execute_guess(&ctx, &gt, threads, &cancel);
+    tokio::task::spawn_blocking(move || execute(&ctx, &task, threads, &cancel))
+        .await
+        .map_err(|e| TaskFailure::Panicked(e.to_string()))?
+}
+
+/// Runs a leased task of any kind.
+fn execute(
+    ctx: &TaskContext,
+    task: &pb::Task,
+    threads: usize,
+    cancel: &AtomicBool,
+) -> Result<pb::TaskOutput, TaskFailure> {
+    let values = |values| pb::TaskOutput {
+        values,
+        result_cbor: vec![],
+    };
+    match pb::TaskKind::try_from(task.kind) {
+        Ok(pb::TaskKind::Eval) => execute_eval(ctx, &task.params, threads).map(values),
+        Ok(pb::TaskKind::Residuals) => execute_residuals(ctx, &task.params, threads).map(values),
+        Ok(pb::TaskKind::Jacobian) => {
+            execute_jacobian(ctx, &task.params, &task.free, threads).map(values)
+        }
+        Ok(pb::TaskKind::Guess) => {
+            let gt: GuessTask =
+                serde_json::from_slice(&task.guess_json).map_err(TaskFailure::GuessTask)?;
+            let r = execute_guess(ctx, &gt, threads, cancel);
             Ok(pb::TaskOutput {
                 values: vec![],
                 result_cbor: fetalfarm_shared::codec::to_bytes(&r),
             })
         }
-        pb::TaskKind::Unspecified => Err(fail(
-            pb::FailureKind::InvalidInput,
-            "unknown task kind".into(),
-        )),
-    })
-    .await
-    .map_err(|e| fail(pb::FailureKind::Internal, format!("task panicked: {e}")))?
+        Ok(pb::TaskKind::Unspecified) | Err(_) => Err(TaskFailure::UnknownKind(task.kind)),
+    }
 }
 
 async fn report(
     mut client: Client,
     worker_id: &str,
     task: &pb::Task,
-    outcome: Result<pb::TaskOutput, pb::Failure>,
+    outcome: Result<pb::TaskOutput, TaskFailure>,
 ) {
     let outcome = Some(match outcome {
         Ok(o) => pb::complete_request::Outcome::Output(o),
-        Err(f) => pb::complete_request::Outcome::Failure(f),
+        Err(f) => pb::complete_request::Outcome::Failure(f.into()),
     });
     let req = pb::CompleteRequest {
         worker_id: worker_id.to_string(),

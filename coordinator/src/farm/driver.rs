@@ -8,7 +8,7 @@ use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use fetalfarm_shared::fit::jacobian::{CHUNK, Jacobian};
-use fetalfarm_shared::job::{Job, JobLimits, JobSpec, Method};
+use fetalfarm_shared::job::{Job, JobError, JobLimits, JobSpec, Method};
 use fetalfarm_shared::methods::driver::{GuessDriver, Reply, Request, Step};
 use fetalfarm_shared::methods::lm::{LmAnswer, LmAsk};
 use fetalfarm_shared::methods::study::{GuessTask, Progress, RunResult};
@@ -18,7 +18,7 @@ use sha2::{Digest, Sha256};
 use tokio::sync::broadcast;
 
 use super::scheduler::{Ack, Scheduler, SchedulerConfig, TaskError, TaskOutput, TaskSpec};
-use super::store::{JobRow, JobState, Store};
+use super::store::{JobRow, JobState, Store, StoreError};
 
 /// Settings of a coordinator.
 #[derive(Debug, Clone, Copy)]
@@ -159,64 +159,46 @@ impl Farm {
         spec_toml: &str,
         truth: Option<&str>,
         targets: Option<&str>,
-    ) -> Result<String, String> {
+    ) -> Result<String, FarmError> {
+        let (max_spec, max_targets) = (self.config.max_spec_bytes, self.config.max_targets_bytes);
+        let too_large = |field, bytes, cap| FarmError::TooLarge { field, bytes, cap };
         // Recordings travel inside the spec and count against the targets' limit.
-        if spec_toml.len() > self.config.max_spec_bytes + self.config.max_targets_bytes {
-            return Err(format!(
-                "job field `job`: the spec is {} bytes, more than {}",
-                spec_toml.len(),
-                self.config.max_spec_bytes
-            ));
+        if spec_toml.len() > max_spec + max_targets {
+            return Err(too_large("job", spec_toml.len(), max_spec));
         }
-        if targets.is_some_and(|t| t.len() > self.config.max_targets_bytes) {
-            return Err(format!(
-                "job field `targets`: more than {} bytes",
-                self.config.max_targets_bytes
-            ));
+        if let Some(t) = targets.filter(|t| t.len() > max_targets) {
+            return Err(too_large("targets", t.len(), max_targets));
         }
-        let spec: JobSpec =
-            toml::from_str(spec_toml).map_err(|e| format!("job field `job`: {e}"))?;
+        let spec: JobSpec = toml::from_str(spec_toml)?;
         let recorded: usize = spec
             .recordings
             .iter()
             .filter_map(|r| r.content.as_ref().map(String::len))
             .sum();
-        if recorded > self.config.max_targets_bytes {
-            return Err(format!(
-                "job field `recording`: more than {} bytes of recordings",
-                self.config.max_targets_bytes
-            ));
+        if recorded > max_targets {
+            return Err(too_large("recording", recorded, max_targets));
         }
-        if spec_toml.len() - recorded.min(spec_toml.len()) > self.config.max_spec_bytes {
-            return Err(format!(
-                "job field `job`: the spec is {} bytes, more than {}",
-                spec_toml.len() - recorded,
-                self.config.max_spec_bytes
-            ));
+        let own = spec_toml.len() - recorded.min(spec_toml.len());
+        if own > max_spec {
+            return Err(too_large("job", own, max_spec));
         }
-        let job = spec
-            .resolve_limited(&self.config.limits, truth, targets)
-            .map_err(|e| e.to_string())?;
+        let job = spec.resolve_limited(&self.config.limits, truth, targets)?;
         let id = new_job_id();
-        self.store
-            .insert_job(&id, spec_toml, &job)
-            .map_err(|e| format!("store: {e}"))?;
+        self.store.insert_job(&id, spec_toml, &job)?;
         self.clone().spawn_driver(id.clone(), Arc::new(job));
         Ok(id)
     }
 
-    pub fn cancel(&self, id: &str) -> Result<(), String> {
+    pub fn cancel(&self, id: &str) -> Result<(), FarmError> {
         let row = self
             .store
-            .job(id)
-            .map_err(|e| e.to_string())?
-            .ok_or("no such job")?;
+            .job(id)?
+            .ok_or_else(|| FarmError::NoSuchJob(id.to_string()))?;
         if row.state.is_final() {
             return Ok(());
         }
         self.store
-            .set_state(id, JobState::Cancelled, "cancelled by the user")
-            .map_err(|e| e.to_string())?;
+            .set_state(id, JobState::Cancelled, "cancelled by the user")?;
         self.scheduler.cancel_job(id);
         Ok(())
     }
@@ -233,8 +215,8 @@ impl Farm {
     }
 
     /// The study of a job, as `fetalfarm run` would write it.
-    pub fn study(&self, row: &JobRow) -> Result<Study, String> {
-        let runs = self.store.results(&row.id).map_err(|e| e.to_string())?;
+    pub fn study(&self, row: &JobRow) -> Result<Study, FarmError> {
+        let runs = self.store.results(&row.id)?;
         let threads = self
             .scheduler
             .snapshot()
@@ -268,14 +250,17 @@ impl Farm {
             let outcome = loop {
                 self.scheduler.reopen_job(&id);
                 match self.drive(&id, &job).await {
-                    Err(DriveError::Transient(e)) if !self.is_cancelled(&id).await => {
+                    Err(e)
+                        if e.disposition() == Disposition::Restart
+                            && !self.is_cancelled(&id).await =>
+                    {
                         self.scheduler.cancel_job(&id);
                         restarts += 1;
                         if restarts > self.config.max_restarts {
-                            break Err(DriveError::Transient(format!(
-                                "{e} (after {} restarts)",
-                                self.config.max_restarts
-                            )));
+                            break Err(DriveError::GaveUp {
+                                restarts: self.config.max_restarts,
+                                last: Box::new(e),
+                            });
                         }
                         tracing::warn!(job = %id, restarts, "driver failed, restarting: {e}");
                         tokio::time::sleep(self.config.restart_delay * restarts).await;
@@ -295,14 +280,21 @@ impl Farm {
             } else {
                 let (state, error) = match &outcome {
                     Ok(()) => (JobState::Done, String::new()),
-                    Err(DriveError::Final(e)) => (JobState::Failed, e.clone()),
-                    Err(DriveError::Transient(e)) => (JobState::Parked, e.clone()),
-                    Err(DriveError::Stopped) => (JobState::Running, String::new()),
+                    Err(e) => match e.disposition() {
+                        Disposition::Fail => (JobState::Failed, e.to_string()),
+                        Disposition::Park | Disposition::Restart => {
+                            (JobState::Parked, e.to_string())
+                        }
+                        Disposition::Stop => (JobState::Running, String::new()),
+                    },
                 };
                 if outcome.is_err() {
                     self.scheduler.cancel_job(&id);
                 }
-                if !matches!(outcome, Err(DriveError::Stopped)) {
+                let stopped = outcome
+                    .as_ref()
+                    .is_err_and(|e| e.disposition() == Disposition::Stop);
+                if !stopped {
                     self.write("final state", {
                         let (id, error) = (id.clone(), error.clone());
                         move |s| s.set_state(&id, state, &error)
@@ -342,7 +334,7 @@ impl Farm {
     async fn write<T: Send + 'static>(
         self: &Arc<Self>,
         what: &str,
-        f: impl Fn(&Store) -> rusqlite::Result<T> + Send + Sync + 'static,
+        f: impl Fn(&Store) -> Result<T, StoreError> + Send + Sync + 'static,
     ) -> T {
         let f = Arc::new(f);
         let mut wait = Duration::from_millis(100);
@@ -362,23 +354,25 @@ impl Farm {
         }
     }
 
-    /// A store read off the async threads, tried a few times.
+    /// A store read off the async threads, tried a few times; a row that does not parse
+    /// is not tried again.
     async fn read<T: Send + 'static>(
         self: &Arc<Self>,
-        f: impl Fn(&Store) -> rusqlite::Result<T> + Send + Sync + 'static,
+        f: impl Fn(&Store) -> Result<T, StoreError> + Send + Sync + 'static,
     ) -> Result<T, DriveError> {
         let f = Arc::new(f);
-        let mut last = String::new();
-        for k in 0..3 {
+        let mut k = 0;
+        loop {
             let (me, g) = (self.clone(), f.clone());
             match tokio::task::spawn_blocking(move || g(&me.store)).await {
                 Ok(Ok(v)) => return Ok(v),
-                Ok(Err(e)) => last = e.to_string(),
-                Err(e) => last = e.to_string(),
+                Ok(Err(e)) if !e.retryable() || k == 2 => return Err(e.into()),
+                Ok(Err(_)) => {}
+                Err(e) => return Err(DriveError::Panicked(e.to_string())),
             }
             tokio::time::sleep(Duration::from_millis(100 << k)).await;
+            k += 1;
         }
-        Err(DriveError::Transient(format!("store: {last}")))
     }
 
     async fn drive(self: &Arc<Self>, id: &str, job: &Arc<Job>) -> Result<(), DriveError> {
@@ -398,7 +392,7 @@ impl Farm {
         }
         // The first guess to fail stops the others (their tasks are dropped, and new ones
         // refused), and its error is the job's.
-        let first_error: Arc<Mutex<Option<DriveError>>> = Arc::default();
+        let first_error: Arc<Mutex<Option<u32>>> = Arc::default();
         let guesses = (0..job.starts.len() as u32).map(|g| {
             let me = self.clone();
             let job = job.clone();
@@ -407,10 +401,10 @@ impl Farm {
             let first_error = first_error.clone();
             tokio::spawn(async move {
                 let r = me.drive_guess(&id, &job, g, &hash).await;
-                if let Err(e) = &r {
+                if r.is_err() {
                     let mut first = first_error.lock().expect("no panics");
                     if first.is_none() {
-                        *first = Some(e.clone());
+                        *first = Some(g);
                         drop(first);
                         me.scheduler.cancel_job(&id);
                     }
@@ -419,14 +413,21 @@ impl Farm {
             })
         });
         let handles: Vec<_> = guesses.collect();
+        let mut errors = HashMap::new();
         let mut panicked = None;
-        for h in handles {
-            if let Err(e) = h.await {
-                panicked.get_or_insert(DriveError::Transient(format!("driver panicked: {e}")));
+        for (g, h) in handles.into_iter().enumerate() {
+            match h.await {
+                Ok(Ok(())) => {}
+                Ok(Err(e)) => {
+                    errors.insert(g as u32, e);
+                }
+                Err(e) => {
+                    panicked.get_or_insert(DriveError::Panicked(e.to_string()));
+                }
             }
         }
         let first = first_error.lock().expect("no panics").take();
-        match first.or(panicked) {
+        match first.and_then(|g| errors.remove(&g)).or(panicked) {
             None => Ok(()),
             Some(e) => Err(e),
         }
@@ -473,7 +474,7 @@ impl Farm {
                     (driver, s)
                 })
                 .await
-                .map_err(|e| DriveError::Transient(format!("guess driver panicked: {e}")))?
+                .map_err(|e| DriveError::Panicked(e.to_string()))?
             };
             driver = d;
             let stage = driver.stage().unwrap_or(final_stage);
@@ -501,7 +502,7 @@ impl Farm {
                     (driver, f)
                 })
                 .await
-                .map_err(|e| DriveError::Transient(format!("guess driver panicked: {e}")))?
+                .map_err(|e| DriveError::Panicked(e.to_string()))?
             };
             driver = d;
             if let Some(r) = &finished {
@@ -573,7 +574,7 @@ impl Farm {
     ) -> Result<LmAnswer, DriveError> {
         let m = job.objective.residual_count();
         let err = |e| task_error(e, g, stage);
-        let wrong = |what: &str| DriveError::Transient(format!("a worker returned {what}"));
+        let wrong = DriveError::WrongAnswer;
         match ask {
             LmAsk::Residuals(points) => {
                 let pieces = points.len().div_ceil(self.config.piece.max(1));
@@ -675,9 +676,7 @@ impl Farm {
                 r.start = task.start;
                 Ok((*r, ack))
             }
-            (TaskOutput::Eval(_), _) => Err(DriveError::Transient(
-                "a worker answered a guess task with values".into(),
-            )),
+            (TaskOutput::Eval(_), _) => Err(DriveError::WrongAnswer("values for a stage")),
         }
     }
 
@@ -749,9 +748,7 @@ impl Farm {
                         ack.stored();
                         Ok((k, Arc::try_unwrap(v).unwrap_or_else(|v| (*v).clone())))
                     }
-                    _ => Err(DriveError::Transient(
-                        "a worker returned the wrong number of values".into(),
-                    )),
+                    _ => Err(DriveError::WrongAnswer("the wrong number of values")),
                 }
             }));
         }
@@ -766,7 +763,7 @@ impl Farm {
                     first_error.get_or_insert(e);
                 }
                 Err(e) => {
-                    first_error.get_or_insert(DriveError::Transient(format!("panicked: {e}")));
+                    first_error.get_or_insert(DriveError::Panicked(e.to_string()));
                 }
             }
         }
@@ -781,33 +778,106 @@ impl Farm {
     }
 }
 
+/// Why the farm refused a request of a client.
+#[derive(Debug, thiserror::Error)]
+pub enum FarmError {
+    #[error("job field `{field}`: {bytes} bytes, more than {cap}")]
+    TooLarge {
+        field: &'static str,
+        bytes: usize,
+        cap: usize,
+    },
+    #[error("job field `job`: {0}")]
+    Spec(#[from] toml::de::Error),
+    #[error(transparent)]
+    Job(#[from] JobError),
+    #[error("no job {0}")]
+    NoSuchJob(String),
+    #[error(transparent)]
+    Store(#[from] StoreError),
+}
+
+impl FarmError {
+    /// Whether the same request may succeed later (the store was busy or full); the
+    /// others are the request's fault, or a stored row that cannot be read.
+    pub fn retryable(&self) -> bool {
+        matches!(self, Self::Store(e) if e.retryable())
+    }
+}
+
 /// How a driver stopped short of the end.
-#[derive(Debug, Clone)]
+#[derive(Debug, thiserror::Error)]
 enum DriveError {
-    /// The job itself is at fault (its input is invalid for two workers): it fails.
-    Final(String),
-    /// The infrastructure failed (tasks kept failing, the store): start again from the
-    /// store, then park.
-    Transient(String),
+    /// A task failed for good (its input invalid for two workers, or it kept failing).
+    #[error("guess {guess}, {}: {error}", stage.name())]
+    Task {
+        guess: u32,
+        stage: Method,
+        error: TaskError,
+    },
+    #[error(transparent)]
+    Store(#[from] StoreError),
+    /// A worker's answer passed the scheduler's checks but does not fit the ask.
+    #[error("a worker returned {0}")]
+    WrongAnswer(&'static str),
+    #[error("a driver panicked: {0}")]
+    Panicked(String),
+    #[error("{last} (after {restarts} restarts)")]
+    GaveUp {
+        restarts: u32,
+        last: Box<DriveError>,
+    },
     /// Its tasks were dropped: cancelled, or the coordinator is shutting down.
+    #[error("stopped")]
     Stopped,
 }
 
-impl std::fmt::Display for DriveError {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+/// What becomes of a job whose driver stopped with an error.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Disposition {
+    /// The job itself is at fault: it fails.
+    Fail,
+    /// The infrastructure failed (tasks kept failing, the store): start again from the
+    /// store, a few times, then park.
+    Restart,
+    /// Starting again cannot help (a stored row that does not parse, or restarts used up):
+    /// the job is parked with the reason, to be looked at.
+    Park,
+    /// Nothing to record: cancelled, or shutting down.
+    Stop,
+}
+
+impl DriveError {
+    fn disposition(&self) -> Disposition {
         match self {
-            Self::Final(e) | Self::Transient(e) => f.write_str(e),
-            Self::Stopped => f.write_str("stopped"),
+            Self::Task {
+                error: TaskError::InvalidInput { .. },
+                ..
+            } => Disposition::Fail,
+            Self::Task {
+                error: TaskError::Exhausted { .. },
+                ..
+            } => Disposition::Restart,
+            Self::Task {
+                error: TaskError::Cancelled,
+                ..
+            }
+            | Self::Stopped => Disposition::Stop,
+            Self::Store(e) if e.retryable() => Disposition::Restart,
+            Self::Store(_) | Self::GaveUp { .. } => Disposition::Park,
+            Self::WrongAnswer(_) | Self::Panicked(_) => Disposition::Restart,
         }
     }
 }
 
-fn task_error(e: TaskError, g: u32, m: Method) -> DriveError {
-    let msg = format!("guess {g}, {}: {e}", m.name());
-    match e {
-        TaskError::InvalidInput { .. } => DriveError::Final(msg),
-        TaskError::Exhausted { .. } => DriveError::Transient(msg),
+fn task_error(error: TaskError, guess: u32, stage: Method) -> DriveError {
+    match error {
         TaskError::Cancelled => DriveError::Stopped,
+        error => DriveError::Task {
+            guess,
+            stage,
+            error,
+        },
     }
 }
 

@@ -91,41 +91,46 @@ impl TaskSpec {
     /// Why `output` cannot be this task's result, if it cannot: a worker's answer is checked
     /// before it is used (the number of values, the guess and stage it claims, and that no
     /// value is NaN or negative; +∞ is a diverged run's honest objective).
-    pub fn check_output(&self, output: &TaskOutput) -> Result<(), String> {
+    pub fn check_output(&self, output: &TaskOutput) -> Result<(), RefusedAnswer> {
+        use RefusedAnswer as R;
         let objective_ok = |v: f64| v >= 0.0; // false for NaN and every negative, −∞ too
         match (self, output) {
             (Self::Eval { params, .. }, TaskOutput::Eval(values)) => {
                 let want = params.len() / NUM_PARAMS;
                 if values.len() != want {
-                    return Err(format!("{} values for {want} points", values.len()));
+                    return Err(R::ValueCount {
+                        got: values.len(),
+                        want,
+                    });
                 }
-                if let Some((i, v)) = values.iter().enumerate().find(|(_, v)| !objective_ok(**v)) {
-                    return Err(format!("value {i} is {v}"));
+                if let Some((index, &value)) =
+                    values.iter().enumerate().find(|(_, v)| !objective_ok(**v))
+                {
+                    return Err(R::Value { index, value });
                 }
                 Ok(())
             }
             (Self::Guess { guess, stage, .. }, TaskOutput::Guess(r)) => {
                 if r.guess != *guess || r.method != *stage {
-                    return Err(format!(
-                        "a result of guess {} {} for guess {guess} {}",
-                        r.guess,
-                        r.method.name(),
-                        stage.name()
-                    ));
+                    return Err(R::OtherStage {
+                        got: (r.guess, r.method),
+                        want: (*guess, *stage),
+                    });
                 }
                 if !objective_ok(r.objective) {
-                    return Err(format!("objective {}", r.objective));
+                    return Err(R::Objective(r.objective));
                 }
-                if let Some(v) = r.trace.iter().find(|v| !objective_ok(**v)) {
-                    return Err(format!("trace value {v}"));
+                if let Some(&v) = r.trace.iter().find(|v| !objective_ok(**v)) {
+                    return Err(R::Trace(v));
                 }
                 for (name, p) in [("estimate", &r.estimate), ("start", &r.start)] {
-                    if let Some(v) = p.values().iter().find(|v| !(v.is_finite() && **v > 0.0)) {
-                        return Err(format!("{name} holds {v}"));
+                    if let Some(&value) = p.values().iter().find(|v| !(v.is_finite() && **v > 0.0))
+                    {
+                        return Err(R::Parameter { name, value });
                     }
                 }
                 if !r.seconds.is_finite() || r.seconds < 0.0 {
-                    return Err(format!("seconds {}", r.seconds));
+                    return Err(R::Seconds(r.seconds));
                 }
                 Ok(())
             }
@@ -137,32 +142,68 @@ impl TaskSpec {
             ) => {
                 let want = params.len() / NUM_PARAMS * residuals;
                 if values.len() != want {
-                    return Err(format!("{} residuals, not {want}", values.len()));
+                    return Err(R::ResidualCount {
+                        got: values.len(),
+                        want,
+                    });
                 }
                 // NaN marks a diverged run; an infinite residual is no answer.
-                if let Some(v) = values.iter().find(|v| v.is_infinite()) {
-                    return Err(format!("a residual is {v}"));
+                if let Some(&v) = values.iter().find(|v| v.is_infinite()) {
+                    return Err(R::Residual(v));
                 }
                 Ok(())
             }
             (Self::Jacobian { free, .. }, TaskOutput::Eval(values)) => {
                 // Empty: the run diverged; else the residuals and one column per parameter.
                 if !values.is_empty() && !values.len().is_multiple_of(free.len() + 1) {
-                    return Err(format!(
-                        "{} values for {} columns",
-                        values.len(),
-                        free.len()
-                    ));
+                    return Err(R::JacobianSize {
+                        got: values.len(),
+                        columns: free.len(),
+                    });
                 }
-                if let Some(v) = values.iter().find(|v| !v.is_finite()) {
-                    return Err(format!("a Jacobian value is {v}"));
+                if let Some(&v) = values.iter().find(|v| !v.is_finite()) {
+                    return Err(R::JacobianValue(v));
                 }
                 Ok(())
             }
-            (_, TaskOutput::Guess(_)) => Err("a stage result for values".into()),
-            (Self::Guess { .. }, TaskOutput::Eval(_)) => Err("values for a stage".into()),
+            (_, TaskOutput::Guess(_)) => Err(R::StageForValues),
+            (Self::Guess { .. }, TaskOutput::Eval(_)) => Err(R::ValuesForStage),
         }
     }
+}
+
+/// Why a worker's answer was refused.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum RefusedAnswer {
+    #[error("{got} values for {want} points")]
+    ValueCount { got: usize, want: usize },
+    #[error("value {index} is {value}")]
+    Value { index: usize, value: f64 },
+    #[error("a result of guess {} {} for guess {} {}", got.0, got.1.name(), want.0, want.1.name())]
+    OtherStage {
+        got: (u32, Method),
+        want: (u32, Method),
+    },
+    #[error("objective {0}")]
+    Objective(f64),
+    #[error("trace value {0}")]
+    Trace(f64),
+    #[error("{name} holds {value}")]
+    Parameter { name: &'static str, value: f64 },
+    #[error("seconds {0}")]
+    Seconds(f64),
+    #[error("{got} residuals, not {want}")]
+    ResidualCount { got: usize, want: usize },
+    #[error("a residual is {0}")]
+    Residual(f64),
+    #[error("{got} values for {columns} columns")]
+    JacobianSize { got: usize, columns: usize },
+    #[error("a Jacobian value is {0}")]
+    JacobianValue(f64),
+    #[error("a stage result for values")]
+    StageForValues,
+    #[error("values for a stage")]
+    ValuesForStage,
 }
 
 /// A task's result.
@@ -1112,7 +1153,7 @@ mod tests {
         let e = spec(1, Method::Psi)
             .check_output(&TaskOutput::Guess(Box::new(bad)))
             .unwrap_err();
-        assert!(e.contains("objective"), "{e}");
+        assert_eq!(e, RefusedAnswer::Objective(f64::NEG_INFINITY), "{e}");
         let mut diverged = r;
         diverged.objective = f64::INFINITY;
         spec(1, Method::Psi)

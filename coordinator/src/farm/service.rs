@@ -11,8 +11,9 @@ use tokio_stream::Stream;
 use tonic::{Request, Response, Status};
 
 use super::Farm;
+use super::driver::FarmError;
 use super::scheduler::{FailureKind, TaskOutput, TaskSpec};
-use super::store::{JobRow, JobState};
+use super::store::{JobRow, JobState, StoreError};
 
 /// Longest wait for a result to be stored before its report is answered.
 const ACK_WAIT: Duration = Duration::from_secs(20);
@@ -30,6 +31,31 @@ pub struct Clients {
 
 fn internal<E: std::fmt::Display>(e: E) -> Status {
     Status::internal(e.to_string())
+}
+
+/// The one mapping of the farm's errors to gRPC: the request's fault, a missing job, a
+/// store that may recover (retry), or a stored row that cannot be read (it will not).
+impl From<FarmError> for Status {
+    fn from(e: FarmError) -> Self {
+        let msg = e.to_string();
+        match e {
+            FarmError::TooLarge { .. } | FarmError::Spec(_) | FarmError::Job(_) => {
+                Status::invalid_argument(msg)
+            }
+            FarmError::NoSuchJob(_) => Status::not_found(msg),
+            FarmError::Store(e) => e.into(),
+        }
+    }
+}
+
+impl From<StoreError> for Status {
+    fn from(e: StoreError) -> Self {
+        if e.retryable() {
+            Status::unavailable(e.to_string())
+        } else {
+            Status::data_loss(e.to_string())
+        }
+    }
 }
 
 /// Runs store work (SQLite) on the blocking pool, so that a slow list, watch or metrics
@@ -222,7 +248,7 @@ impl WorkerService for Workers {
         }
         let farm = self.farm.clone();
         let h = hash.clone();
-        match blocking(move || farm.store.blob(&h).map_err(internal)).await? {
+        match blocking(move || Ok(farm.store.blob(&h)?)).await? {
             Some(data) => Ok(Response::new(pb::GetBlobResponse { data })),
             None => Err(Status::not_found(format!("no blob {hash}"))),
         }
@@ -241,8 +267,8 @@ fn state_pb(s: JobState) -> pb::JobState {
 }
 
 /// The status message of a job.
-pub fn status_of(farm: &Farm, row: &JobRow) -> pb::JobStatus {
-    let results = farm.store.results(&row.id).unwrap_or_default();
+pub fn status_of(farm: &Farm, row: &JobRow) -> Result<pb::JobStatus, StoreError> {
+    let results = farm.store.results(&row.id)?;
     // A stage's count includes the stages before it: per guess, the latest stage's count.
     let mut per_guess = std::collections::BTreeMap::<u32, u64>::new();
     for r in &results {
@@ -250,7 +276,7 @@ pub fn status_of(farm: &Farm, row: &JobRow) -> pb::JobStatus {
         *e = (*e).max(r.evaluations);
     }
     let evaluations = per_guess.values().sum::<u64>();
-    pb::JobStatus {
+    Ok(pb::JobStatus {
         job_id: row.id.clone(),
         name: row.name.clone(),
         state: state_pb(row.state) as i32,
@@ -259,7 +285,7 @@ pub fn status_of(farm: &Farm, row: &JobRow) -> pb::JobStatus {
         error: row.error.clone(),
         evaluations,
         seconds: farm.seconds(row),
-    }
+    })
 }
 
 async fn job_row_async(farm: &Arc<Farm>, id: &str) -> Result<JobRow, Status> {
@@ -269,7 +295,7 @@ async fn job_row_async(farm: &Arc<Farm>, id: &str) -> Result<JobRow, Status> {
 
 async fn status_async(farm: &Arc<Farm>, row: JobRow) -> Result<pb::JobStatus, Status> {
     let farm = farm.clone();
-    blocking(move || Ok(status_of(&farm, &row))).await
+    blocking(move || Ok(status_of(&farm, &row)?)).await
 }
 
 fn job_row(farm: &Farm, id: &str) -> Result<JobRow, Status> {
@@ -277,9 +303,8 @@ fn job_row(farm: &Farm, id: &str) -> Result<JobRow, Status> {
         return Err(Status::invalid_argument("job_id: missing or too long"));
     }
     farm.store
-        .job(id)
-        .map_err(internal)?
-        .ok_or_else(|| Status::not_found(format!("no job {id}")))
+        .job(id)?
+        .ok_or_else(|| FarmError::NoSuchJob(id.to_string()).into())
 }
 
 type EventStream = Pin<Box<dyn Stream<Item = Result<pb::JobEvent, Status>> + Send>>;
@@ -299,8 +324,7 @@ impl ClientService for Clients {
             farm.submit(&r.spec_toml, truth.as_deref(), targets.as_deref())
         })
         .await
-        .map_err(internal)?
-        .map_err(Status::invalid_argument)?;
+        .map_err(internal)??;
         tracing::info!(job = %id, "job accepted");
         Ok(Response::new(pb::SubmitResponse { job_id: id }))
     }
@@ -382,8 +406,7 @@ impl ClientService for Clients {
         let farm = self.farm.clone();
         let study = tokio::task::spawn_blocking(move || farm.study(&row))
             .await
-            .map_err(internal)?
-            .map_err(Status::internal)?;
+            .map_err(internal)??;
         Ok(Response::new(pb::ResultsResponse {
             study_json: serde_json::to_vec(&study).map_err(internal)?,
         }))
@@ -394,9 +417,9 @@ impl ClientService for Clients {
         let farm = self.farm.clone();
         let status = blocking(move || {
             job_row(&farm, &id)?;
-            farm.cancel(&id).map_err(Status::failed_precondition)?;
+            farm.cancel(&id)?;
             let row = job_row(&farm, &id)?;
-            Ok(status_of(&farm, &row))
+            Ok(status_of(&farm, &row)?)
         })
         .await?;
         Ok(Response::new(status))
@@ -408,8 +431,11 @@ impl ClientService for Clients {
     ) -> Result<Response<pb::ListResponse>, Status> {
         let farm = self.farm.clone();
         let jobs = blocking(move || {
-            let rows = farm.store.jobs().map_err(internal)?;
-            Ok(rows.iter().map(|r| status_of(&farm, r)).collect())
+            let rows = farm.store.jobs()?;
+            Ok(rows
+                .iter()
+                .map(|r| status_of(&farm, r))
+                .collect::<Result<_, _>>()?)
         })
         .await?;
         Ok(Response::new(pb::ListResponse { jobs }))

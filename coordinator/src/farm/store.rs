@@ -14,6 +14,7 @@
 use std::path::Path;
 use std::sync::Mutex;
 
+use rusqlite::types::Value;
 use rusqlite::{Connection, OptionalExtension, params};
 
 use fetalfarm_shared::codec;
@@ -66,33 +67,69 @@ impl JobState {
     }
 }
 
+/// Why the store could not do what was asked.
+#[derive(Debug, thiserror::Error)]
+pub enum StoreError {
+    /// SQLite failed (a locked or full file, an I/O error): worth another try.
+    #[error("store: {0}")]
+    Sql(rusqlite::Error),
+    /// A stored row does not parse: trying again cannot help, and taking it for a missing
+    /// row would silently start its work over.
+    #[error("store: a stored row cannot be read: {0}")]
+    Corrupt(#[from] codec::DecodeError),
+}
+
+impl StoreError {
+    /// Whether another try may succeed.
+    pub fn retryable(&self) -> bool {
+        matches!(self, Self::Sql(_))
+    }
+
+    fn corrupt(what: &str, message: impl std::fmt::Display) -> Self {
+        Self::Corrupt(codec::DecodeError {
+            what: what.to_string(),
+            message: message.to_string(),
+        })
+    }
+}
+
+impl From<rusqlite::Error> for StoreError {
+    fn from(e: rusqlite::Error) -> Self {
+        match e {
+            // A column of the wrong type is a row that does not parse.
+            rusqlite::Error::FromSqlConversionFailure(col, ty, e) => {
+                Self::corrupt(&format!("column {col} ({ty})"), e)
+            }
+            rusqlite::Error::InvalidColumnType(col, name, ty) => {
+                Self::corrupt(&format!("column {col} ({name})"), format!("a {ty}"))
+            }
+            e => Self::Sql(e),
+        }
+    }
+}
+
 /// A value of a column: CBOR when a blob, JSON (earlier versions) when text.
-fn decode<T: serde::de::DeserializeOwned>(
-    v: rusqlite::types::ValueRef<'_>,
-    col: usize,
-    what: &str,
-) -> Res<T> {
-    use rusqlite::types::{Type, ValueRef};
-    let fail = |ty: Type, e: Box<dyn std::error::Error + Send + Sync>| {
-        rusqlite::Error::FromSqlConversionFailure(col, ty, e)
-    };
+fn decode<T: serde::de::DeserializeOwned>(v: Value, what: &str) -> Res<T> {
     match v {
-        ValueRef::Blob(b) => codec::from_bytes(b, what).map_err(|e| fail(Type::Blob, Box::new(e))),
-        ValueRef::Text(t) => serde_json::from_slice(t).map_err(|e| {
-            fail(
-                Type::Text,
-                Box::new(codec::DecodeError {
-                    what: what.to_string(),
-                    message: e.to_string(),
-                }),
-            )
-        }),
-        other => Err(rusqlite::Error::InvalidColumnType(
-            col,
-            what.to_string(),
-            other.data_type(),
+        Value::Blob(b) => Ok(codec::from_bytes(&b, what)?),
+        Value::Text(t) => serde_json::from_str(&t).map_err(|e| StoreError::corrupt(what, e)),
+        other => Err(StoreError::corrupt(
+            what,
+            format!("a {} where CBOR or JSON was stored", other.data_type()),
         )),
     }
+}
+
+/// The columns of a job row, before they are parsed.
+struct RawJob {
+    id: String,
+    name: String,
+    job: Value,
+    state: String,
+    error: String,
+    created: f64,
+    finished: Option<f64>,
+    seconds: f64,
 }
 
 /// A job row.
@@ -113,7 +150,7 @@ pub struct Store {
     conn: Mutex<Connection>,
 }
 
-type Res<T> = Result<T, rusqlite::Error>;
+type Res<T> = Result<T, StoreError>;
 
 fn now() -> f64 {
     std::time::SystemTime::now()
@@ -197,24 +234,33 @@ impl Store {
         Ok(())
     }
 
-    fn row(r: &rusqlite::Row<'_>) -> Res<JobRow> {
-        let id: String = r.get(0)?;
-        let state: String = r.get(3)?;
-        Ok(JobRow {
-            job: decode(r.get_ref(2)?, 2, &format!("job {id}"))?,
-            state: JobState::parse(&state).ok_or_else(|| {
-                rusqlite::Error::FromSqlConversionFailure(
-                    3,
-                    rusqlite::types::Type::Text,
-                    format!("job {id}: unknown state `{state}`").into(),
-                )
-            })?,
-            id,
+    /// The columns of a job row as stored; [`Self::parse_row`] reads them.
+    fn raw_row(r: &rusqlite::Row<'_>) -> rusqlite::Result<RawJob> {
+        Ok(RawJob {
+            id: r.get(0)?,
             name: r.get(1)?,
+            job: r.get(2)?,
+            state: r.get(3)?,
             error: r.get(4)?,
             created: r.get(5)?,
             finished: r.get(6)?,
             seconds: r.get(7)?,
+        })
+    }
+
+    fn parse_row(raw: RawJob) -> Res<JobRow> {
+        let what = format!("job {}", raw.id);
+        Ok(JobRow {
+            job: decode(raw.job, &what)?,
+            state: JobState::parse(&raw.state).ok_or_else(|| {
+                StoreError::corrupt(&what, format!("unknown state `{}`", raw.state))
+            })?,
+            id: raw.id,
+            name: raw.name,
+            error: raw.error,
+            created: raw.created,
+            finished: raw.finished,
+            seconds: raw.seconds,
         })
     }
 
@@ -225,46 +271,51 @@ impl Store {
             .query_row(
                 &format!("SELECT {} FROM jobs WHERE id = ?1", Self::COLS),
                 [id],
-                Self::row,
+                Self::raw_row,
             )
-            .optional()
+            .optional()?
+            .map(Self::parse_row)
+            .transpose()
     }
 
-    /// Every readable job, in submission order (a row that cannot be read is logged and left
-    /// out, so that one bad row does not hide the others).
+    /// Every readable job, in submission order. A row that cannot be read is logged and
+    /// left out of the list, so that one bad row does not hide the others; read on its own
+    /// ([`Self::job`]) it is an error, and a coordinator starting parks its job with the
+    /// reason.
     pub fn jobs(&self) -> Res<Vec<JobRow>> {
-        let c = self.conn();
-        let mut st = c.prepare(&format!("SELECT {} FROM jobs ORDER BY seq", Self::COLS))?;
-        let rows = st.query_map([], Self::row)?;
-        let mut out = Vec::new();
-        for r in rows {
-            match r {
+        let raws: Vec<RawJob> = {
+            let c = self.conn();
+            let mut st = c.prepare(&format!("SELECT {} FROM jobs ORDER BY seq", Self::COLS))?;
+            st.query_map([], Self::raw_row)?
+                .collect::<rusqlite::Result<_>>()?
+        };
+        let mut out = Vec::with_capacity(raws.len());
+        for raw in raws {
+            match Self::parse_row(raw) {
                 Ok(r) => out.push(r),
-                Err(e @ rusqlite::Error::FromSqlConversionFailure(..)) => {
-                    tracing::error!("a job row cannot be read: {e}")
-                }
+                Err(e @ StoreError::Corrupt(_)) => tracing::error!("{e}"),
                 Err(e) => return Err(e),
             }
         }
         Ok(out)
     }
 
+    /// Every job not in a final state; the first row that cannot be read is the error.
     pub fn unfinished_jobs(&self) -> Res<Vec<JobRow>> {
-        Ok(self
-            .unfinished()?
+        self.unfinished()?
             .into_iter()
-            .filter_map(Result::ok)
-            .collect())
+            .map(|r| r.map_err(|(_, e)| e))
+            .collect()
     }
 
     /// Every job not in a final state (parked ones included), each read on its own: a row
     /// that cannot be read is its id and the error, and does not hide the others.
-    pub fn unfinished(&self) -> Res<Vec<Result<JobRow, (String, rusqlite::Error)>>> {
+    pub fn unfinished(&self) -> Res<Vec<Result<JobRow, (String, StoreError)>>> {
         let ids: Vec<(String, String)> = {
             let c = self.conn();
             let mut st = c.prepare("SELECT id, state FROM jobs ORDER BY seq")?;
             st.query_map([], |r| Ok((r.get(0)?, r.get(1)?)))?
-                .collect::<Res<_>>()?
+                .collect::<rusqlite::Result<_>>()?
         };
         Ok(ids
             .into_iter()
@@ -277,6 +328,21 @@ impl Store {
             .collect())
     }
 
+    /// The value of one column of one row, if the row exists, decoded.
+    fn one<T: serde::de::DeserializeOwned>(
+        &self,
+        sql: &str,
+        params: impl rusqlite::Params,
+        what: impl FnOnce() -> String,
+    ) -> Res<Option<T>> {
+        let v: Option<Value> = self
+            .conn()
+            .prepare_cached(sql)?
+            .query_row(params, |r| r.get(0))
+            .optional()?;
+        v.map(|v| decode(v, &what())).transpose()
+    }
+
     pub fn save_psi(&self, job: &str, guess: u32, psi: &Psi) -> Res<()> {
         let c = self.conn();
         let tx = c.unchecked_transaction()?;
@@ -285,7 +351,7 @@ impl Store {
         // The block just told is no longer needed piece by piece.
         tx.prepare_cached("DELETE FROM pieces WHERE job = ?1 AND guess = ?2")?
             .execute(params![job, guess])?;
-        tx.commit()
+        Ok(tx.commit()?)
     }
 
     /// The PSI state of a guess in its PSI stage: its driver's, or a PSI row stored by an
@@ -294,19 +360,11 @@ impl Store {
         if let Some(d) = self.driver(job, guess)? {
             return Ok(d.psi().cloned());
         }
-        self.conn()
-            .query_row(
-                "SELECT state FROM psi WHERE job = ?1 AND guess = ?2",
-                params![job, guess],
-                |r| {
-                    decode(
-                        r.get_ref(0)?,
-                        0,
-                        &format!("PSI state of job {job} guess {guess}"),
-                    )
-                },
-            )
-            .optional()
+        self.one(
+            "SELECT state FROM psi WHERE job = ?1 AND guess = ?2",
+            params![job, guess],
+            || format!("PSI state of job {job} guess {guess}"),
+        )
     }
 
     /// Stores the state of a guess's driver (after a tell), and forgets the pieces of the
@@ -322,25 +380,17 @@ impl Store {
             "DELETE FROM pieces WHERE job = ?1 AND guess = ?2",
             params![job, guess],
         )?;
-        tx.commit()
+        Ok(tx.commit()?)
     }
 
     /// The stored driver of a guess. A row that does not parse is an error, not a miss:
     /// starting the guess over would hide it.
     pub fn driver(&self, job: &str, guess: u32) -> Res<Option<GuessDriver>> {
-        self.conn()
-            .query_row(
-                "SELECT state FROM drivers WHERE job = ?1 AND guess = ?2",
-                params![job, guess],
-                |r| {
-                    decode(
-                        r.get_ref(0)?,
-                        0,
-                        &format!("driver state of job {job} guess {guess}"),
-                    )
-                },
-            )
-            .optional()
+        self.one(
+            "SELECT state FROM drivers WHERE job = ?1 AND guess = ?2",
+            params![job, guess],
+            || format!("driver state of job {job} guess {guess}"),
+        )
     }
 
     pub fn save_piece(
@@ -361,20 +411,34 @@ impl Store {
         Ok(())
     }
 
+    /// The stored pieces of a PSI block. A piece whose bytes are not whole f64 values is
+    /// an error, not a shorter piece.
     pub fn pieces(&self, job: &str, guess: u32, iteration: u32) -> Res<Vec<(u32, Vec<f64>)>> {
-        let c = self.conn();
-        let mut st = c.prepare(
-            "SELECT piece, vals FROM pieces WHERE job = ?1 AND guess = ?2 AND iteration = ?3",
-        )?;
-        st.query_map(params![job, guess, iteration], |r| {
-            let b: Vec<u8> = r.get(1)?;
-            let v = b
-                .chunks_exact(8)
-                .map(|c| f64::from_le_bytes(c.try_into().expect("8 bytes")))
-                .collect();
-            Ok((r.get(0)?, v))
-        })?
-        .collect()
+        let rows: Vec<(u32, Vec<u8>)> = {
+            let c = self.conn();
+            let mut st = c.prepare_cached(
+                "SELECT piece, vals FROM pieces WHERE job = ?1 AND guess = ?2 AND iteration = ?3",
+            )?;
+            st.query_map(params![job, guess, iteration], |r| {
+                Ok((r.get(0)?, r.get(1)?))
+            })?
+            .collect::<rusqlite::Result<_>>()?
+        };
+        rows.into_iter()
+            .map(|(k, b)| {
+                if !b.len().is_multiple_of(8) {
+                    return Err(StoreError::corrupt(
+                        &format!("piece {k} of job {job} guess {guess} block {iteration}"),
+                        format!("{} bytes are not whole f64 values", b.len()),
+                    ));
+                }
+                let v = b
+                    .chunks_exact(8)
+                    .map(|c| f64::from_le_bytes(c.try_into().expect("8 bytes")))
+                    .collect();
+                Ok((k, v))
+            })
+            .collect()
     }
 
     pub fn save_result(&self, job: &str, r: &RunResult) -> Res<()> {
@@ -386,34 +450,25 @@ impl Store {
     }
 
     pub fn result(&self, job: &str, guess: u32, method: Method) -> Res<Option<RunResult>> {
-        self.conn()
-            .query_row(
-                "SELECT result FROM results WHERE job = ?1 AND guess = ?2 AND method = ?3",
-                params![job, guess, method.name()],
-                |r| {
-                    decode(
-                        r.get_ref(0)?,
-                        0,
-                        &format!("result of job {job} guess {guess} {}", method.name()),
-                    )
-                },
-            )
-            .optional()
+        self.one(
+            "SELECT result FROM results WHERE job = ?1 AND guess = ?2 AND method = ?3",
+            params![job, guess, method.name()],
+            || format!("result of job {job} guess {guess} {}", method.name()),
+        )
     }
 
     /// Every stage result of a job, by guess then method.
     pub fn results(&self, job: &str) -> Res<Vec<RunResult>> {
-        let c = self.conn();
-        let mut st = c.prepare("SELECT guess, method, result FROM results WHERE job = ?1")?;
-        let mut v: Vec<RunResult> = st
-            .query_map([job], |r| {
-                let (g, m): (u32, String) = (r.get(0)?, r.get(1)?);
-                decode(
-                    r.get_ref(2)?,
-                    2,
-                    &format!("result of job {job} guess {g} {m}"),
-                )
-            })?
+        let rows: Vec<(u32, String, Value)> = {
+            let c = self.conn();
+            let mut st =
+                c.prepare_cached("SELECT guess, method, result FROM results WHERE job = ?1")?;
+            st.query_map([job], |r| Ok((r.get(0)?, r.get(1)?, r.get(2)?)))?
+                .collect::<rusqlite::Result<_>>()?
+        };
+        let mut v: Vec<RunResult> = rows
+            .into_iter()
+            .map(|(g, m, v)| decode(v, &format!("result of job {job} guess {g} {m}")))
             .collect::<Res<_>>()?;
         v.sort_by_key(|r| (r.guess, r.method));
         Ok(v)
@@ -432,9 +487,11 @@ impl Store {
             }
             None => 4_294_967_294,
         };
-        c.query_row(&format!("PRAGMA max_page_count = {pages}"), [], |r| {
-            r.get::<_, u64>(0)
-        })
+        Ok(
+            c.query_row(&format!("PRAGMA max_page_count = {pages}"), [], |r| {
+                r.get::<_, u64>(0)
+            })?,
+        )
     }
 
     pub fn put_blob(&self, hash: &str, data: &[u8]) -> Res<()> {
@@ -446,11 +503,12 @@ impl Store {
     }
 
     pub fn blob(&self, hash: &str) -> Res<Option<Vec<u8>>> {
-        self.conn()
+        Ok(self
+            .conn()
             .query_row("SELECT data FROM blobs WHERE hash = ?1", [hash], |r| {
                 r.get(0)
             })
-            .optional()
+            .optional()?)
     }
 }
 

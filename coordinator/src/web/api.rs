@@ -81,9 +81,9 @@ fn owner_of(_row: &JobRow) -> Option<String> {
     None
 }
 
-fn summary(farm: &Farm, row: &JobRow) -> JobSummary {
-    let st = status_of(farm, row);
-    JobSummary {
+fn summary(farm: &Farm, row: &JobRow) -> ApiResult<JobSummary> {
+    let st = status_of(farm, row).map_err(ApiError::internal)?;
+    Ok(JobSummary {
         id: row.id.clone(),
         name: row.name.clone(),
         state: row.state.as_str(),
@@ -98,7 +98,7 @@ fn summary(farm: &Farm, row: &JobRow) -> JobSummary {
         seconds: st.seconds,
         created: row.created,
         finished: row.finished,
-    }
+    })
 }
 
 /// The job `id` if `who` may see it (someone else's job is "not found", not "forbidden").
@@ -140,7 +140,7 @@ pub async fn jobs(State(app): State<App>, headers: HeaderMap) -> ApiResult<Json<
                 .iter()
                 .filter(|r| who.may_see(owner_of(r).as_deref()))
                 .map(|r| summary(&farm, r))
-                .collect(),
+                .collect::<ApiResult<_>>()?,
         }))
     })
     .await
@@ -414,7 +414,7 @@ pub async fn job(
             Vec::new()
         };
         Ok(Json(JobDetail {
-            summary: summary(farm, &row),
+            summary: summary(farm, &row)?,
             metric: job.metric.label().to_string(),
             seed: job.seed,
             observed: job.objective.targets.names(),
@@ -447,10 +447,10 @@ pub async fn cancel(
             ));
         }
         farm.cancel(&id)
-            .map_err(|e| ApiError::new(StatusCode::CONFLICT, e))?;
+            .map_err(|e| ApiError::new(StatusCode::CONFLICT, e.to_string()))?;
         tracing::info!(job = %id, user = %who.user, "cancelled from the web page");
         let row = visible_job(&farm, &who, &id)?;
-        Ok(Json(summary(&farm, &row)))
+        Ok(Json(summary(&farm, &row)?))
     })
     .await
 }
@@ -590,7 +590,7 @@ impl FileCache {
         if let Some(f) = self.inner.lock().expect("no panics").by_job.get(&row.id) {
             return Ok(f.clone());
         }
-        let study = farm.study(row)?;
+        let study = farm.study(row).map_err(|e| e.to_string())?;
         let dir = tempfile::tempdir().map_err(|e| format!("a scratch directory: {e}"))?;
         fetalfarm_shared::report::study::write_study(dir.path(), &study)?;
         let mut files: Vec<(String, Vec<u8>)> = Vec::new();
