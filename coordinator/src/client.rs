@@ -25,7 +25,7 @@ pub async fn connect(
 ) -> anyhow::Result<Client> {
     let mut ep = Endpoint::from_shared(url.to_string())
         .with_context(|| format!("coordinator address {url}"))?
-        .connect_timeout(Duration::from_secs(5))
+        .connect_timeout(fetalfarm_shared::limits::CONNECT_TIMEOUT)
         .http2_keep_alive_interval(Duration::from_secs(20))
         .keep_alive_while_idle(true);
     if url.starts_with("https://") {

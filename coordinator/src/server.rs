@@ -18,7 +18,7 @@ use crate::farm::{Farm, FarmConfig};
 use crate::web;
 
 /// Largest gRPC message accepted, bytes.
-pub const MAX_MESSAGE: usize = 32 << 20;
+pub const MAX_MESSAGE: usize = fetalfarm_shared::limits::MAX_MESSAGE_BYTES;
 
 /// How to serve.
 #[derive(Clone)]

@@ -6,7 +6,8 @@ use thiserror::Error;
 #[derive(Debug, Error, Clone, PartialEq)]
 pub enum ParamError {
     #[error(
-        "unknown parameter name `{0}` (the 72 names are listed in docs/MODEL.md, e.g. R_BR, C_PLAC, E_sysL)"
+        "unknown parameter name `{0}` (the {n} names are listed in docs/MODEL.md, e.g. R_BR, C_PLAC, E_sysL)",
+        n = crate::NUM_PARAMS
     )]
     UnknownName(String),
     #[error("parameter {name} is not finite ({value})")]

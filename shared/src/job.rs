@@ -207,19 +207,7 @@ pub struct JobLimits {
 
 impl Default for JobLimits {
     fn default() -> Self {
-        Self {
-            max_guesses: 1000,
-            max_forward_runs: 200_000_000,
-            max_memory_bytes: 4 << 30,
-            max_psi_block: 2000,
-            max_psi_budget: 2_000_000,
-            max_psi_candidates: 50,
-            max_lm_iterations: 10_000,
-            max_cycles: 200,
-            min_dt: 1e-5,
-            max_enkf_members: 20_000,
-            max_enkf_cycles: 200,
-        }
+        crate::limits::JOB
     }
 }
 
@@ -619,9 +607,6 @@ impl JobSpec {
         )?;
         if self.guesses == 0 {
             return bad("guesses", "must be at least 1");
-        }
-        if self.guesses > 10_000 {
-            return bad("guesses", "at most 10000");
         }
         if !(self.noise.is_finite() && self.noise >= 0.0 && self.noise < 1.0) {
             return bad(

@@ -14,6 +14,7 @@ pub mod codec;
 pub mod error;
 pub mod fit;
 pub mod job;
+pub mod limits;
 pub mod methods;
 pub mod model;
 pub mod report;

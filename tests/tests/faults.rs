@@ -37,7 +37,7 @@ async fn worker_client(url: &str) -> WorkerClient {
         ch,
         fetalfarm_worker::Token::new(Some(WORKER_TOKEN)).unwrap(),
     )
-    .max_decoding_message_size(64 << 20)
+    .max_decoding_message_size(fetalfarm_shared::limits::MAX_MESSAGE_BYTES)
 }
 
 async fn register(c: &mut WorkerClient, name: &str) -> String {

@@ -95,7 +95,7 @@ async fn sim_worker(
 ) {
     let token = fetalfarm_worker::Token::new(Some(WORKER_TOKEN)).unwrap();
     let mut c: Client = WorkerServiceClient::with_interceptor(channel(&url).await, token)
-        .max_decoding_message_size(64 << 20);
+        .max_decoding_message_size(fetalfarm_shared::limits::MAX_MESSAGE_BYTES);
     let reg = c
         .register(pb::RegisterRequest {
             name: format!("sim{k}"),

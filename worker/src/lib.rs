@@ -15,7 +15,7 @@ use fetalfarm_shared::ParamError;
 use fetalfarm_shared::fit::evaluator::{Evaluator, LocalEvaluator};
 use fetalfarm_shared::job::TaskContext;
 use fetalfarm_shared::methods::study::{GuessTask, RunResult};
-use fetalfarm_shared::{NUM_PARAMS, ParameterSet};
+use fetalfarm_shared::{NUM_PARAMS, ParameterSet, limits};
 use tokio::sync::{Notify, watch};
 use tonic::codegen::InterceptedService;
 use tonic::service::Interceptor;
@@ -267,7 +267,7 @@ impl std::fmt::Debug for WorkerConfig {
 
 /// Every call but a lease's wait ends within this (a coordinator that stopped answering
 /// is noticed, not waited on for ever).
-pub const RPC_DEADLINE: Duration = Duration::from_secs(30);
+pub const RPC_DEADLINE: Duration = limits::RPC_DEADLINE;
 
 /// The wait before reconnecting after `failures` sessions in a row ended in an error:
 /// doubling from 200 ms up to 10 s, with ±50% jitter so that a farm of workers does not
@@ -298,7 +298,7 @@ impl WorkerConfig {
             threads: (cores / slots.max(1)).max(1),
             token: None,
             ca_pem: None,
-            drain_timeout: Duration::from_secs(60),
+            drain_timeout: limits::DRAIN_TIMEOUT,
         }
     }
 }
@@ -313,7 +313,7 @@ fn hostname() -> String {
 
 async fn connect(cfg: &WorkerConfig) -> anyhow::Result<Client> {
     let mut ep = Endpoint::from_shared(cfg.coordinator.clone())?
-        .connect_timeout(Duration::from_secs(5))
+        .connect_timeout(limits::CONNECT_TIMEOUT)
         .timeout(RPC_DEADLINE)
         .http2_keep_alive_interval(Duration::from_secs(10))
         .keep_alive_timeout(Duration::from_secs(20))
@@ -329,8 +329,8 @@ async fn connect(cfg: &WorkerConfig) -> anyhow::Result<Client> {
     let ch = ep.connect().await?;
     Ok(
         WorkerServiceClient::with_interceptor(ch, Token::new(cfg.token.as_deref())?)
-            .max_decoding_message_size(64 << 20)
-            .max_encoding_message_size(64 << 20),
+            .max_decoding_message_size(limits::MAX_MESSAGE_BYTES)
+            .max_encoding_message_size(limits::MAX_MESSAGE_BYTES),
     )
 }
 
@@ -556,7 +556,7 @@ async fn session(
             }
             let mut s = stop.clone();
             let leased = tokio::select! {
-                r = client.lease(pb::LeaseRequest { worker_id: worker_id.clone(), max_tasks: free as u32, wait_ms: 1000 }) => r?.into_inner(),
+                r = client.lease(pb::LeaseRequest { worker_id: worker_id.clone(), max_tasks: free as u32, wait_ms: limits::LEASE_WAIT.as_millis() as u64 }) => r?.into_inner(),
                 _ = s.wait_for(|v| *v) => continue,
                 _ = lost_rx.wait_for(|v| *v) => anyhow::bail!("the coordinator no longer knows this worker"),
             };

@@ -9,6 +9,7 @@ use fetalfarm_coordinator::farm::FarmConfig;
 use fetalfarm_coordinator::farm::auth::token_from_env;
 use fetalfarm_coordinator::server::{ServeConfig, start};
 use fetalfarm_proto::v1 as pb;
+use fetalfarm_shared::limits;
 use fetalfarm_worker::shutdown_signal;
 
 use super::run::JobArgs;
@@ -36,17 +37,17 @@ pub struct ServeArgs {
     #[arg(long, value_name = "FILE.pem", requires = "tls_cert")]
     tls_key: Option<PathBuf>,
     /// Seconds a lease lasts without a heartbeat.
-    #[arg(long, default_value_t = 10.0)]
+    #[arg(long, default_value_t = limits::LEASE_TTL.as_secs_f64())]
     lease_ttl: f64,
     /// Seconds with no worker alive while work waits before the coordinator warns (the work
     /// keeps waiting for workers).
-    #[arg(long, default_value_t = 60.0)]
+    #[arg(long, default_value_t = limits::NO_WORKER_GRACE.as_secs_f64())]
     no_worker_grace: f64,
     /// A task running this many times its kind's median time is started again elsewhere.
-    #[arg(long, default_value_t = 4.0)]
+    #[arg(long, default_value_t = limits::SPECULATION_FACTOR)]
     speculation_factor: f64,
     /// Parameter vectors per evaluation task.
-    #[arg(long, default_value_t = 50)]
+    #[arg(long, default_value_t = limits::PIECE_RUNS)]
     piece: usize,
 }
 

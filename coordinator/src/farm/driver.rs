@@ -13,7 +13,7 @@ use fetalfarm_shared::methods::driver::{GuessDriver, Reply, Request, Step};
 use fetalfarm_shared::methods::lm::{LmAnswer, LmAsk};
 use fetalfarm_shared::methods::study::{GuessTask, Progress, RunResult};
 use fetalfarm_shared::report::study::{Study, guess_pi_spread};
-use fetalfarm_shared::{NUM_PARAMS, farm_context};
+use fetalfarm_shared::{NUM_PARAMS, farm_context, limits};
 use sha2::{Digest, Sha256};
 use tokio::sync::broadcast;
 
@@ -44,13 +44,13 @@ impl Default for FarmConfig {
     fn default() -> Self {
         Self {
             scheduler: SchedulerConfig::default(),
-            piece: 50,
-            max_spec_bytes: 64 << 10,
-            max_targets_bytes: 16 << 20,
+            piece: limits::PIECE_RUNS,
+            max_spec_bytes: limits::MAX_SPEC_BYTES,
+            max_targets_bytes: limits::MAX_TARGETS_BYTES,
             limits: JobLimits::default(),
-            max_restarts: 3,
-            restart_delay: Duration::from_secs(2),
-            store_retry_max: Duration::from_secs(5),
+            max_restarts: limits::DRIVER_RESTARTS,
+            restart_delay: limits::RESTART_DELAY,
+            store_retry_max: limits::STORE_RETRY_MAX,
         }
     }
 }

@@ -12,9 +12,9 @@ use std::time::{Duration, Instant};
 use prometheus_client::metrics::histogram::{Histogram, exponential_buckets};
 use tokio::sync::{Notify, oneshot};
 
-use fetalfarm_shared::NUM_PARAMS;
 use fetalfarm_shared::job::Method;
 use fetalfarm_shared::methods::study::RunResult;
+use fetalfarm_shared::{NUM_PARAMS, limits};
 
 /// Timing and retry settings.
 #[derive(Debug, Clone, Copy)]
@@ -37,11 +37,11 @@ pub struct SchedulerConfig {
 impl Default for SchedulerConfig {
     fn default() -> Self {
         Self {
-            lease_ttl: Duration::from_secs(10),
-            heartbeat_interval: Duration::from_secs(2),
-            max_attempts: 3,
-            speculation_factor: 4.0,
-            no_worker_grace: Duration::from_secs(60),
+            lease_ttl: limits::LEASE_TTL,
+            heartbeat_interval: limits::HEARTBEAT_INTERVAL,
+            max_attempts: limits::TASK_ATTEMPTS,
+            speculation_factor: limits::SPECULATION_FACTOR,
+            no_worker_grace: limits::NO_WORKER_GRACE,
         }
     }
 }
@@ -75,16 +75,35 @@ pub enum TaskSpec {
     },
 }
 
+/// What kind of task a [`TaskSpec`] is: the wire's `TaskKind`, and the key of the
+/// duration statistics.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum TaskKind {
+    Eval,
+    Guess,
+    Residuals,
+    Jacobian,
+}
+
+impl TaskKind {
+    pub const ALL: [Self; 4] = [Self::Eval, Self::Guess, Self::Residuals, Self::Jacobian];
+
+    /// Its index in [`Self::ALL`].
+    pub fn index(self) -> usize {
+        self as usize
+    }
+}
+
 /// Kinds of task, for their duration statistics.
-const TASK_KINDS: usize = 4;
+const TASK_KINDS: usize = TaskKind::ALL.len();
 
 impl TaskSpec {
-    fn kind(&self) -> usize {
+    pub fn kind(&self) -> TaskKind {
         match self {
-            Self::Eval { .. } => 0,
-            Self::Guess { .. } => 1,
-            Self::Residuals { .. } => 2,
-            Self::Jacobian { .. } => 3,
+            Self::Eval { .. } => TaskKind::Eval,
+            Self::Guess { .. } => TaskKind::Guess,
+            Self::Residuals { .. } => TaskKind::Residuals,
+            Self::Jacobian { .. } => TaskKind::Jacobian,
         }
     }
 
@@ -679,7 +698,7 @@ impl Scheduler {
                         .or_default()
                         .insert((task.to_string(), a));
                 }
-                let d = &mut g.durations[kind];
+                let d = &mut g.durations[kind.index()];
                 d.push_back(elapsed);
                 if d.len() > 200 {
                     d.pop_front();
@@ -847,7 +866,7 @@ impl Scheduler {
             if e.speculated || e.queued || e.running.len() != 1 || live < 2 {
                 continue;
             }
-            if let Some(m) = medians[e.spec.kind()] {
+            if let Some(m) = medians[e.spec.kind().index()] {
                 let age = now.duration_since(e.running[0].started).as_secs_f64();
                 if age > factor * m.max(0.05) {
                     e.speculated = true;
@@ -953,7 +972,7 @@ mod tests {
     fn eval() -> TaskSpec {
         TaskSpec::Eval {
             context: "h".into(),
-            params: vec![1.0; 72],
+            params: vec![1.0; NUM_PARAMS],
         }
     }
 
@@ -1063,7 +1082,7 @@ mod tests {
             "j",
             TaskSpec::Eval {
                 context: "h".into(),
-                params: vec![1.0; 3 * 72],
+                params: vec![1.0; 3 * NUM_PARAMS],
             },
         );
         for answer in [

@@ -7,16 +7,14 @@ use std::time::Duration;
 use fetalfarm_proto::v1 as pb;
 use fetalfarm_proto::v1::client_service_server::ClientService;
 use fetalfarm_proto::v1::worker_service_server::WorkerService;
+use fetalfarm_shared::limits;
 use tokio_stream::Stream;
 use tonic::{Request, Response, Status};
 
 use super::Farm;
 use super::driver::FarmError;
-use super::scheduler::{FailureKind, TaskOutput, TaskSpec};
+use super::scheduler::{FailureKind, TaskKind, TaskOutput, TaskSpec};
 use super::store::{JobRow, JobState, StoreError};
-
-/// Longest wait for a result to be stored before its report is answered.
-const ACK_WAIT: Duration = Duration::from_secs(20);
 
 /// The version a worker must run.
 pub const VERSION: &str = env!("CARGO_PKG_VERSION");
@@ -73,13 +71,22 @@ impl WorkerService for Workers {
         req: Request<pb::RegisterRequest>,
     ) -> Result<Response<pb::RegisterResponse>, Status> {
         let r = req.into_inner();
-        if r.slots == 0 || r.slots > 1024 {
-            return Err(Status::invalid_argument("slots must be in 1..=1024"));
+        if r.slots == 0 || r.slots > limits::MAX_WORKER_SLOTS {
+            return Err(Status::invalid_argument(format!(
+                "slots must be in 1..={}",
+                limits::MAX_WORKER_SLOTS
+            )));
         }
-        if r.name.len() > 200 {
-            return Err(Status::invalid_argument("name: at most 200 bytes"));
+        if r.name.len() > limits::MAX_WORKER_NAME_BYTES {
+            return Err(Status::invalid_argument(format!(
+                "name: at most {} bytes",
+                limits::MAX_WORKER_NAME_BYTES
+            )));
         }
-        if r.version.len() > 64 || r.previous_id.len() > 300 || r.running.len() > 4096 {
+        if r.version.len() > limits::MAX_VERSION_BYTES
+            || r.previous_id.len() > limits::MAX_WORKER_ID_BYTES
+            || r.running.len() > limits::MAX_RUNNING_LISTED
+        {
             return Err(Status::invalid_argument(
                 "version, previous_id or running: too long",
             ));
@@ -114,8 +121,8 @@ impl WorkerService for Workers {
         req: Request<pb::LeaseRequest>,
     ) -> Result<Response<pb::LeaseResponse>, Status> {
         let r = req.into_inner();
-        let wait = Duration::from_millis(r.wait_ms.min(30_000));
-        let max = (r.max_tasks as usize).clamp(1, 64);
+        let wait = Duration::from_millis(r.wait_ms).min(limits::MAX_LEASE_WAIT);
+        let max = (r.max_tasks as usize).clamp(1, limits::MAX_TASKS_PER_LEASE);
         let Some(tasks) = self.farm.scheduler.lease(&r.worker_id, max, wait).await else {
             return Ok(Response::new(pb::LeaseResponse {
                 tasks: vec![],
@@ -131,25 +138,20 @@ impl WorkerService for Workers {
                     job_id: t.job_id,
                     ..Default::default()
                 };
+                out.kind = kind_pb(t.spec.kind()) as i32;
                 match &*t.spec {
-                    TaskSpec::Eval { context, params } => {
-                        out.kind = pb::TaskKind::Eval as i32;
+                    TaskSpec::Eval { context, params }
+                    | TaskSpec::Residuals {
+                        context, params, ..
+                    } => {
                         out.objective_hash = context.clone();
                         out.params = params.clone();
                     }
                     TaskSpec::Guess {
                         context, task_json, ..
                     } => {
-                        out.kind = pb::TaskKind::Guess as i32;
                         out.objective_hash = context.clone();
                         out.guess_json = task_json.clone();
-                    }
-                    TaskSpec::Residuals {
-                        context, params, ..
-                    } => {
-                        out.kind = pb::TaskKind::Residuals as i32;
-                        out.objective_hash = context.clone();
-                        out.params = params.clone();
                     }
                     TaskSpec::Jacobian {
                         context,
@@ -157,7 +159,6 @@ impl WorkerService for Workers {
                         free,
                         ..
                     } => {
-                        out.kind = pb::TaskKind::Jacobian as i32;
                         out.objective_hash = context.clone();
                         out.params = point.clone();
                         out.free = free.clone();
@@ -233,7 +234,7 @@ impl WorkerService for Workers {
         // is durable. A store that stays stuck (a full disk) is not waited on beyond the
         // worker's deadline; the driver keeps the result and goes on writing it.
         if let Some(stored) = stored {
-            let _ = tokio::time::timeout(ACK_WAIT, stored).await;
+            let _ = tokio::time::timeout(limits::ACK_WAIT, stored).await;
         }
         Ok(Response::new(pb::CompleteResponse { accepted }))
     }
@@ -243,7 +244,7 @@ impl WorkerService for Workers {
         req: Request<pb::GetBlobRequest>,
     ) -> Result<Response<pb::GetBlobResponse>, Status> {
         let hash = req.into_inner().hash;
-        if hash.len() > 128 {
+        if hash.len() > limits::MAX_HASH_BYTES {
             return Err(Status::invalid_argument("hash: too long"));
         }
         let farm = self.farm.clone();
@@ -252,6 +253,15 @@ impl WorkerService for Workers {
             Some(data) => Ok(Response::new(pb::GetBlobResponse { data })),
             None => Err(Status::not_found(format!("no blob {hash}"))),
         }
+    }
+}
+
+fn kind_pb(k: TaskKind) -> pb::TaskKind {
+    match k {
+        TaskKind::Eval => pb::TaskKind::Eval,
+        TaskKind::Guess => pb::TaskKind::Guess,
+        TaskKind::Residuals => pb::TaskKind::Residuals,
+        TaskKind::Jacobian => pb::TaskKind::Jacobian,
     }
 }
 
@@ -299,7 +309,7 @@ async fn status_async(farm: &Arc<Farm>, row: JobRow) -> Result<pb::JobStatus, St
 }
 
 fn job_row(farm: &Farm, id: &str) -> Result<JobRow, Status> {
-    if id.is_empty() || id.len() > 64 {
+    if id.is_empty() || id.len() > limits::MAX_JOB_ID_BYTES {
         return Err(Status::invalid_argument("job_id: missing or too long"));
     }
     farm.store

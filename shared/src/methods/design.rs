@@ -171,9 +171,10 @@ fn sqrt_psd(h: &DMatrix<f64>) -> DMatrix<f64> {
 /// The design as a Markdown table.
 pub fn table(d: &Design) -> String {
     let mut s = format!(
-        "Observed: {}. Candidates with σ = {}; ranked by the reduction of log det of the 12 key parameters' posterior covariance.\n\n",
+        "Observed: {}. Candidates with σ = {}; ranked by the reduction of log det of the {} key parameters' posterior covariance.\n\n",
         d.observed.join(", "),
-        d.sigma
+        d.sigma,
+        KEY_PARAMS.len()
     );
     s.push_str("| rank | add tracing | log det reduction (nats) | key sd shrink (geometric mean) | most helped key parameter |\n|---:|---|---:|---:|---|\n");
     for (k, c) in d.candidates.iter().enumerate() {

@@ -81,8 +81,11 @@ impl EnkfConfig {
                 format!("needs at least 2 members, got {}", self.members),
             ));
         }
-        if self.members > 100_000 {
-            return Err(("enkf.members", "at most 100000".into()));
+        if self.members > crate::limits::ENKF_MEMBERS {
+            return Err((
+                "enkf.members",
+                format!("at most {}", crate::limits::ENKF_MEMBERS),
+            ));
         }
         if !(self.obs_noise.is_finite() && self.obs_noise > 0.0) {
             return Err((
@@ -105,8 +108,11 @@ impl EnkfConfig {
         if !(self.log_sd.is_finite() && self.log_sd > 0.0) {
             return Err(("enkf.log_sd", "must be positive".into()));
         }
-        if self.cycles == 0 || self.cycles > 1000 {
-            return Err(("enkf.cycles", "must be in 1..=1000".into()));
+        if self.cycles == 0 || self.cycles > crate::limits::ENKF_CYCLES {
+            return Err((
+                "enkf.cycles",
+                format!("must be in 1..={}", crate::limits::ENKF_CYCLES),
+            ));
         }
         if self.every == 0 {
             return Err(("enkf.every", "must be at least 1".into()));

@@ -297,8 +297,10 @@ pub fn method_stats(runs: &[RunResult], truth: &ParameterSet) -> Vec<MethodStats
             MethodStats {
                 method,
                 guesses: rs.len(),
-                key_mean_abs_xbar: key.iter().map(|&i| params[i].xbar.abs()).sum::<f64>() / 12.0,
-                key_mean_sigma: key.iter().map(|&i| params[i].sigma).sum::<f64>() / 12.0,
+                key_mean_abs_xbar: key.iter().map(|&i| params[i].xbar.abs()).sum::<f64>()
+                    / key.len() as f64,
+                key_mean_sigma: key.iter().map(|&i| params[i].sigma).sum::<f64>()
+                    / key.len() as f64,
                 key_max_abs_xbar: kmax,
                 key_max_param: kname.to_string(),
                 all_max_abs_xbar: params.iter().map(|p| p.xbar.abs()).fold(0.0, f64::max),

@@ -265,8 +265,9 @@ impl ParameterSet {
 
     /// All 72 parameters as TOML, in MODEL.md order, with units as comments.
     pub fn to_toml_string(&self) -> String {
-        let mut s =
-            String::from("# fetalfarm parameter set: 72 parameters of the lumped fetal model\n");
+        let mut s = format!(
+            "# fetalfarm parameter set: {NUM_PARAMS} parameters of the lumped fetal model\n"
+        );
         for i in 0..NUM_PARAMS {
             s.push_str(&format!(
                 "{} = {:?}  # {}\n",

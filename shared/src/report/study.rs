@@ -587,7 +587,7 @@ pub fn write_study(dir: &Path, study: &Study) -> Result<(), String> {
         for m in &stats {
             writeln!(
                 md,
-                "- {}: mean |x̄| over the key parameters {:.2}%, largest {:.2}% ({}); over all 72, largest |x̄| {:.2}%, largest single error {:.2}%.",
+                "- {}: mean |x̄| over the key parameters {:.2}%, largest {:.2}% ({}); over all {NUM_PARAMS}, largest |x̄| {:.2}%, largest single error {:.2}%.",
                 m.method.label(job.metric),
                 m.key_mean_abs_xbar,
                 m.key_max_abs_xbar,
@@ -611,7 +611,11 @@ pub fn write_study(dir: &Path, study: &Study) -> Result<(), String> {
             )
             .unwrap();
         }
-        md.push_str("\nAll 72 parameters: [params.csv](params.csv).\n\n");
+        writeln!(
+            md,
+            "\nAll {NUM_PARAMS} parameters: [params.csv](params.csv).\n"
+        )
+        .unwrap();
 
         let spread: Vec<(String, Vec<(f64, f64)>)> = stats
             .iter()
@@ -626,7 +630,7 @@ pub fn write_study(dir: &Path, study: &Study) -> Result<(), String> {
             "spread.svg",
             &figures::spread_svg(
                 &format!(
-                    "Case {}: spread against error, 72 parameters",
+                    "Case {}: spread against error, {NUM_PARAMS} parameters",
                     job.observed_label
                 ),
                 &spread,
@@ -661,7 +665,11 @@ pub fn write_study(dir: &Path, study: &Study) -> Result<(), String> {
         md.push_str(
             "- [fit.svg](fit.svg): fitted against target tracings, observed ones framed (Fig. 3)\n",
         );
-        md.push_str("- [spread.svg](spread.svg): σ against |x̄| for the 72 parameters (Fig. 4)\n");
+        writeln!(
+            md,
+            "- [spread.svg](spread.svg): σ against |x̄| for the {NUM_PARAMS} parameters (Fig. 4)"
+        )
+        .unwrap();
         md.push_str(
             "- [key_errors.svg](key_errors.svg): x̄ of the key parameters by method (Figs. 5–6)\n",
         );
@@ -899,7 +907,7 @@ fn posterior_section(study: &Study, best: &RunResult, post: &Posterior) -> Strin
         }
         writeln!(md, " {:.2} | {} |", p.ratio, p.verdict.label()).unwrap();
     }
-    writeln!(md, "\nThe 12 key parameters shown; all free parameters' intervals are in results.json (`interval95`, `sd_log`, `identifiability`). x̄ and σ are over the {} guesses of this method.\n", job.starts.len()).unwrap();
+    writeln!(md, "\nThe {} key parameters shown; all free parameters' intervals are in results.json (`interval95`, `sd_log`, `identifiability`). x̄ and σ are over the {} guesses of this method.\n", KEY_PARAMS.len(), job.starts.len()).unwrap();
     let cov = coverage_by_method(study);
     if !cov.is_empty() {
         md.push_str("Coverage of the 95% intervals (free parameters × guesses whose interval holds the truth):\n\n");
@@ -958,8 +966,9 @@ fn posterior_section(study: &Study, best: &RunResult, post: &Posterior) -> Strin
     for (k, d) in post.weakest_key.iter().enumerate() {
         writeln!(
             md,
-            "| {} | key 12 | {:.3} | {} |",
+            "| {} | key {} | {:.3} | {} |",
             k + 1,
+            KEY_PARAMS.len(),
             d.sd_log,
             d.describe()
         )

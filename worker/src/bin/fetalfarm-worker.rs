@@ -34,7 +34,7 @@ struct Args {
     #[arg(long, value_name = "ADDR")]
     health: Option<std::net::SocketAddr>,
     /// On SIGTERM, seconds running tasks may take before they are handed back.
-    #[arg(long, default_value_t = 60)]
+    #[arg(long, default_value_t = fetalfarm_shared::limits::DRAIN_TIMEOUT.as_secs())]
     drain_timeout: u64,
 }
 
