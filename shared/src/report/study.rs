@@ -467,17 +467,24 @@ pub fn pi_sensitivity(at: &ParameterSet, sim: &Simulator, threads: usize) -> Opt
     )
 }
 
+/// Writes files of a report into its directory.
+struct Files<'a>(&'a Path);
+
+impl Files<'_> {
+    fn write(&self, name: &str, body: &str) -> Result<(), String> {
+        let p = self.0.join(name);
+        write_atomic(&p, body.as_bytes()).map_err(|e| format!("cannot write {}: {e}", p.display()))
+    }
+}
+
 /// Writes the report files into `dir`.
 pub fn write_study(dir: &Path, study: &Study) -> Result<(), String> {
     std::fs::create_dir_all(dir).map_err(|e| format!("cannot create {}: {e}", dir.display()))?;
-    let write = |name: &str, body: &str| {
-        let p = dir.join(name);
-        write_atomic(&p, body.as_bytes()).map_err(|e| format!("cannot write {}: {e}", p.display()))
-    };
+    let files = Files(dir);
     let job = &study.job;
     let sim = Simulator::new(job.sim).map_err(|e| e.to_string())?;
-    write("results.json", &results_json(study))?;
-    write("runs.csv", &runs_csv(&study.runs))?;
+    files.write("results.json", &results_json(study))?;
+    files.write("runs.csv", &runs_csv(&study.runs))?;
 
     let final_method = *job.method.stages().last().expect("one stage at least");
     let best = study
@@ -486,6 +493,25 @@ pub fn write_study(dir: &Path, study: &Study) -> Result<(), String> {
         .filter(|r| r.method == final_method)
         .min_by(|a, b| a.objective.total_cmp(&b.objective));
 
+    let mut md = header_section(study, &sim, final_method)?;
+    md.push_str(&recordings_section(study));
+    md.push_str(&pi_spread_section(study));
+    md.push_str(&runs_section(study));
+    match job.truth {
+        Some(truth) => md.push_str(&truth_section(&files, study, &truth)?),
+        None => md.push_str("## Figures\n\n- [fit.svg](fit.svg): fitted against target tracings (Fig. 3)\n- [sensitivity.svg](sensitivity.svg): PI sensitivity at the best estimate (Fig. 7)\n\n![fit](fit.svg)\n"),
+    }
+    if let Some(best) = best {
+        md.push_str(&intervals_section(&files, study, best, final_method)?);
+        fit_figures(&files, study, &sim, best, final_method)?;
+    }
+    md.push_str(&enkf_section(&files, study)?);
+    files.write("report.md", &md)
+}
+
+/// report.md's title, the job in one paragraph, heart rate, wall time and settings.
+fn header_section(study: &Study, sim: &Simulator, final_method: Method) -> Result<String, String> {
+    let job = &study.job;
     let mut md = String::new();
     writeln!(md, "# fetalfarm study: {}\n", job.name).unwrap();
     writeln!(
@@ -537,8 +563,13 @@ pub fn write_study(dir: &Path, study: &Study) -> Result<(), String> {
     writeln!(md, "PSI: blocks of {}, budget {} runs per guess, box half-width {} → {} (log units), bounds ×/÷ as set. LM: {:?} Jacobian, step {}, at most {} iterations.\n",
         job.psi.block, job.psi.budget, job.psi.initial_width, job.psi.min_width, job.lm.jacobian, job.lm.step, job.lm.max_iterations).unwrap();
 
-    md.push_str(&recordings_section(study));
+    Ok(md)
+}
 
+/// Table 1: the spread of the pulsatility indices over the initial guesses.
+fn pi_spread_section(study: &Study) -> String {
+    let job = &study.job;
+    let mut md = String::new();
     if !study.pi_spread.is_empty() {
         writeln!(md, "## Initial guesses (Table 1)\n").unwrap();
         writeln!(md, "% change of the pulsatility index of each observed Doppler site over the {} guesses, relative to the target.\n", job.starts.len()).unwrap();
@@ -557,6 +588,12 @@ pub fn write_study(dir: &Path, study: &Study) -> Result<(), String> {
         md.push('\n');
     }
 
+    md
+}
+
+/// Every stage of every guess, one row each.
+fn runs_section(study: &Study) -> String {
+    let mut md = String::new();
     writeln!(md, "## Runs\n").unwrap();
     md.push_str("| guess | method | objective | runs | s | iterations | stopped by |\n|---:|---|---:|---:|---:|---:|---|\n");
     for r in &study.runs {
@@ -577,114 +614,129 @@ pub fn write_study(dir: &Path, study: &Study) -> Result<(), String> {
         "\nAll estimates: [runs.csv](runs.csv); everything: [results.json](results.json).\n\n",
     );
 
-    if let Some(truth) = job.truth {
-        let stats = method_stats(&study.runs, &truth);
-        write("params.csv", &params_csv(&stats))?;
-        writeln!(md, "## Key parameters (Tables 3–4)\n").unwrap();
-        writeln!(md, "x̄: mean over the guesses of the signed % difference from the truth; σ: 100·sd/mean of the estimates. Average: mean |x̄| and mean σ.\n").unwrap();
-        md.push_str(&key_table(&stats, job.metric));
-        md.push('\n');
-        for m in &stats {
-            writeln!(
-                md,
-                "- {}: mean |x̄| over the key parameters {:.2}%, largest {:.2}% ({}); over all {NUM_PARAMS}, largest |x̄| {:.2}%, largest single error {:.2}%.",
-                m.method.label(job.metric),
-                m.key_mean_abs_xbar,
-                m.key_max_abs_xbar,
-                m.key_max_param,
-                m.all_max_abs_xbar,
-                m.all_max_abs_error
-            )
-            .unwrap();
-        }
-        let pick = min_variance_pick(&stats);
-        md.push_str("\nMinimum-variance pick (per parameter, the method with the smallest σ):\n\n| Parameter | method | x̄ | σ |\n|---|---|---:|---:|\n");
-        for &i in &KEY_PARAMS {
-            let (m, x, s) = pick[i];
-            writeln!(
-                md,
-                "| {} | {} | {} | {} |",
-                PARAM_NAMES[i],
-                m.name(),
-                fmt(x),
-                fmt(s)
-            )
-            .unwrap();
-        }
-        writeln!(
-            md,
-            "\nAll {NUM_PARAMS} parameters: [params.csv](params.csv).\n"
-        )
-        .unwrap();
+    md
+}
 
-        let spread: Vec<(String, Vec<(f64, f64)>)> = stats
-            .iter()
-            .map(|m| {
-                (
-                    m.method.label(job.metric),
-                    m.params.iter().map(|p| (p.xbar, p.sigma)).collect(),
-                )
-            })
-            .collect();
-        write(
-            "spread.svg",
-            &figures::spread_svg(
-                &format!(
-                    "Case {}: spread against error, {NUM_PARAMS} parameters",
-                    job.observed_label
-                ),
-                &spread,
-            )?,
-        )?;
-        let names: Vec<&str> = KEY_PARAMS.iter().map(|&i| PARAM_NAMES[i]).collect();
-        let mut series: Vec<(String, Vec<f64>)> = stats
-            .iter()
-            .map(|m| {
-                (
-                    m.method.label(job.metric),
-                    KEY_PARAMS.iter().map(|&i| m.params[i].xbar).collect(),
-                )
-            })
-            .collect();
-        series.push((
-            "min-variance pick".into(),
-            KEY_PARAMS.iter().map(|&i| pick[i].1).collect(),
-        ));
-        write(
-            "key_errors.svg",
-            &figures::bars_svg(
-                &format!(
-                    "Case {}: x̄ of the key parameters by method",
-                    job.observed_label
-                ),
-                &names,
-                &series,
-            )?,
-        )?;
-        md.push_str("## Figures\n\n");
-        md.push_str(
-            "- [fit.svg](fit.svg): fitted against target tracings, observed ones framed (Fig. 3)\n",
-        );
+/// Against a known truth: the key parameters (Tables 3–4), the minimum-variance pick, and
+/// the figures of spread and key errors (params.csv, spread.svg, key_errors.svg).
+fn truth_section(files: &Files<'_>, study: &Study, truth: &ParameterSet) -> Result<String, String> {
+    let job = &study.job;
+    let mut md = String::new();
+    let stats = method_stats(&study.runs, truth);
+    files.write("params.csv", &params_csv(&stats))?;
+    writeln!(md, "## Key parameters (Tables 3–4)\n").unwrap();
+    writeln!(md, "x̄: mean over the guesses of the signed % difference from the truth; σ: 100·sd/mean of the estimates. Average: mean |x̄| and mean σ.\n").unwrap();
+    md.push_str(&key_table(&stats, job.metric));
+    md.push('\n');
+    for m in &stats {
         writeln!(
             md,
-            "- [spread.svg](spread.svg): σ against |x̄| for the {NUM_PARAMS} parameters (Fig. 4)"
+            "- {}: mean |x̄| over the key parameters {:.2}%, largest {:.2}% ({}); over all {NUM_PARAMS}, largest |x̄| {:.2}%, largest single error {:.2}%.",
+            m.method.label(job.metric),
+            m.key_mean_abs_xbar,
+            m.key_max_abs_xbar,
+            m.key_max_param,
+            m.all_max_abs_xbar,
+            m.all_max_abs_error
         )
         .unwrap();
-        md.push_str(
-            "- [key_errors.svg](key_errors.svg): x̄ of the key parameters by method (Figs. 5–6)\n",
-        );
-        md.push_str("- [sensitivity.svg](sensitivity.svg): % change of each PI for +1% of each parameter (Fig. 7)\n\n");
-        md.push_str("![fit](fit.svg)\n\n![spread](spread.svg)\n\n![key errors](key_errors.svg)\n\n![sensitivity](sensitivity.svg)\n");
-    } else {
-        md.push_str("## Figures\n\n- [fit.svg](fit.svg): fitted against target tracings (Fig. 3)\n- [sensitivity.svg](sensitivity.svg): PI sensitivity at the best estimate (Fig. 7)\n\n![fit](fit.svg)\n");
     }
+    let pick = min_variance_pick(&stats);
+    md.push_str("\nMinimum-variance pick (per parameter, the method with the smallest σ):\n\n| Parameter | method | x̄ | σ |\n|---|---|---:|---:|\n");
+    for &i in &KEY_PARAMS {
+        let (m, x, s) = pick[i];
+        writeln!(
+            md,
+            "| {} | {} | {} | {} |",
+            PARAM_NAMES[i],
+            m.name(),
+            fmt(x),
+            fmt(s)
+        )
+        .unwrap();
+    }
+    writeln!(
+        md,
+        "\nAll {NUM_PARAMS} parameters: [params.csv](params.csv).\n"
+    )
+    .unwrap();
 
-    if let Some(best) = best
-        && let Some(Some(post)) = study
-            .runs
-            .iter()
-            .position(|r| std::ptr::eq(r, best))
-            .map(|k| study.posteriors.get(k).cloned().flatten())
+    let spread: Vec<(String, Vec<(f64, f64)>)> = stats
+        .iter()
+        .map(|m| {
+            (
+                m.method.label(job.metric),
+                m.params.iter().map(|p| (p.xbar, p.sigma)).collect(),
+            )
+        })
+        .collect();
+    files.write(
+        "spread.svg",
+        &figures::spread_svg(
+            &format!(
+                "Case {}: spread against error, {NUM_PARAMS} parameters",
+                job.observed_label
+            ),
+            &spread,
+        )?,
+    )?;
+    let names: Vec<&str> = KEY_PARAMS.iter().map(|&i| PARAM_NAMES[i]).collect();
+    let mut series: Vec<(String, Vec<f64>)> = stats
+        .iter()
+        .map(|m| {
+            (
+                m.method.label(job.metric),
+                KEY_PARAMS.iter().map(|&i| m.params[i].xbar).collect(),
+            )
+        })
+        .collect();
+    series.push((
+        "min-variance pick".into(),
+        KEY_PARAMS.iter().map(|&i| pick[i].1).collect(),
+    ));
+    files.write(
+        "key_errors.svg",
+        &figures::bars_svg(
+            &format!(
+                "Case {}: x̄ of the key parameters by method",
+                job.observed_label
+            ),
+            &names,
+            &series,
+        )?,
+    )?;
+    md.push_str("## Figures\n\n");
+    md.push_str(
+        "- [fit.svg](fit.svg): fitted against target tracings, observed ones framed (Fig. 3)\n",
+    );
+    writeln!(
+        md,
+        "- [spread.svg](spread.svg): σ against |x̄| for the {NUM_PARAMS} parameters (Fig. 4)"
+    )
+    .unwrap();
+    md.push_str(
+        "- [key_errors.svg](key_errors.svg): x̄ of the key parameters by method (Figs. 5–6)\n",
+    );
+    md.push_str("- [sensitivity.svg](sensitivity.svg): % change of each PI for +1% of each parameter (Fig. 7)\n\n");
+    md.push_str("![fit](fit.svg)\n\n![spread](spread.svg)\n\n![key errors](key_errors.svg)\n\n![sensitivity](sensitivity.svg)\n");
+    Ok(md)
+}
+
+/// The posterior of the best final run, and its intervals against the truth
+/// (intervals.svg).
+fn intervals_section(
+    files: &Files<'_>,
+    study: &Study,
+    best: &RunResult,
+    final_method: Method,
+) -> Result<String, String> {
+    let job = &study.job;
+    let mut md = String::new();
+    if let Some(Some(post)) = study
+        .runs
+        .iter()
+        .position(|r| std::ptr::eq(r, best))
+        .map(|k| study.posteriors.get(k).cloned().flatten())
     {
         md.push_str(&posterior_section(study, best, &post));
         if let Some(truth) = job.truth {
@@ -697,7 +749,7 @@ pub fn write_study(dir: &Path, study: &Study) -> Result<(), String> {
                     (p.estimate / t, p.interval95[0] / t, p.interval95[1] / t)
                 })
                 .collect();
-            write(
+            files.write(
                 "intervals.svg",
                 &figures::intervals_svg(
                     &format!(
@@ -713,58 +765,74 @@ pub fn write_study(dir: &Path, study: &Study) -> Result<(), String> {
             md.push_str("![intervals](intervals.svg)\n\n");
         }
     }
+    Ok(md)
+}
 
-    // Fig. 3: the best final estimate against the target.
-    if let Some(best) = best {
-        let runs = map_runs(&sim, &[best.estimate], 1, &|t| t.clone());
-        if let Ok(fit) = &runs[0] {
-            let fitted: Vec<Vec<f64>> = (0..NUM_TRACINGS)
-                .map(|i| fit.last_cycle(i).to_vec())
-                .collect();
-            // Recordings on the fit's clock: each shifted by the shift that fits it best.
-            let targets = &job.objective.targets_on_run(fit);
-            let truth_run = job
-                .truth
-                .and_then(|t| map_runs(&sim, &[t], 1, &|t| t.clone()).pop()?.ok());
-            let target: Vec<Option<Vec<f64>>> = (0..NUM_TRACINGS)
-                .map(|i| {
-                    if let Some(j) = targets.observed.iter().position(|&o| o == i) {
-                        Some(targets.values[j].clone())
-                    } else {
-                        truth_run.as_ref().map(|t| t.last_cycle(i).to_vec())
-                    }
-                })
-                .collect();
-            write(
-                "fit.svg",
-                &figures::fit_svg(
-                    &format!(
-                        "Case {}: best {} fit (guess {}) against the target",
-                        job.observed_label,
-                        final_method.name(),
-                        best.guess
-                    ),
-                    &target,
-                    &fitted,
-                    &targets.observed,
-                    job.sim.dt,
-                )?,
-            )?;
-        }
-        let at = job.truth.unwrap_or(best.estimate);
-        if let Some(sens) = pi_sensitivity(&at, &sim, study.threads) {
-            let cols: Vec<&str> = SET_B.iter().map(|&i| TRACING_NAMES[i]).collect();
-            write(
-                "sensitivity.svg",
-                &figures::heatmap_svg(
-                    "% change of the PI for +1% of each parameter",
-                    &PARAM_NAMES,
-                    &cols,
-                    &sens,
-                )?,
-            )?;
-        }
+/// Fig. 3, the best final estimate against the target (fit.svg), and Fig. 7, the PI
+/// sensitivities (sensitivity.svg).
+fn fit_figures(
+    files: &Files<'_>,
+    study: &Study,
+    sim: &Simulator,
+    best: &RunResult,
+    final_method: Method,
+) -> Result<(), String> {
+    let job = &study.job;
+    let runs = map_runs(sim, &[best.estimate], 1, &|t| t.clone());
+    if let Ok(fit) = &runs[0] {
+        let fitted: Vec<Vec<f64>> = (0..NUM_TRACINGS)
+            .map(|i| fit.last_cycle(i).to_vec())
+            .collect();
+        // Recordings on the fit's clock: each shifted by the shift that fits it best.
+        let targets = &job.objective.targets_on_run(fit);
+        let truth_run = job
+            .truth
+            .and_then(|t| map_runs(sim, &[t], 1, &|t| t.clone()).pop()?.ok());
+        let target: Vec<Option<Vec<f64>>> = (0..NUM_TRACINGS)
+            .map(|i| {
+                if let Some(j) = targets.observed.iter().position(|&o| o == i) {
+                    Some(targets.values[j].clone())
+                } else {
+                    truth_run.as_ref().map(|t| t.last_cycle(i).to_vec())
+                }
+            })
+            .collect();
+        files.write(
+            "fit.svg",
+            &figures::fit_svg(
+                &format!(
+                    "Case {}: best {} fit (guess {}) against the target",
+                    job.observed_label,
+                    final_method.name(),
+                    best.guess
+                ),
+                &target,
+                &fitted,
+                &targets.observed,
+                job.sim.dt,
+            )?,
+        )?;
     }
+    let at = job.truth.unwrap_or(best.estimate);
+    if let Some(sens) = pi_sensitivity(&at, sim, study.threads) {
+        let cols: Vec<&str> = SET_B.iter().map(|&i| TRACING_NAMES[i]).collect();
+        files.write(
+            "sensitivity.svg",
+            &figures::heatmap_svg(
+                "% change of the PI for +1% of each parameter",
+                &PARAM_NAMES,
+                &cols,
+                &sens,
+            )?,
+        )?;
+    }
+    Ok(())
+}
+
+/// The EnKF's convergence (the first guess that has one): enkf_convergence.svg.
+fn enkf_section(files: &Files<'_>, study: &Study) -> Result<String, String> {
+    let job = &study.job;
+    let mut md = String::new();
     // The EnKF's convergence (first guess that has one).
     if let Some((r, h)) = study
         .runs
@@ -793,7 +861,7 @@ pub fn write_study(dir: &Path, study: &Study) -> Result<(), String> {
             ));
         }
         if !mean_err.is_empty() {
-            write(
+            files.write(
                 "enkf_convergence.svg",
                 &figures::convergence_svg(
                     &format!(
@@ -816,8 +884,7 @@ pub fn write_study(dir: &Path, study: &Study) -> Result<(), String> {
             .unwrap();
         }
     }
-    write("report.md", &md)?;
-    Ok(())
+    Ok(md)
 }
 
 /// report.md's posterior section for the best run: noise model, intervals beside x̄ and σ,
