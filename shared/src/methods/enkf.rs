@@ -11,7 +11,7 @@
 
 use std::time::Instant;
 
-use nalgebra::{DMatrix, DVector};
+use nalgebra::DMatrix;
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, StandardNormal};
@@ -20,7 +20,7 @@ use serde::{Deserialize, Serialize};
 use crate::fit::bounds::Bounds;
 use crate::fit::objective::Objective;
 use crate::model::tracings::{NUM_OUTPUTS, NUM_STATES};
-use crate::model::{Model, euler_step, heun_step, initial_state};
+use crate::model::{ActivationTable, Model, euler_step, heun_step, initial_state};
 use crate::{ParameterSet, SimConfig, Simulator, methods::seeds};
 
 /// How the initial ensemble is spread around the guess.
@@ -158,7 +158,9 @@ fn mean_sd(v: impl Iterator<Item = f64> + Clone) -> (f64, f64) {
     (m, var.sqrt())
 }
 
-/// Runs the filter for guess `g` from `start`.
+/// Runs the filter for guess `g` from `start`: [`Filter::init`] (the initial ensemble and
+/// its spin-up), then per step of the assimilation a [`Filter::forecast`] and, every
+/// `every`-th step, a [`Filter::analyse`].
 #[allow(clippy::too_many_arguments)]
 pub fn run(
     objective: &Objective,
@@ -171,115 +173,210 @@ pub fn run(
     threads: usize,
     cancel: Option<&std::sync::atomic::AtomicBool>,
 ) -> EnkfOutcome {
-    let n_members = config.members;
-    let free = bounds.free.clone();
-    let p = free.len();
-    let lo = bounds.log_lo();
-    let hi = bounds.log_hi();
-    let mut rng = seeds::rng(seed, seeds::ENKF + ((g as u64) << 20));
-    // Initial ensemble of free log-parameters.
-    let dt = sim.dt;
-    let mut theta: Vec<Vec<f64>> = (0..n_members)
-        .map(|_| {
-            free.iter()
-                .map(|&i| {
-                    let base = start.get(i);
-                    let v = match config.spread {
-                        Spread::Paper => {
-                            let u: f64 = rng.random();
-                            let e: f64 = StandardNormal.sample(&mut rng);
-                            base * (1.0 + 0.05 * u + 0.5 * dt * e)
-                        }
-                        Spread::Lognormal => {
-                            // The prior's spread when the job has one.
-                            let sd = objective.prior.as_ref().map_or(config.log_sd, |p| p.sd[i]);
-                            let e: f64 = StandardNormal.sample(&mut rng);
-                            base * (sd * e).exp()
-                        }
-                    };
-                    v.max(f64::MIN_POSITIVE).ln().clamp(lo[i], hi[i])
-                })
-                .collect()
-        })
-        .collect();
-    let full = |t: &[f64]| -> ParameterSet {
-        let mut ps = *start;
-        for (j, &i) in free.iter().enumerate() {
-            ps.set(i, t[j].clamp(lo[i], hi[i]).exp())
-                .expect("exp is positive");
-        }
-        ps
-    };
-    // Spin-up: each member's own run; its final state starts the assimilation.
-    let simulator = Simulator::new(SimConfig {
-        record: crate::Record::LastCycle,
-        ..*sim
-    })
-    .expect("validated settings");
-    let sets: Vec<ParameterSet> = theta.iter().map(|t| full(t)).collect();
-    let spun = crate::fit::evaluator::map_runs(&simulator, &sets, threads, &|t| t.final_state);
-    let guess_state = simulator
-        .run(start)
-        .map(|t| t.final_state)
-        .unwrap_or_else(|_| initial_state());
-    let mut diverged_members = 0;
-    let mut states: Vec<[f64; NUM_STATES]> = spun
-        .into_iter()
-        .enumerate()
-        .map(|(k, r)| match r {
-            Ok(x) => x,
-            Err(_) => {
-                diverged_members += 1;
-                theta[k] = free.iter().map(|&i| start.get(i).ln()).collect();
-                guess_state
-            }
-        })
-        .collect();
-    let act = simulator.activation().clone();
-    let n = act.steps_per_cycle();
-    // Observations, phase-aligned: sample j of the target cycle is the state at phase j.
-    let obs = &objective.targets;
-    let m = obs.observed.len();
-    let scale: Vec<f64> = obs
-        .values
-        .iter()
-        .map(|c| c.iter().fold(0.0f64, |a, v| a.max(v.abs())).max(1e-9))
-        .collect();
-    // The job's noise level σ per tracing when it has one, else `obs_noise`.
-    let obs_sd: Vec<f64> = scale
-        .iter()
-        .enumerate()
-        .map(|(q, s)| objective.sigma.as_ref().map_or(config.obs_noise, |v| v[q]) * s)
-        .collect();
-    // One random stream per member, so that draws do not depend on threads.
-    let mut member_rngs: Vec<ChaCha8Rng> = (0..n_members)
-        .map(|k| seeds::rng(seed, seeds::ENKF + ((g as u64) << 20) + 1 + k as u64))
-        .collect();
+    let mut f = Filter::init(objective, sim, bounds, config, start, seed, g, threads);
+    let n = f.act.steps_per_cycle();
     let steps = config.cycles * n;
-    let d = NUM_STATES + p;
-    let mut history = Vec::new();
-    let snapshot = |step: usize, theta: &[Vec<f64>]| {
-        let (mut mean, mut sd) = (Vec::with_capacity(p), Vec::with_capacity(p));
-        for j in 0..p {
-            let (mu, s) = mean_sd(theta.iter().map(|t| t[j]));
-            mean.push(mu.exp());
-            sd.push(s);
-        }
-        EnkfSnapshot { step, mean, sd }
-    };
-    history.push(snapshot(0, &theta));
+    let mut history = vec![f.snapshot(0)];
     let (mut t_forecast, mut t_analysis) = (0.0, 0.0);
-    let mut predicted = vec![vec![0.0; m]; n_members];
     for k in 0..steps {
         if cancel.is_some_and(|c| c.load(std::sync::atomic::Ordering::Relaxed)) {
             break;
         }
-        let j = k % n;
         let t0 = Instant::now();
-        let a0 = act.at(j);
-        let a1 = act.at(j + 1);
         let analyse = (k + 1) % config.every == 0;
-        // Forecast, members in parallel (contiguous shares; each member its own stream).
+        f.forecast(k, analyse, threads);
+        t_forecast += t0.elapsed().as_secs_f64();
+        if !analyse {
+            continue;
+        }
+        let t1 = Instant::now();
+        let analysed = f.analyse(k);
+        t_analysis += t1.elapsed().as_secs_f64();
+        // A degenerate ensemble skips its analysis, and its snapshot.
+        if analysed && ((k + 1) % (n / 10).max(1) == 0 || k + 1 == steps) {
+            history.push(f.snapshot(k + 1));
+        }
+    }
+    let last = history.last().cloned().expect("the initial snapshot");
+    EnkfOutcome {
+        estimate: f.estimate(),
+        sd: last.sd,
+        history,
+        evaluations: f.members() * (sim.cycles as usize + config.cycles),
+        forecast_seconds: t_forecast,
+        analysis_seconds: t_analysis,
+        diverged_members: f.diverged_members,
+        free: f.space.free,
+    }
+}
+
+/// Where the members live: the free parameters' log-bounds around the guess.
+struct Space {
+    start: ParameterSet,
+    free: Vec<usize>,
+    lo: Vec<f64>,
+    hi: Vec<f64>,
+}
+
+impl Space {
+    /// The guess with its free parameters set from the log-values `t` (clamped).
+    fn full(&self, t: &[f64]) -> ParameterSet {
+        let mut ps = self.start;
+        for (j, &i) in self.free.iter().enumerate() {
+            ps.set(i, t[j].clamp(self.lo[i], self.hi[i]).exp())
+                .expect("exp is positive");
+        }
+        ps
+    }
+}
+
+/// The filter between two steps: every member's states and log-parameters, its random
+/// stream, and its predicted observations.
+struct Filter<'a> {
+    objective: &'a Objective,
+    config: &'a EnkfConfig,
+    space: Space,
+    dt: f64,
+    act: ActivationTable,
+    /// Free log-parameters per member.
+    theta: Vec<Vec<f64>>,
+    /// Model states per member.
+    states: Vec<[f64; NUM_STATES]>,
+    /// One random stream per member, so that draws do not depend on threads.
+    rngs: Vec<ChaCha8Rng>,
+    /// Each member's observed outputs after the last forecast that preceded an analysis.
+    predicted: Vec<Vec<f64>>,
+    /// The observation noise sd per observed tracing.
+    obs_sd: Vec<f64>,
+    diverged_members: usize,
+}
+
+impl<'a> Filter<'a> {
+    /// The initial ensemble around `start`, each member spun up with its own parameters
+    /// (its final state starts the assimilation; a member that diverged restarts from the
+    /// guess).
+    #[allow(clippy::too_many_arguments)]
+    fn init(
+        objective: &'a Objective,
+        sim: &SimConfig,
+        bounds: &Bounds,
+        config: &'a EnkfConfig,
+        start: &ParameterSet,
+        seed: u64,
+        g: u32,
+        threads: usize,
+    ) -> Self {
+        let n_members = config.members;
+        let space = Space {
+            start: *start,
+            free: bounds.free.clone(),
+            lo: bounds.log_lo(),
+            hi: bounds.log_hi(),
+        };
+        let mut rng = seeds::rng(seed, seeds::ENKF + ((g as u64) << 20));
+        let dt = sim.dt;
+        let mut theta: Vec<Vec<f64>> = (0..n_members)
+            .map(|_| {
+                space
+                    .free
+                    .iter()
+                    .map(|&i| {
+                        let base = start.get(i);
+                        let v = match config.spread {
+                            Spread::Paper => {
+                                let u: f64 = rng.random();
+                                let e: f64 = StandardNormal.sample(&mut rng);
+                                base * (1.0 + 0.05 * u + 0.5 * dt * e)
+                            }
+                            Spread::Lognormal => {
+                                // The prior's spread when the job has one.
+                                let sd =
+                                    objective.prior.as_ref().map_or(config.log_sd, |p| p.sd[i]);
+                                let e: f64 = StandardNormal.sample(&mut rng);
+                                base * (sd * e).exp()
+                            }
+                        };
+                        v.max(f64::MIN_POSITIVE)
+                            .ln()
+                            .clamp(space.lo[i], space.hi[i])
+                    })
+                    .collect()
+            })
+            .collect();
+        let simulator = Simulator::new(SimConfig {
+            record: crate::Record::LastCycle,
+            ..*sim
+        })
+        .expect("validated settings");
+        let sets: Vec<ParameterSet> = theta.iter().map(|t| space.full(t)).collect();
+        let spun = crate::fit::evaluator::map_runs(&simulator, &sets, threads, &|t| t.final_state);
+        let guess_state = simulator
+            .run(start)
+            .map(|t| t.final_state)
+            .unwrap_or_else(|_| initial_state());
+        let mut diverged_members = 0;
+        let states: Vec<[f64; NUM_STATES]> = spun
+            .into_iter()
+            .enumerate()
+            .map(|(k, r)| match r {
+                Ok(x) => x,
+                Err(_) => {
+                    diverged_members += 1;
+                    theta[k] = space.free.iter().map(|&i| start.get(i).ln()).collect();
+                    guess_state
+                }
+            })
+            .collect();
+        // The job's noise level σ per tracing when it has one, else `obs_noise`, relative
+        // to the largest value of the tracing's target.
+        let obs = &objective.targets;
+        let obs_sd: Vec<f64> = obs
+            .values
+            .iter()
+            .map(|c| c.iter().fold(0.0f64, |a, v| a.max(v.abs())).max(1e-9))
+            .enumerate()
+            .map(|(q, s)| objective.sigma.as_ref().map_or(config.obs_noise, |v| v[q]) * s)
+            .collect();
+        let rngs: Vec<ChaCha8Rng> = (0..n_members)
+            .map(|k| seeds::rng(seed, seeds::ENKF + ((g as u64) << 20) + 1 + k as u64))
+            .collect();
+        Self {
+            objective,
+            config,
+            space,
+            dt,
+            act: simulator.activation().clone(),
+            theta,
+            states,
+            rngs,
+            predicted: vec![vec![0.0; obs.observed.len()]; n_members],
+            obs_sd,
+            diverged_members,
+        }
+    }
+
+    fn members(&self) -> usize {
+        self.theta.len()
+    }
+
+    /// Step `k` of every member (Euler and Heun from the same state, the innovation noise
+    /// from their difference), members in parallel in contiguous shares; before an
+    /// analysis, each member's observed outputs too.
+    fn forecast(&mut self, k: usize, analyse: bool, threads: usize) {
+        let j = k % self.act.steps_per_cycle();
+        let (a0, a1) = (self.act.at(j), self.act.at(j + 1));
+        let Self {
+            objective,
+            config,
+            space,
+            dt,
+            theta,
+            states,
+            rngs,
+            predicted,
+            ..
+        } = self;
+        let (dt, observed) = (*dt, &objective.targets.observed);
         let forecast = |states: &mut [[f64; NUM_STATES]],
                         theta: &[Vec<f64>],
                         rngs: &mut [ChaCha8Rng],
@@ -291,7 +388,7 @@ pub fn run(
                 .zip(rngs.iter_mut())
                 .zip(pred.iter_mut())
             {
-                let model = Model::new(&full(t), dt);
+                let model = Model::new(&space.full(t), dt);
                 let mut euler = *x;
                 euler_step(&model, &mut euler, a0, &mut y);
                 let mut heun = *x;
@@ -307,7 +404,7 @@ pub fn run(
                 crate::model::clamp_valves(x);
                 if analyse {
                     let outs = model.outputs(x, a1.0, a1.1);
-                    for (q, &i) in obs.observed.iter().enumerate() {
+                    for (q, &i) in observed.iter().enumerate() {
                         py[q] = if i < NUM_STATES {
                             x[i]
                         } else {
@@ -317,15 +414,15 @@ pub fn run(
                 }
             }
         };
-        let per = n_members.div_ceil(threads.max(1));
+        let per = states.len().div_ceil(threads.max(1));
         if threads <= 1 {
-            forecast(&mut states, &theta, &mut member_rngs, &mut predicted);
+            forecast(states, theta, rngs, predicted);
         } else {
             std::thread::scope(|s| {
                 for (((st, th), rn), pr) in states
                     .chunks_mut(per)
                     .zip(theta.chunks(per))
-                    .zip(member_rngs.chunks_mut(per))
+                    .zip(rngs.chunks_mut(per))
                     .zip(predicted.chunks_mut(per))
                 {
                     let f = &forecast;
@@ -333,24 +430,31 @@ pub fn run(
                 }
             });
         }
-        t_forecast += t0.elapsed().as_secs_f64();
-        if !analyse {
-            continue;
-        }
-        let t1 = Instant::now();
-        // Analysis: Z (d×N) augmented states, Y (m×N) predicted observations.
+    }
+
+    /// The analysis after step `k`, with perturbed observations of the target at the
+    /// phase reached: Z (d×N) augmented states, Y (m×N) predicted observations, the gain
+    /// in the N×m form. False when the ensemble is degenerate (the analysis is skipped).
+    fn analyse(&mut self, k: usize) -> bool {
+        let n_members = self.members();
+        let n = self.act.steps_per_cycle();
+        let obs = &self.objective.targets;
+        let m = obs.observed.len();
+        let p = self.space.free.len();
+        let d = NUM_STATES + p;
+        let j = k % n;
         let target: Vec<f64> = (0..m).map(|q| obs.values[q][(j + 1) % n]).collect();
         let mut zmat = DMatrix::<f64>::zeros(d, n_members);
         let mut ymat = DMatrix::<f64>::zeros(m, n_members);
         for c in 0..n_members {
             for i in 0..NUM_STATES {
-                zmat[(i, c)] = states[c][i];
+                zmat[(i, c)] = self.states[c][i];
             }
             for jj in 0..p {
-                zmat[(NUM_STATES + jj, c)] = theta[c][jj];
+                zmat[(NUM_STATES + jj, c)] = self.theta[c][jj];
             }
             for q in 0..m {
-                ymat[(q, c)] = predicted[c][q];
+                ymat[(q, c)] = self.predicted[c][q];
             }
         }
         let zmean = zmat.column_mean();
@@ -363,9 +467,10 @@ pub fn run(
             let mut col = ya.column_mut(c);
             col -= &ymean;
         }
-        if config.inflation > 1.0 {
-            za *= config.inflation;
-            ya *= config.inflation;
+        let inflation = self.config.inflation;
+        if inflation > 1.0 {
+            za *= inflation;
+            ya *= inflation;
             for c in 0..n_members {
                 let z = za.column(c) + &zmean;
                 zmat.set_column(c, &z);
@@ -376,60 +481,69 @@ pub fn run(
         let norm = 1.0 / (n_members as f64 - 1.0);
         let pzy = &za * ya.transpose() * norm; // d×m
         let mut pyy = &ya * ya.transpose() * norm; // m×m
+        let obs_sd = &self.obs_sd;
         for q in 0..m {
             pyy[(q, q)] += obs_sd[q] * obs_sd[q];
         }
         let Some(chol) = pyy.cholesky() else {
-            t_analysis += t1.elapsed().as_secs_f64();
-            continue; // a degenerate ensemble: skip this analysis
+            return false;
         };
         // Innovations with perturbed observations, drawn member by member.
         let mut innov = DMatrix::<f64>::zeros(m, n_members);
         for c in 0..n_members {
             for q in 0..m {
-                let e: f64 = StandardNormal.sample(&mut member_rngs[c]);
+                let e: f64 = StandardNormal.sample(&mut self.rngs[c]);
                 innov[(q, c)] = target[q] + obs_sd[q] * e - ymat[(q, c)];
             }
         }
         let w = chol.solve(&innov); // m×N
         let update = pzy * w; // d×N
+        let Space { free, lo, hi, .. } = &self.space;
         for c in 0..n_members {
             for i in 0..NUM_STATES {
                 let v = zmat[(i, c)] + update[(i, c)];
                 if v.is_finite() {
-                    states[c][i] = v;
+                    self.states[c][i] = v;
                 }
             }
-            crate::model::clamp_valves(&mut states[c]);
+            crate::model::clamp_valves(&mut self.states[c]);
             for (jj, &i) in free.iter().enumerate() {
                 let v = zmat[(NUM_STATES + jj, c)] + update[(NUM_STATES + jj, c)];
                 if v.is_finite() {
-                    theta[c][jj] = v.clamp(lo[i], hi[i]);
+                    self.theta[c][jj] = v.clamp(lo[i], hi[i]);
                 }
             }
         }
-        t_analysis += t1.elapsed().as_secs_f64();
-        if (k + 1) % (n / 10).max(1) == 0 || k + 1 == steps {
-            history.push(snapshot(k + 1, &theta));
+        true
+    }
+
+    /// Ensemble mean and sd of the free log-parameters.
+    fn snapshot(&self, step: usize) -> EnkfSnapshot {
+        let p = self.space.free.len();
+        let (mut mean, mut sd) = (Vec::with_capacity(p), Vec::with_capacity(p));
+        for j in 0..p {
+            let (mu, s) = mean_sd(self.theta.iter().map(|t| t[j]));
+            mean.push(mu.exp());
+            sd.push(s);
         }
+        EnkfSnapshot { step, mean, sd }
     }
-    let last = history.last().cloned().expect("the initial snapshot");
-    let mut estimate = *start;
-    for (jj, &i) in free.iter().enumerate() {
-        let (mu, _) = mean_sd(theta.iter().map(|t| t[jj]));
+
+    /// The guess with each free parameter at the ensemble's mean.
+    fn estimate(&self) -> ParameterSet {
+        let Space {
+            start,
+            free,
+            lo,
+            hi,
+        } = &self.space;
+        let mut estimate = *start;
+        for (jj, &i) in free.iter().enumerate() {
+            let (mu, _) = mean_sd(self.theta.iter().map(|t| t[jj]));
+            estimate
+                .set(i, mu.clamp(lo[i], hi[i]).exp())
+                .expect("positive");
+        }
         estimate
-            .set(i, mu.clamp(lo[i], hi[i]).exp())
-            .expect("positive");
-    }
-    let _ = DVector::<f64>::zeros(0);
-    EnkfOutcome {
-        estimate,
-        free,
-        sd: last.sd,
-        history,
-        evaluations: n_members * (sim.cycles as usize + config.cycles),
-        forecast_seconds: t_forecast,
-        analysis_seconds: t_analysis,
-        diverged_members,
     }
 }
