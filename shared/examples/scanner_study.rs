@@ -11,7 +11,7 @@
 //! cargo run --release -p fetalfarm-shared --example scanner_study -- record /tmp/sim/tracings.csv examples/scanner
 //! # The study: case B's 15 tracings as separate recordings against clean one-cycle targets
 //! # with the same noise, the same patient, PSI+LM with GUESSES guesses per route.
-//! cargo run --release -p fetalfarm-shared --example scanner_study -- study [GUESSES] [PATIENT] [steady]
+//! cargo run --release -p fetalfarm-shared --example scanner_study -- study [GUESSES] [PATIENT] [NOISE_SEED] [steady]
 //! ```
 
 use std::path::Path;
@@ -175,7 +175,9 @@ fn key_error(job: &Job, est: &ParameterSet) -> (f64, f64, &'static str) {
     )
 }
 
-fn fit(label: &str, job: &Job) -> Vec<f64> {
+/// What a fit gives: each psi+lm guess's key-12 mean |error| and the estimate with the
+/// lowest objective.
+fn fit(label: &str, job: &Job) -> (Vec<f64>, Option<ParameterSet>) {
     let t0 = Instant::now();
     let ev = LocalEvaluator::new(
         job.objective.clone(),
@@ -186,6 +188,11 @@ fn fit(label: &str, job: &Job) -> Vec<f64> {
     let posts = posterior::of_runs(job, &runs, LocalEvaluator::default_threads());
     let secs = t0.elapsed().as_secs_f64() / job.starts.len() as f64;
     let mut out = Vec::new();
+    let best = runs
+        .iter()
+        .filter(|r| r.method.name() == "psi+lm")
+        .min_by(|a, b| a.objective.total_cmp(&b.objective))
+        .map(|r| r.estimate);
     for (r, p) in runs.iter().zip(&posts) {
         if r.method.name() != "psi+lm" {
             continue;
@@ -205,13 +212,15 @@ fn fit(label: &str, job: &Job) -> Vec<f64> {
         );
         out.push(mean);
     }
-    out
+    (out, best)
 }
 
-/// `study [GUESSES] [PATIENT] [steady]`: the must-show comparison. With `steady` the
-/// recordings are taken from the model's 20th cycle repeated (the very cycle the one-cycle
-/// targets are), instead of the run's cycles 18–21 as they come.
-fn study(guesses: u32, patient: u64, steady: bool) {
+/// `study [GUESSES] [PATIENT] [NOISE_SEED] [steady]`: the must-show comparison. With `steady`
+/// the recordings are taken from the model's 20th cycle repeated (the very cycle the
+/// one-cycle targets are), instead of the run's cycles 18–21 as they come. NOISE_SEED
+/// (default 0) draws other starts and noise for the recordings and other noise for the
+/// one-cycle targets.
+fn study(guesses: u32, patient: u64, noise_seed: u64, steady: bool) {
     let truth = scanner_patient(patient);
     let text = truth_toml(&truth);
     let cfg = SimConfig {
@@ -222,7 +231,8 @@ fn study(guesses: u32, patient: u64, steady: bool) {
     };
     let run = model::simulate(&truth, &cfg).expect("the patient runs");
     let t: Vec<f64> = (0..run.samples).map(|k| run.time(k)).collect();
-    let mut rng = ChaCha8Rng::seed_from_u64(1000 + patient);
+    let mut rng = ChaCha8Rng::seed_from_u64(1000 + patient + 100 * noise_seed);
+    let mut starts = Vec::new();
     let recordings: Vec<RecordingSpec> = SET_B
         .iter()
         .map(|&i| {
@@ -234,14 +244,16 @@ fn study(guesses: u32, patient: u64, steady: bool) {
             } else {
                 run.series(i).to_vec()
             };
-            let text = synthesize(&t, &series, unit_of(i), &take(&mut rng), &mut rng);
+            let tk = take(&mut rng);
+            starts.push(tk.start);
+            let text = synthesize(&t, &series, unit_of(i), &tk, &mut rng);
             spec_of(i, &file, Some(text))
         })
         .collect();
     let base = JobSpec {
         method: "psi+lm".into(),
         guesses,
-        seed: patient,
+        seed: patient + 100 * noise_seed,
         sigma: Some(NOISE),
         ..JobSpec::default()
     };
@@ -280,8 +292,35 @@ fn study(guesses: u32, patient: u64, steady: bool) {
         "\n| targets | model bpm | guess | key-12 mean \\|err\\| % | largest % | χ²/n | 72 intervals hold truth | s per guess |"
     );
     println!("|---|---:|---:|---:|---|---:|---:|---:|");
-    let a = fit("15 recordings, 3 beats, 200 Hz, velocities", &rec_job);
-    let b = fit("one-cycle targets on the model's clock", &clean_job);
+    let (a, best) = fit("15 recordings, 3 beats, 200 Hz, velocities", &rec_job);
+    let (b, _) = fit("one-cycle targets on the model's clock", &clean_job);
+    if let Some(best) = best {
+        // Each recording's shift at the best estimate against the phase it was taken at.
+        let sim = fetalfarm_shared::Simulator::new(rec_job.sim).expect("valid");
+        let run = sim.run(&best).expect("the estimate runs");
+        let fits = rec_job.objective.fits(&run);
+        let period = 60.0 / HEART_RATE;
+        println!("\n| recording | start phase ms | shift ms | difference ms | χ²/n |");
+        println!("|---|---:|---:|---:|---:|");
+        let mut worst: f64 = 0.0;
+        for (&i, &start) in SET_B.iter().zip(&starts) {
+            let Some(f) = fits.iter().find(|f| f.tracing == TRACING_NAMES[i]) else {
+                continue;
+            };
+            let phase = 1e3 * (start / period).fract() * period;
+            let shift = 1e3 * f.shift.unwrap_or(f64::NAN) * rec_job.sim.dt;
+            let mut d = shift - phase;
+            let p_ms = 1e3 * period;
+            d -= p_ms * (d / p_ms).round();
+            worst = worst.max(d.abs());
+            println!(
+                "| {} | {phase:.2} | {shift:.2} | {d:+.2} | {:.2} |",
+                TRACING_NAMES[i],
+                f.chi2 / f.n.max(1) as f64
+            );
+        }
+        println!("largest |shift − start phase|: {worst:.2} ms");
+    }
     let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len() as f64;
     println!(
         "\nkey-12 mean |error|: recordings {:.1}%, one-cycle {:.1}%, ratio {:.2}",
@@ -304,11 +343,14 @@ fn main() {
         Some("study") => study(
             args.get(1).map_or(2, |s| s.parse().expect("GUESSES")),
             args.get(2).map_or(1, |s| s.parse().expect("PATIENT")),
-            args.get(3).is_some_and(|s| s == "steady"),
+            args.get(3)
+                .filter(|s| *s != "steady")
+                .map_or(0, |s| s.parse().expect("NOISE_SEED")),
+            args.iter().skip(3).any(|s| s == "steady"),
         ),
         _ => {
             eprintln!(
-                "usage: scanner_study patient DIR | record TRACINGS.csv DIR | study [GUESSES] [PATIENT]"
+                "usage: scanner_study patient DIR | record TRACINGS.csv DIR | study [GUESSES] [PATIENT] [NOISE_SEED] [steady]"
             );
             std::process::exit(2);
         }

@@ -657,8 +657,10 @@ impl JobSpec {
         if measured && matches!(method, Method::Enkf | Method::EnkfLm) {
             return bad(
                 "method",
-                "the EnKF assimilates target tracings on the model's clock; recordings and \
-                 indices are fitted by psi or psi+lm",
+                "the EnKF assimilates target tracings sample by sample on the model's clock, \
+                 and a recording has no place on it (its start is unknown: its shift is fitted \
+                 with the parameters at every evaluation) nor has an index (one number of a \
+                 whole cycle); recordings and indices are fitted by psi or psi+lm",
             );
         }
         let heart_rate_estimate = match (self.heart_rate, loaded.is_empty()) {

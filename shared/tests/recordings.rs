@@ -1,11 +1,15 @@
 //! Recordings as a scanner gives them: reading (BOM, quoted headers, CRLF), unit
-//! conversion, heart-rate estimation, beat averaging, alignment by circular shift, index
+//! conversion, heart-rate estimation, beat averaging, alignment by a continuous circular
+//! shift (known whole and fractional shifts recovered, residuals continuous across a change
+//! of the best whole-step shift), index
 //! targets, every class of bad input named by file and line, and a fit end to end.
 
 use std::path::Path;
 
 use fetalfarm_shared::fit::evaluator::LocalEvaluator;
-use fetalfarm_shared::fit::objective::{Metric, Objective, Targets, best_shift};
+use fetalfarm_shared::fit::objective::{
+    Metric, Objective, Targets, best_shift, cycle_at, refine_shift,
+};
 use fetalfarm_shared::fit::patients::scanner_patient;
 use fetalfarm_shared::fit::recordings::{
     self, IndexKind, Loaded, Take, Unit, average_beats, estimate_heart_rate, synthesize,
@@ -253,14 +257,14 @@ fn the_alignment_recovers_a_known_shift() {
         let obj = Objective::bayesian(targets.clone(), Metric::L2, Some(vec![0.02; 4]), None)
             .with_alignment(&observed);
         for f in obj.fits(&run) {
-            assert_eq!(
-                f.shift,
-                Some(s0),
-                "{}: shift {:?} for {s0}",
-                f.tracing,
-                f.shift
+            let s = f.shift.unwrap();
+            let d = (s - s0 as f64).abs();
+            assert!(
+                d.min(n as f64 - d) < 1e-6,
+                "{}: shift {s} for {s0}",
+                f.tracing
             );
-            assert!(f.chi2 < 1e-20, "{}", f.chi2);
+            assert!(f.chi2 < 1e-12, "{}", f.chi2);
         }
         // Without alignment the same targets fit badly (unless not shifted).
         let plain = Objective::bayesian(targets, Metric::L2, Some(vec![0.02; 4]), None);
@@ -275,6 +279,173 @@ fn the_alignment_recovers_a_known_shift() {
         let target: Vec<f64> = samples.iter().map(|&k| c[(k + s0) % n]).collect();
         assert_eq!(best_shift(c, &samples, &target), s0);
     }
+}
+
+/// Points of a recording of tracing `i` of `run`'s cycle (n steps) sampled at 200 Hz from
+/// phase `s_true` (in model steps, fractional): 80 points a beat of 1000 steps, each the
+/// cycle linearly interpolated at its time, as a scanner export of the run would be.
+fn fractional_points(run: &Tracings, i: usize, s_true: f64) -> Vec<(f64, f64, usize)> {
+    let c = run.last_cycle(i);
+    let n = c.len();
+    let spacing = n as f64 / 80.0;
+    (0..80)
+        .map(|p| {
+            let pos = p as f64 * spacing;
+            let x = (pos + s_true).rem_euclid(n as f64);
+            let (k, f) = (x.floor() as usize % n, x - x.floor());
+            (pos, c[k] + f * (c[(k + 1) % n] - c[k]), 3)
+        })
+        .collect()
+}
+
+/// A known fractional shift is recovered to a small fraction of a step: recordings sampled at
+/// 200 Hz starting between the model's steps, from the run's own cycle.
+#[test]
+fn the_alignment_recovers_a_fractional_shift() {
+    let ps = scanner_patient(3);
+    let cfg = SimConfig {
+        heart_rate: Some(150.0),
+        ..SimConfig::default()
+    };
+    let run = model::simulate(&ps, &cfg).unwrap();
+    let n = run.samples_per_cycle;
+    let observed = vec![tr::Q_AA, tr::Q_MCA, tr::Q_AOM, tr::Q_VDUC];
+    for s_true in [0.5, 7.25, 237.37, 500.81, 999.6] {
+        let targets = Targets {
+            observed: observed.clone(),
+            samples: n,
+            values: observed
+                .iter()
+                .map(|&i| run.last_cycle(i).to_vec())
+                .collect(),
+        };
+        let mut obj = Objective::bayesian(targets, Metric::L2, Some(vec![0.02; 4]), None)
+            .with_alignment(&observed);
+        for &i in &observed {
+            let pts = fractional_points(&run, i, s_true);
+            let peak = run.last_cycle(i).iter().fold(0.0f64, |m, v| m.max(v.abs()));
+            obj = obj.with_recording_points(i, &pts, 1.0 / (0.02 * peak));
+        }
+        for f in obj.fits(&run) {
+            let s = f.shift.unwrap();
+            let d = (s - s_true).abs();
+            let d = d.min(n as f64 - d);
+            // The data are the cycle read linearly between steps, the fit reads it by
+            // Catmull-Rom: the two differ a little on the steepest stretches.
+            assert!(d < 0.05, "{}: shift {s} for {s_true}", f.tracing);
+            // The misfit is that interpolation difference only, far below 2% noise.
+            assert!(
+                f.chi2 / (f.n as f64) < 0.01,
+                "{}: χ²/n {}",
+                f.tracing,
+                f.chi2 / f.n as f64
+            );
+        }
+    }
+    // The refinement on its own, on a smooth periodic wave whose value between the steps is
+    // known exactly: a steep upstroke (a high power of a cosine) and a second hump.
+    let n = 1000;
+    let wave = |x: f64| {
+        let ph = std::f64::consts::TAU * x / n as f64;
+        let up = (0.5 + 0.5 * ph.cos()).powi(12);
+        up + 0.3 * (0.5 + 0.5 * (ph - 2.0).cos()).powi(4)
+    };
+    let cycle: Vec<f64> = (0..n).map(|k| wave(k as f64)).collect();
+    let pos: Vec<f64> = (0..80).map(|p| p as f64 * 12.5).collect();
+    let w = vec![1.0; pos.len()];
+    for s_true in [0.3, 123.45, 640.5, 999.9] {
+        let target: Vec<f64> = pos.iter().map(|&x| wave(x + s_true)).collect();
+        let whole: Vec<usize> = pos.iter().map(|&x| x.floor() as usize).collect();
+        let s0 = best_shift(&cycle, &whole, &target);
+        let s = refine_shift(&cycle, &pos, &w, &target, s0);
+        let d = (s - s_true).abs();
+        assert!(
+            d.min(n as f64 - d) < 1e-3,
+            "shift {s} for {s_true} (whole {s0})"
+        );
+        assert!((cycle_at(&cycle, 3.5) - wave(3.5)).abs() < 1e-6);
+    }
+}
+
+/// The residuals are continuous in the parameters where the best whole-step shift changes:
+/// along a line in E_sysL the recording's best whole-step shift moves by steps, while the
+/// residuals change smoothly, by about as much from one point to the next at the change as
+/// elsewhere. A shift in whole steps jumps there by more than the noise.
+#[test]
+fn residuals_are_continuous_across_a_change_of_the_whole_step_shift() {
+    use fetalfarm_shared::model::params::p;
+    let ps = scanner_patient(2);
+    let cfg = SimConfig {
+        heart_rate: Some(150.0),
+        ..SimConfig::default()
+    };
+    let sim = Simulator::new(cfg).unwrap();
+    let run = sim.run(&ps).unwrap();
+    let n = run.samples_per_cycle;
+    let i = tr::Q_AA;
+    let pts = fractional_points(&run, i, 311.4);
+    let peak = run.last_cycle(i).iter().fold(0.0f64, |m, v| m.max(v.abs()));
+    let targets = Targets {
+        observed: vec![i],
+        samples: n,
+        values: vec![run.last_cycle(i).to_vec()],
+    };
+    let obj = Objective::bayesian(targets, Metric::L2, Some(vec![0.02]), None)
+        .with_alignment(&[i])
+        .with_recording_points(i, &pts, 1.0 / (0.02 * peak));
+    let whole: Vec<usize> = pts.iter().map(|q| q.0.floor() as usize).collect();
+    let y: Vec<f64> = pts.iter().map(|q| q.1).collect();
+    // 41 points over ±4% of E_sysL.
+    let mut rows = Vec::new();
+    for k in 0..=40 {
+        let mut q = ps;
+        q.set(
+            p::E_sysL,
+            ps.get(p::E_sysL) * (1.0 + 0.002 * (k as f64 - 20.0)),
+        )
+        .unwrap();
+        let t = sim.run(&q).unwrap();
+        let c = t.last_cycle(i);
+        let s0 = best_shift(c, &whole, &y);
+        // The same residuals with the shift held at its whole step.
+        let at_whole: Vec<f64> = pts
+            .iter()
+            .map(|q| (cycle_at(c, q.0 + s0 as f64) - q.1) * 3f64.sqrt() / (0.02 * peak))
+            .collect();
+        rows.push((s0, obj.residuals(&t), at_whole));
+    }
+    let step = |a: &[f64], b: &[f64]| {
+        a.iter()
+            .zip(b)
+            .fold(0.0f64, |m, (x, y)| m.max((x - y).abs()))
+    };
+    let mut changes = 0;
+    for k in 0..40 {
+        let (s_a, r_a, w_a) = &rows[k];
+        let (s_b, r_b, w_b) = &rows[k + 1];
+        let d = step(r_a, r_b);
+        if s_a != s_b {
+            changes += 1;
+            // The neighbouring increments without a change of the whole step.
+            let near: f64 = [k.saturating_sub(1), (k + 1).min(39)]
+                .iter()
+                .filter(|&&j| rows[j].0 == rows[j + 1].0)
+                .map(|&j| step(&rows[j].1, &rows[j + 1].1))
+                .fold(0.0, f64::max);
+            assert!(
+                d < 2.0 * near.max(1e-3) && d < 0.1,
+                "E_sysL step {k}: whole shift {s_a} → {s_b}, residuals move by {d} (σ), \
+                 {near} at the neighbouring steps"
+            );
+            // Held at whole steps, the residuals jump by more than σ on the upstroke (1.3σ
+            // here, against 0.05σ for the continuous shift).
+            assert!(step(w_a, w_b) > 0.5, "whole-step jump {}", step(w_a, w_b));
+        }
+    }
+    assert!(
+        changes >= 1,
+        "no change of the whole-step shift along the line"
+    );
 }
 
 /// The exact Jacobian of aligned recordings and index targets matches central differences.

@@ -303,15 +303,15 @@ struct Term {
     /// FFT with σ: the weight of the mean (k = 0), whose noise sd is half a harmonic's.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     dc_weight: Option<f64>,
-    /// L2 of a recording whose start is unknown: the trial cycle is first shifted
-    /// circularly by the shift that fits the target best ([`best_shift`]).
+    /// L2 of a recording whose start is unknown: the trial cycle is read at each point's
+    /// position plus the continuous shift that fits the target best ([`refine_shift`]),
+    /// through its Catmull-Rom interpolant.
     #[serde(default, skip_serializing_if = "std::ops::Not::not")]
     align: bool,
     /// A clinical index of the trial cycle against `target[0]`, weighed by 1/sd.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     index: Option<IndexKind>,
-    /// Recordings: each compared point lies this fraction of a step after its sample (the
-    /// trial cycle is interpolated linearly there).
+    /// Recordings: each compared point lies this fraction of a step after its sample.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     frac: Vec<f64>,
     /// Recordings: each point's own weight factor (√ of the samples averaged into it).
@@ -320,19 +320,203 @@ struct Term {
 }
 
 impl Term {
-    /// Point `p`'s trial value at shift `s` (interpolated for recordings) and the weights of
-    /// the two samples it reads.
+    /// Point `p`'s position in the cycle, model steps (its sample plus its fraction).
     #[inline]
-    fn at(&self, p: usize, s: usize, n: usize) -> (usize, usize, f64, f64) {
-        let mut i = self.samples[p] + s;
-        if i >= n {
-            i -= n;
-        }
-        let j = if i + 1 == n { 0 } else { i + 1 };
-        let w = self.point_weight.get(p).copied().unwrap_or(1.0) * self.weight;
-        let f = self.frac.get(p).copied().unwrap_or(0.0);
-        (i, j, f, w)
+    fn position(&self, p: usize) -> f64 {
+        self.samples[p] as f64 + self.frac.get(p).copied().unwrap_or(0.0)
     }
+
+    /// Point `p`'s weight (its own factor times the term's).
+    #[inline]
+    fn point_w(&self, p: usize) -> f64 {
+        self.point_weight.get(p).copied().unwrap_or(1.0) * self.weight
+    }
+
+    /// The continuous shift of an aligned term against the trial `cycle` ([`best_shift`],
+    /// then [`refine_shift`]).
+    fn shift(&self, cycle: &[f64]) -> f64 {
+        let s0 = best_shift(cycle, &self.samples, &self.target);
+        let pos: Vec<f64> = (0..self.target.len()).map(|p| self.position(p)).collect();
+        let w: Vec<f64> = (0..self.target.len()).map(|p| self.point_w(p)).collect();
+        refine_shift(cycle, &pos, &w, &self.target, s0)
+    }
+
+    /// An aligned term's residuals (bit for bit those of `Objective::residuals`) and their
+    /// total derivatives along the `K` tangents: the shift s*(θ) moves with the parameters
+    /// (∂g/∂s·ds* + ∂g/∂θ = 0 at the minimum, g the misfit's derivative in s), so
+    /// dr/dθ = ∂r/∂θ + ∂r/∂s·ds*/dθ, with ds*/dθ = −(∂g/∂θ)/(∂g/∂s). This is the Jacobian
+    /// of the variable projection, J_θ − J_s (J_sᵀJ_s)⁻¹ J_sᵀ J_θ up to the residuals'
+    /// second-order terms: the direction of the unknown start taken out of every column.
+    fn aligned_with_tangents<const K: usize>(
+        &self,
+        cycle: &[f64],
+        tangents: &[[f64; K]],
+        r: &mut Vec<f64>,
+        dr: &mut Vec<[f64; K]>,
+    ) {
+        let n = cycle.len();
+        let s = self.shift(cycle);
+        let m = self.target.len();
+        let mut js = Vec::with_capacity(m);
+        let mut jt: Vec<[f64; K]> = Vec::with_capacity(m);
+        // ∂g/∂θ (g = Σ w²·r·m′) and ∂g/∂s, full and Gauss-Newton.
+        let mut gt = [0.0; K];
+        let (mut h, mut gn) = (0.0, 0.0);
+        for (p, &y) in self.target.iter().enumerate() {
+            let (ix, t) = taps(self.position(p) + s, n);
+            let (a, b, c) = cubic_weights(t);
+            let w = self.point_w(p);
+            let v = dot4(&a, cycle, &ix) - y;
+            let d = dot4(&b, cycle, &ix);
+            let dd = dot4(&c, cycle, &ix);
+            let ww = w * w;
+            h += ww * (d * d + v * dd);
+            gn += ww * d * d;
+            let mut tv = [0.0; K];
+            for (l, (tl, gl)) in tv.iter_mut().zip(gt.iter_mut()).enumerate() {
+                let at = |q: usize| tangents[ix[q]][l];
+                *tl = a[0] * at(0) + a[1] * at(1) + a[2] * at(2) + a[3] * at(3);
+                let td = b[0] * at(0) + b[1] * at(1) + b[2] * at(2) + b[3] * at(3);
+                *gl += ww * (*tl * d + v * td);
+            }
+            r.push(v * w);
+            js.push(d * w);
+            jt.push(tv.map(|x| x * w));
+        }
+        let curv = if h > 0.0 { h } else { gn };
+        let ds: [f64; K] = if curv > 0.0 {
+            gt.map(|g| -g / curv)
+        } else {
+            [0.0; K]
+        };
+        for (row, &j) in jt.iter_mut().zip(&js) {
+            for (x, &d) in row.iter_mut().zip(&ds) {
+                *x += j * d;
+            }
+        }
+        dr.extend(jt);
+    }
+}
+
+/// Catmull-Rom weights of the four samples around fraction `t` ∈ [0, 1) of a step (the
+/// samples before, at, after and two after): for the value, its first and its second
+/// derivative with respect to the position (per step). The interpolant passes through the
+/// samples and is continuously differentiable, so a residual read at a shifted position is
+/// smooth in the shift and in the parameters.
+#[inline]
+fn cubic_weights(t: f64) -> ([f64; 4], [f64; 4], [f64; 4]) {
+    let t2 = t * t;
+    let t3 = t2 * t;
+    (
+        [
+            0.5 * (-t + 2.0 * t2 - t3),
+            0.5 * (2.0 - 5.0 * t2 + 3.0 * t3),
+            0.5 * (t + 4.0 * t2 - 3.0 * t3),
+            0.5 * (t3 - t2),
+        ],
+        [
+            0.5 * (-1.0 + 4.0 * t - 3.0 * t2),
+            0.5 * (9.0 * t2 - 10.0 * t),
+            0.5 * (1.0 + 8.0 * t - 9.0 * t2),
+            0.5 * (3.0 * t2 - 2.0 * t),
+        ],
+        [2.0 - 3.0 * t, 9.0 * t - 5.0, 4.0 - 9.0 * t, 3.0 * t - 1.0],
+    )
+}
+
+/// The four samples of a periodic cycle of `n` around position `x` (model steps, any real)
+/// and the fraction of a step past the second.
+#[inline]
+fn taps(x: f64, n: usize) -> ([usize; 4], f64) {
+    let x = x.rem_euclid(n as f64);
+    let mut i = x.floor() as usize;
+    let mut t = x - i as f64;
+    if i >= n {
+        // x within rounding of n.
+        i = 0;
+        t = 0.0;
+    }
+    ([(i + n - 1) % n, i, (i + 1) % n, (i + 2) % n], t)
+}
+
+#[inline]
+fn dot4(w: &[f64; 4], c: &[f64], ix: &[usize; 4]) -> f64 {
+    w[0] * c[ix[0]] + w[1] * c[ix[1]] + w[2] * c[ix[2]] + w[3] * c[ix[3]]
+}
+
+/// The periodic cycle's Catmull-Rom interpolant at position `x` (model steps).
+pub fn cycle_at(cycle: &[f64], x: f64) -> f64 {
+    let (ix, t) = taps(x, cycle.len());
+    dot4(&cubic_weights(t).0, cycle, &ix)
+}
+
+/// Σ w²·(m(x + s) − y)² of points at positions `pos` against the cycle's interpolant, and
+/// the first and second derivative of its half with respect to s (the second both in full
+/// and in the Gauss-Newton form Σ w²·m′²).
+fn shift_misfit(cycle: &[f64], pos: &[f64], w: &[f64], target: &[f64], s: f64) -> [f64; 4] {
+    let n = cycle.len();
+    let (mut e, mut g, mut h, mut gn) = (0.0, 0.0, 0.0, 0.0);
+    for ((&x, &wp), &y) in pos.iter().zip(w).zip(target) {
+        let (ix, t) = taps(x + s, n);
+        let (a, b, c) = cubic_weights(t);
+        let r = dot4(&a, cycle, &ix) - y;
+        let d = dot4(&b, cycle, &ix);
+        let dd = dot4(&c, cycle, &ix);
+        let ww = wp * wp;
+        e += ww * r * r;
+        g += ww * r * d;
+        h += ww * (d * d + r * dd);
+        gn += ww * d * d;
+    }
+    [e, g, h, gn]
+}
+
+/// The continuous shift (model steps, 0 ≤ s < n) that minimises Σ w²·(m(x + s) − y)² near
+/// the whole-step shift `s0`, with m the Catmull-Rom interpolant of the periodic cycle: a
+/// parabola through the misfits at s0 − 1, s0 and s0 + 1, then Newton steps (Gauss-Newton
+/// where the curvature is not positive), each halved until the misfit does not grow, to
+/// convergence. A function of the numbers only; continuous in the cycle's values wherever
+/// the best whole-step shift stays in the same valley.
+pub fn refine_shift(cycle: &[f64], pos: &[f64], w: &[f64], target: &[f64], s0: usize) -> f64 {
+    let n = cycle.len();
+    let s0 = s0 as f64;
+    let f = |s: f64| shift_misfit(cycle, pos, w, target, s);
+    let (em, e0, ep) = (f(s0 - 1.0)[0], f(s0)[0], f(s0 + 1.0)[0]);
+    let denom = em - 2.0 * e0 + ep;
+    let mut s = if denom > 0.0 {
+        s0 + (0.5 * (em - ep) / denom).clamp(-1.0, 1.0)
+    } else {
+        s0
+    };
+    let mut cur = f(s);
+    if cur[0] > e0 {
+        s = s0;
+        cur = f(s);
+    }
+    for _ in 0..40 {
+        let [e, g, h, gn] = cur;
+        let curv = if h > 0.0 { h } else { gn };
+        if curv.is_nan() || curv <= 0.0 {
+            break;
+        }
+        let mut step = (-g / curv).clamp(-1.0, 1.0);
+        let mut moved = false;
+        for _ in 0..20 {
+            let next = f(s + step);
+            if next[0] <= e {
+                s += step;
+                cur = next;
+                moved = true;
+                break;
+            }
+            step *= 0.5;
+        }
+        if !moved || step.abs() < 1e-11 {
+            break;
+        }
+    }
+    let s = s.rem_euclid(n as f64);
+    if s >= n as f64 { 0.0 } else { s }
 }
 
 /// The circular shift s (in samples) that minimises Σ_k (cycle[(k + s) mod n] − target_k)²
@@ -383,8 +567,9 @@ pub struct TermFit {
     pub tracing: &'static str,
     /// `tracing`, `recording` or the index kind (`PI`, …).
     pub kind: String,
-    /// Recordings: the circular shift of the trial cycle that fits best, in samples.
-    pub shift: Option<usize>,
+    /// Recordings: the continuous circular shift of the trial cycle that fits best, in
+    /// model steps (0 ≤ shift < steps per cycle).
+    pub shift: Option<f64>,
     /// Sum of squared residuals and their number.
     pub chi2: f64,
     pub n: usize,
@@ -496,8 +681,10 @@ impl Objective {
     }
 
     /// Marks the L2 terms of `tracings` as recordings of unknown start: each is compared
-    /// after the circular shift of the trial cycle that fits it best, found afresh at every
-    /// evaluation (the FFT metric's amplitudes do not depend on the shift).
+    /// after the continuous circular shift of the trial cycle that fits it best, found
+    /// afresh at every evaluation ([`best_shift`] to the step, [`refine_shift`] within it),
+    /// so that the residuals are continuous in the parameters (the FFT metric's amplitudes
+    /// do not depend on the shift).
     pub fn with_alignment(mut self, tracings: &[usize]) -> Self {
         for t in &mut self.terms {
             if self.metric == Metric::L2 && tracings.contains(&t.tracing) {
@@ -510,8 +697,8 @@ impl Objective {
     /// Compares tracing `tracing` (L2) at the phases of a recording's own samples instead of
     /// the model's grid: `points` are (position in model steps within the cycle, value,
     /// number of samples averaged into it); residual (m(position + shift) − value) ·
-    /// √count · `weight`, with m the trial cycle interpolated linearly between steps and the
-    /// shift fitted at each evaluation. No interpolation of the data: its own sampling
+    /// √count · `weight`, with m the trial cycle's Catmull-Rom interpolant between steps and
+    /// the continuous shift fitted at each evaluation. No interpolation of the data: its own sampling
     /// neither smooths the peaks nor biases the fit.
     pub fn with_recording_points(
         mut self,
@@ -580,9 +767,7 @@ impl Objective {
                 let (kind, shift, rms) = match term.index {
                     Some(kind) => (kind.name().to_string(), None, kind.of(cycle).0),
                     None => {
-                        let shift = term
-                            .align
-                            .then(|| best_shift(cycle, &term.samples, &term.target));
+                        let shift = term.align.then(|| term.shift(cycle));
                         let j = self
                             .targets
                             .observed
@@ -592,10 +777,13 @@ impl Objective {
                         let target = &self.targets.values[j];
                         let peak = target.iter().fold(0.0f64, |a, v| a.max(v.abs()));
                         let n = cycle.len();
-                        let s = shift.unwrap_or(0);
                         let ss: f64 = (0..n)
                             .map(|k| {
-                                let d = cycle[(k + s) % n] - target[k];
+                                let m = match shift {
+                                    Some(s) => cycle_at(cycle, k as f64 + s),
+                                    None => cycle[k],
+                                };
+                                let d = m - target[k];
                                 d * d
                             })
                             .sum();
@@ -615,20 +803,18 @@ impl Objective {
             .collect()
     }
 
-    /// The targets on the clock of run `t`: each recording shifted by its best shift (for
-    /// plots of target against fit).
+    /// The targets on the clock of run `t`: each recording shifted by its best shift (read
+    /// through its Catmull-Rom interpolant; for plots of target against fit).
     pub fn targets_on_run(&self, t: &Tracings) -> Targets {
         let mut out = self.targets.clone();
         for term in self.terms.iter().filter(|t| t.align) {
             let cycle = t.last_cycle(term.tracing);
-            let s = best_shift(cycle, &term.samples, &term.target);
+            let s = term.shift(cycle);
             if let Some(j) = out.observed.iter().position(|&o| o == term.tracing) {
-                let n = out.values[j].len();
-                let mut v = vec![0.0; n];
-                for (k, &y) in self.targets.values[j].iter().enumerate() {
-                    v[(k + s) % n] = y;
-                }
-                out.values[j] = v;
+                let src = &self.targets.values[j];
+                out.values[j] = (0..src.len())
+                    .map(|k| cycle_at(src, k as f64 - s))
+                    .collect();
             }
         }
         out
@@ -676,20 +862,22 @@ impl Objective {
                 continue;
             }
             match self.metric {
+                Metric::L2 if term.align => {
+                    let s = term.shift(cycle);
+                    for (p, &y) in term.target.iter().enumerate() {
+                        r.push((cycle_at(cycle, term.position(p) + s) - y) * term.point_w(p));
+                    }
+                }
                 Metric::L2 => {
-                    let n = cycle.len();
-                    let s = if term.align {
-                        best_shift(cycle, &term.samples, &term.target)
-                    } else {
-                        0
-                    };
                     if term.frac.is_empty() {
                         for (&k, &y) in term.samples.iter().zip(&term.target) {
-                            r.push((cycle[(k + s) % n] - y) * term.weight);
+                            r.push((cycle[k] - y) * term.weight);
                         }
                     } else {
+                        let n = cycle.len();
                         for (p, &y) in term.target.iter().enumerate() {
-                            let (i, j, f, w) = term.at(p, s, n);
+                            let (i, f, w) = (term.samples[p], term.frac[p], term.point_w(p));
+                            let j = if i + 1 == n { 0 } else { i + 1 };
                             r.push((cycle[i] + f * (cycle[j] - cycle[i]) - y) * w);
                         }
                     }
@@ -743,24 +931,20 @@ impl Objective {
                 continue;
             }
             match self.metric {
+                Metric::L2 if term.align => {
+                    term.aligned_with_tangents(cycle, tangents, &mut r, &mut dr);
+                }
                 Metric::L2 => {
-                    // The shift is that of the values (the derivative at a fixed shift: the
-                    // best shift is piecewise constant in the parameters).
-                    let n = cycle.len();
-                    let s = if term.align {
-                        best_shift(cycle, &term.samples, &term.target)
-                    } else {
-                        0
-                    };
                     if term.frac.is_empty() {
                         for (&k, &y) in term.samples.iter().zip(&term.target) {
-                            let i = (k + s) % n;
-                            r.push((cycle[i] - y) * term.weight);
-                            dr.push(tangents[i].map(|d| d * term.weight));
+                            r.push((cycle[k] - y) * term.weight);
+                            dr.push(tangents[k].map(|d| d * term.weight));
                         }
                     } else {
+                        let n = cycle.len();
                         for (p, &y) in term.target.iter().enumerate() {
-                            let (i, j, f, w) = term.at(p, s, n);
+                            let (i, f, w) = (term.samples[p], term.frac[p], term.point_w(p));
+                            let j = if i + 1 == n { 0 } else { i + 1 };
                             r.push((cycle[i] + f * (cycle[j] - cycle[i]) - y) * w);
                             let mut d = [0.0; K];
                             for (l, dl) in d.iter_mut().enumerate() {

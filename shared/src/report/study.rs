@@ -155,7 +155,7 @@ fn recordings_json(study: &Study) -> Vec<serde_json::Value> {
             serde_json::json!({
                 "summary": r,
                 "shift_samples": f.and_then(|f| f.shift),
-                "shift_s": f.and_then(|f| f.shift).map(|s| s as f64 * dt),
+                "shift_s": f.and_then(|f| f.shift).map(|s| s * dt),
                 "fit_rms": f.map(|f| f.rms),
                 "fit_chi2_per_n": f.map(|f| f.chi2 / f.n.max(1) as f64),
             })
@@ -170,7 +170,7 @@ fn recordings_section(study: &Study) -> String {
     let mut md = String::new();
     if !job.recordings.is_empty() {
         writeln!(md, "## Recordings\n").unwrap();
-        writeln!(md, "Each recording cut into beats at the heart period from its first sample, averaged onto the model's cycle; its start is found at every evaluation as the circular shift of the trial cycle that fits it best. Shift and fit at the best final estimate; spread = beat-to-beat sd about the mean beat, % of its peak; σ = the samples' noise level given, σ̄ = that of the mean beat the objective uses.\n").unwrap();
+        writeln!(md, "Each recording cut into beats at the heart period from its first sample, averaged onto the model's cycle; its start is found at every evaluation as the continuous circular shift of the trial cycle that fits it best. Shift and fit at the best final estimate; spread = beat-to-beat sd about the mean beat, % of its peak; σ = the samples' noise level given, σ̄ = that of the mean beat the objective uses.\n").unwrap();
         md.push_str("| tracing | file | unit | samples | Hz | own period s | beats | spread % | σ % | σ̄ % | shift ms | fit RMS % | χ²/n |\n|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n");
         for r in &job.recordings {
             let f = fits
@@ -190,10 +190,8 @@ fn recordings_section(study: &Study) -> String {
                 100.0 * r.spread,
                 pct(r.sigma),
                 pct(r.sigma_averaged),
-                f.and_then(|f| f.shift).map_or("–".into(), |s| format!(
-                    "{:.1}",
-                    1e3 * s as f64 * job.sim.dt
-                )),
+                f.and_then(|f| f.shift)
+                    .map_or("–".into(), |s| format!("{:.2}", 1e3 * s * job.sim.dt)),
                 pct(f.map(|f| f.rms)),
                 f.map_or("–".into(), |f| format!(
                     "{:.2}",
