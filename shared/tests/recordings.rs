@@ -588,6 +588,16 @@ fn every_class_of_bad_recording_is_named_by_file_and_line() {
     let ps = scanner_patient(2);
     let job = scanner_job(d, &ps, 150.0, "heart_rate = 150", "");
     assert!(JobSpec::from_toml_file(&job).unwrap().resolve().is_ok());
+    // The EnKF is refused, naming the field and saying why.
+    for method in ["enkf", "enkf+lm"] {
+        let mut spec = JobSpec::from_toml_file(&job).unwrap();
+        spec.method = method.into();
+        let e = spec.resolve().unwrap_err().to_string();
+        assert!(
+            e.contains("method") && e.contains("its start is unknown") && e.contains("psi+lm"),
+            "{e}"
+        );
+    }
     let good = std::fs::read_to_string(d.join("r0.csv")).unwrap();
     let lines: Vec<&str> = good.lines().collect();
 
