@@ -25,10 +25,12 @@ def simulate(
     *,
     integrator: Literal["euler", "heun"] = "euler",
     all_cycles: bool = False,
+    heart_rate: Optional[float] = None,
     **overrides: float,
 ) -> Tracings:
     """One forward run: ``t`` and the 59 tracings as float64 arrays (bit-identical to
-    ``fetalfarm simulate``'s CSV). Releases the GIL."""
+    ``fetalfarm simulate``'s CSV). ``heart_rate`` (bpm) runs the model at the period
+    60/heart_rate with the activation timings scaled. Releases the GIL."""
 
 def simulate_batch(
     params_list: Sequence[Params],
@@ -37,6 +39,7 @@ def simulate_batch(
     *,
     integrator: Literal["euler", "heun"] = "euler",
     all_cycles: bool = False,
+    heart_rate: Optional[float] = None,
     threads: Optional[int] = None,
     errors: Literal["raise", "none"] = "raise",
 ) -> List[Optional[Tracings]]:

@@ -19,6 +19,7 @@ fn simulator(
     dt: f64,
     integrator: &str,
     all_cycles: bool,
+    heart_rate: Option<f64>,
 ) -> PyResult<Simulator> {
     let cycles = u32::try_from(cycles).map_err(|_| {
         errors::raise(
@@ -49,7 +50,7 @@ fn simulator(
         } else {
             Record::LastCycle
         },
-        heart_rate: None,
+        heart_rate,
     };
     Simulator::new(config).map_err(|e| errors::config(py, &e))
 }
@@ -63,11 +64,15 @@ fn simulator(
 ///
 /// Returns a dict of float64 numpy arrays: `t` (s since the start of the run) and the 59
 /// tracings of `TRACINGS`, sampled every `dt` over the last cycle (every cycle with
-/// `all_cycles=True`). The numbers are bit-identical to `fetalfarm simulate`'s CSV. The run
-/// releases the GIL. Raises `ParameterError`, `ConfigError` (naming the field) or
-/// `DivergedError` (naming the variable that left its bounds).
+/// `all_cycles=True`). `heart_rate` (bpm) runs the model at the period 60/heart_rate in
+/// whole steps of `dt`, with the activation timings scaled to it (docs/MODEL.md, "Heart
+/// rate"); None keeps the model's own 0.43 s. The numbers are bit-identical to `fetalfarm
+/// simulate`'s CSV (with `--heart-rate`). The run releases the GIL. Raises
+/// `ParameterError`, `ConfigError` (naming the field) or `DivergedError` (naming the variable
+/// that left its bounds).
 #[pyfunction]
-#[pyo3(signature = (params=None, cycles=DEFAULT_CYCLES as i64, dt=DEFAULT_DT, *, integrator="euler", all_cycles=false, **overrides))]
+#[pyo3(signature = (params=None, cycles=DEFAULT_CYCLES as i64, dt=DEFAULT_DT, *, integrator="euler", all_cycles=false, heart_rate=None, **overrides))]
+#[allow(clippy::too_many_arguments)]
 fn simulate<'py>(
     py: Python<'py>,
     params: Option<&Bound<'py, PyAny>>,
@@ -75,10 +80,11 @@ fn simulate<'py>(
     dt: f64,
     integrator: &str,
     all_cycles: bool,
+    heart_rate: Option<f64>,
     overrides: Option<&Bound<'py, PyDict>>,
 ) -> PyResult<Bound<'py, PyDict>> {
     let p = convert::params(py, params, overrides, "")?;
-    let sim = simulator(py, cycles, dt, integrator, all_cycles)?;
+    let sim = simulator(py, cycles, dt, integrator, all_cycles, heart_rate)?;
     let t = py
         .detach(|| sim.run(&p))
         .map_err(|d| errors::diverged(py, &d, ""))?;
@@ -93,7 +99,7 @@ fn simulate<'py>(
 /// bit-identical to `simulate` of its item. A run that diverges raises `DivergedError`
 /// naming its index, or gives None in its place with `errors="none"`.
 #[pyfunction]
-#[pyo3(signature = (params_list, cycles=DEFAULT_CYCLES as i64, dt=DEFAULT_DT, *, integrator="euler", all_cycles=false, threads=None, errors="raise"))]
+#[pyo3(signature = (params_list, cycles=DEFAULT_CYCLES as i64, dt=DEFAULT_DT, *, integrator="euler", all_cycles=false, heart_rate=None, threads=None, errors="raise"))]
 #[allow(clippy::too_many_arguments)]
 fn simulate_batch<'py>(
     py: Python<'py>,
@@ -102,6 +108,7 @@ fn simulate_batch<'py>(
     dt: f64,
     integrator: &str,
     all_cycles: bool,
+    heart_rate: Option<f64>,
     threads: Option<usize>,
     errors: &str,
 ) -> PyResult<Bound<'py, PyList>> {
@@ -134,7 +141,7 @@ fn simulate_batch<'py>(
             &format!("params[{i}]"),
         )?);
     }
-    let sim = simulator(py, cycles, dt, integrator, all_cycles)?;
+    let sim = simulator(py, cycles, dt, integrator, all_cycles, heart_rate)?;
     let threads = threads.unwrap_or_else(LocalEvaluator::default_threads);
     let runs = py.detach(|| map_runs(&sim, &sets, threads, &|t| t.clone()));
     let out = PyList::empty(py);

@@ -69,6 +69,22 @@ def test_parameter_file_all_cycles_and_heun_match_cli(fetalfarm_bin, tmp_path):
         assert_bitwise(again, cli)
 
 
+def test_heart_rate_runs_at_its_period_and_matches_cli(fetalfarm_bin, tmp_path):
+    patient = growth_restricted()
+    sets = [f"--set={k}={v!r}" for k, v in patient.items()]
+    py = ff.simulate(heart_rate=150, **patient)
+    # 0.4 s at 150 bpm: 1000 steps of 0.4 ms, against the model's own 1075 (0.43 s).
+    assert len(py["t"]) == 1000
+    assert len(ff.simulate(**patient)["t"]) == 1075
+    assert_bitwise(py, cli_csv(fetalfarm_bin, tmp_path, "--heart-rate", "150", *sets))
+    # The batch runs at the same rate, bit for bit.
+    (again,) = ff.simulate_batch([patient], heart_rate=150)
+    assert_bitwise(again, py)
+    # 120 bpm: 0.5 s, 1250 steps.
+    slow = ff.simulate(heart_rate=120, **patient)
+    assert len(slow["t"]) == 1250
+
+
 def test_batch_is_bit_identical_to_single_runs():
     # Five sets: one full SIMD batch of four and a lone run; two threads.
     sets = [None, growth_restricted(), random_fetus(1), random_fetus(2), {"R_PLAC": 5.0}]
@@ -104,6 +120,8 @@ def test_names_and_reference():
         (lambda: ff.simulate(cycles=0), ff.ConfigError, "cycles"),
         (lambda: ff.simulate(cycles=-2), ff.ConfigError, "cycles"),
         (lambda: ff.simulate(integrator="rk4"), ff.ConfigError, "integrator"),
+        (lambda: ff.simulate(heart_rate=300), ff.ConfigError, "heart_rate"),
+        (lambda: ff.simulate_batch([None], heart_rate=float("nan")), ff.ConfigError, "heart_rate"),
         (lambda: ff.simulate_batch([None, {"K_DV": -1}]), ff.ParameterError, "params[1].K_DV"),
         (lambda: ff.simulate_batch([None], threads=0), ff.ConfigError, "threads"),
     ],

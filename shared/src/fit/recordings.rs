@@ -7,7 +7,7 @@
 //! to the model's unit, its beat period found by autocorrelation, cut into beats at the heart
 //! period and averaged onto one model cycle. The averaged cycle is a target like any other,
 //! except that its start is unknown: the objective aligns it with each trial run by the
-//! circular shift that fits best (`Objective::with_alignment`).
+//! continuous circular shift that fits best (`Objective::with_alignment`).
 
 use std::path::PathBuf;
 
