@@ -3,7 +3,7 @@
 
 use criterion::{Criterion, Throughput, criterion_group, criterion_main};
 use fetalfarm_shared::bench::{case_b_problem, sample_sets};
-use fetalfarm_shared::fit::jacobian::jacobian_on;
+use fetalfarm_shared::fit::jacobian::{jacobian_on, orbit_jacobian_on};
 use fetalfarm_shared::model::simd::Kernel;
 use fetalfarm_shared::{Integrator, NUM_PARAMS, SimConfig, Simulator};
 use std::hint::black_box;
@@ -51,6 +51,9 @@ fn jacobian(c: &mut Criterion) {
             .unwrap();
         g.bench_function(format!("exact_72_one_thread_{kernel}"), |b| {
             b.iter(|| jacobian_on(&objective, &sim, black_box(&point), &free, 1).unwrap())
+        });
+        g.bench_function(format!("orbit_72_one_thread_{kernel}"), |b| {
+            b.iter(|| orbit_jacobian_on(&objective, &sim, black_box(&point), &free, 1).unwrap())
         });
     }
     g.finish();

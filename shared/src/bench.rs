@@ -2,7 +2,7 @@
 
 use std::time::Instant;
 
-use crate::fit::jacobian::jacobian_on;
+use crate::fit::jacobian::{jacobian_on, orbit_jacobian_on};
 use crate::fit::objective::{Metric, Objective, Targets};
 use crate::model::simd::Kernel;
 use crate::{ObservationSet, ParameterSet, SimConfig, Simulator, model::params::p};
@@ -32,10 +32,16 @@ pub struct BenchReport {
     /// One exact 72-column Jacobian of case B's residual vector (dual passes on `threads`
     /// threads), ms; the median of `jacobian_repeats`.
     pub jacobian_ms: f64,
+    /// The periodic orbit's 72-column Jacobian of the same residuals
+    /// (`fit::jacobian::orbit_jacobian_on`: a run to the last cycle, then 13 one-cycle dual
+    /// passes), ms; the median of `jacobian_repeats`, timed alternately with `jacobian_ms`.
+    pub orbit_jacobian_ms: f64,
     pub jacobian_repeats: usize,
     /// `jacobian_ms / ms_per_run`: the Jacobian's cost in forward runs (the 9-point stencil
     /// costs 576).
     pub jacobian_runs: f64,
+    /// `orbit_jacobian_ms / ms_per_run`.
+    pub orbit_jacobian_runs: f64,
 }
 
 /// `n` distinct parameter sets near the reference (the umbilical resistance varied by up
@@ -97,18 +103,27 @@ pub fn bench(
     let jacobian_repeats = jacobian_repeats.max(1);
     let (objective, point) = case_b_problem();
     let free: Vec<usize> = (0..crate::NUM_PARAMS).collect();
-    let mut times: Vec<f64> = (0..jacobian_repeats)
+    // Alternating, so that both see the same load.
+    let (mut times, mut orbit): (Vec<f64>, Vec<f64>) = (0..jacobian_repeats)
         .map(|_| {
             let start = Instant::now();
             std::hint::black_box(
                 jacobian_on(&objective, &sim, &point, &free, threads)
                     .expect("a reference-like run converges"),
             );
-            start.elapsed().as_secs_f64() * 1e3
+            let exact = start.elapsed().as_secs_f64() * 1e3;
+            let start = Instant::now();
+            std::hint::black_box(
+                orbit_jacobian_on(&objective, &sim, &point, &free, threads)
+                    .expect("a reference-like run converges"),
+            );
+            (exact, start.elapsed().as_secs_f64() * 1e3)
         })
-        .collect();
+        .unzip();
     times.sort_by(f64::total_cmp);
+    orbit.sort_by(f64::total_cmp);
     let jacobian_ms = times[times.len() / 2];
+    let orbit_jacobian_ms = orbit[orbit.len() / 2];
     let ms_per_run = seconds * 1e3 / runs as f64;
     Ok(BenchReport {
         kernel: sim.kernel(),
@@ -121,8 +136,10 @@ pub fn bench(
         runs_per_s: runs as f64 / seconds,
         latency_ms: latency * 1e3,
         jacobian_ms,
+        orbit_jacobian_ms,
         jacobian_repeats,
         jacobian_runs: jacobian_ms / ms_per_run,
+        orbit_jacobian_runs: orbit_jacobian_ms / ms_per_run,
     })
 }
 

@@ -1,7 +1,8 @@
 //! The exact (dual-number) Jacobian against finite differences, and its invariances.
 
-use fetalfarm_shared::fit::jacobian::{CHUNK, exact_jacobian, jacobian_on};
+use fetalfarm_shared::fit::jacobian::{CHUNK, exact_jacobian, jacobian_on, orbit_jacobian_on};
 use fetalfarm_shared::fit::objective::{Metric, Objective, Targets};
+use fetalfarm_shared::fit::patients::growth_restricted;
 use fetalfarm_shared::model::params::index_of;
 use fetalfarm_shared::model::simd::Kernel;
 use fetalfarm_shared::*;
@@ -136,6 +137,213 @@ fn exact_jacobian_is_the_same_on_any_threads_kernel_and_chunking() {
         // A column alone in its pass is the same as beside others.
         let single = jacobian_on(&obj, &sim, &at, &free[3..4], 1).unwrap();
         assert_eq!(single.columns[0], base.columns[3], "kernel {kernel}");
+    }
+    // The orbit's Jacobian likewise.
+    let base = orbit_jacobian_on(
+        &obj,
+        &Simulator::new(SimConfig::default()).unwrap(),
+        &at,
+        &free,
+        1,
+    )
+    .unwrap();
+    for kernel in Kernel::supported() {
+        let sim = Simulator::new(SimConfig::default())
+            .unwrap()
+            .with_kernel(kernel)
+            .unwrap();
+        for threads in [1, 2] {
+            let j = orbit_jacobian_on(&obj, &sim, &at, &free, threads).unwrap();
+            assert_eq!(j, base, "orbit: kernel {kernel}, {threads} threads");
+        }
+        let single = orbit_jacobian_on(&obj, &sim, &at, &free[3..4], 1).unwrap();
+        assert_eq!(single.columns[0], base.columns[3], "orbit: kernel {kernel}");
+    }
+}
+
+/// The largest relative column difference between two Jacobians (relative to the column's
+/// size, or to 10⁻³ for the columns the tracings hardly see), and its parameter.
+fn worst_column(a: &[Vec<f64>], b: &[Vec<f64>], free: &[usize]) -> (f64, &'static str) {
+    let mut worst = (0.0, "");
+    for ((ca, cb), &i) in a.iter().zip(b).zip(free) {
+        let diff: Vec<f64> = ca.iter().zip(cb).map(|(x, y)| x - y).collect();
+        let rel = norm(&diff) / norm(cb).max(1e-3);
+        if rel > worst.0 {
+            worst = (rel, PARAM_NAMES[i]);
+        }
+    }
+    worst
+}
+
+/// Cycles after which the default run's transient is gone: the cycle map's largest
+/// eigenvalues below 1 are ≈ 0.86, and 0.86¹¹⁹ ≈ 2·10⁻⁸.
+const SETTLED_CYCLES: u32 = 120;
+
+fn settled() -> SimConfig {
+    SimConfig {
+        cycles: SETTLED_CYCLES,
+        ..SimConfig::default()
+    }
+}
+
+/// Three objectives and points: a growth-restricted fetus's trial point (L2 and FFT), and
+/// two drawn patients at their truth.
+fn orbit_cases(config: &SimConfig) -> Vec<(String, Objective, ParameterSet)> {
+    let set = ObservationSet::from_case("B").unwrap();
+    let targets = Targets::synthetic(&restricted_fetus(), &set, config).unwrap();
+    let mut cases = vec![
+        (
+            "growth-restricted fetus, trial point, L2".to_string(),
+            Objective::new(targets.clone(), Metric::L2),
+            trial_point(),
+        ),
+        (
+            "growth-restricted fetus, trial point, FFT".to_string(),
+            Objective::new(targets, Metric::Fft),
+            trial_point(),
+        ),
+    ];
+    for seed in [3, 11] {
+        let patient = growth_restricted(seed);
+        let targets = Targets::synthetic(&patient, &set, config).unwrap();
+        cases.push((
+            format!("growth_restricted({seed}) at the truth"),
+            Objective::new(targets, Metric::L2),
+            patient,
+        ));
+    }
+    cases
+}
+
+/// Relative differences of each column (as [`worst_column`]), sorted, largest first.
+fn column_differences(a: &[Vec<f64>], b: &[Vec<f64>], free: &[usize]) -> Vec<(f64, &'static str)> {
+    let mut all: Vec<(f64, &'static str)> = (0..free.len())
+        .map(|j| worst_column(&a[j..j + 1], &b[j..j + 1], &free[j..j + 1]))
+        .collect();
+    all.sort_by(|x, y| y.0.total_cmp(&x.0));
+    all
+}
+
+/// On a run long enough to have settled on its periodic orbit, the orbit's Jacobian (one
+/// cycle's dual passes and the bordered orbit system) is the run's exact derivative, up to
+/// the sensitivity of what is left of the transient.
+#[test]
+fn the_orbit_jacobian_is_the_settled_runs_derivative() {
+    let config = settled();
+    let sim = Simulator::new(config).unwrap();
+    let free: Vec<usize> = (0..NUM_PARAMS).collect();
+    for (name, obj, at) in orbit_cases(&config) {
+        let orbit = orbit_jacobian_on(&obj, &sim, &at, &free, 2).unwrap();
+        let run = jacobian_on(&obj, &sim, &at, &free, 2).unwrap();
+        assert_eq!(orbit.residuals, run.residuals, "{name}: the same residuals");
+        let (rel, which) = worst_column(&orbit.columns, &run.columns, &free);
+        eprintln!("{name}: largest column difference {rel:.1e} ({which})");
+        // What is left after 119 cycles: 0.86¹¹⁹ ≈ 2·10⁻⁸, amplified by the transient's
+        // own sensitivity (∝ the cycle count) — 3·10⁻⁶ at most here, against 0.4 after 19.
+        assert!(rel < 5e-5, "{name}: column {which} off by {rel:.2e}");
+    }
+}
+
+/// After the default 20 cycles the run has not settled (0.86¹⁹ ≈ 6% of the start's offset
+/// is left), and the orbit's Jacobian differs from the run's by the sensitivity of that
+/// transient: little for most columns, most for the parameters of the slowest modes (the
+/// placental and lower-body compliances). docs/MODEL.md quotes these figures.
+#[test]
+fn after_twenty_cycles_the_orbit_jacobian_differs_by_the_transient() {
+    let config = SimConfig::default();
+    let sim = Simulator::new(config).unwrap();
+    let free: Vec<usize> = (0..NUM_PARAMS).collect();
+    for (name, obj, at) in orbit_cases(&config) {
+        let orbit = orbit_jacobian_on(&obj, &sim, &at, &free, 2).unwrap();
+        let run = jacobian_on(&obj, &sim, &at, &free, 2).unwrap();
+        assert_eq!(orbit.residuals, run.residuals, "{name}: the same residuals");
+        let all = column_differences(&orbit.columns, &run.columns, &free);
+        let median = all[all.len() / 2].0;
+        eprintln!(
+            "{name}: median column {median:.1e}, largest {:?}",
+            &all[..4]
+        );
+        assert!(median < 1e-2, "{name}: median column off by {median:.2e}");
+        assert!(
+            all[0].0 < 0.6,
+            "{name}: column {} off by {:.2e}",
+            all[0].1,
+            all[0].0
+        );
+        assert!(all[0].0 > 1e-2, "{name}: the transient is visible");
+    }
+}
+
+/// A run of one cycle has no transient: its start is the fixed initial state, and the
+/// shooting Jacobian is the whole run's, bit for bit.
+#[test]
+fn one_cycle_runs_take_the_whole_runs_derivative() {
+    let config = SimConfig {
+        cycles: 1,
+        ..SimConfig::default()
+    };
+    let sim = Simulator::new(config).unwrap();
+    let set = ObservationSet::from_case("B").unwrap();
+    let targets = Targets::synthetic(&restricted_fetus(), &set, &config).unwrap();
+    let obj = Objective::new(targets, Metric::L2);
+    let free: Vec<usize> = (0..NUM_PARAMS).step_by(5).collect();
+    let at = trial_point();
+    assert_eq!(
+        orbit_jacobian_on(&obj, &sim, &at, &free, 1).unwrap(),
+        jacobian_on(&obj, &sim, &at, &free, 1).unwrap()
+    );
+}
+
+/// The premise of the bordered orbit system: every step conserves the blood volume
+/// Σ C·p + ΣV (to rounding), so the volume's gradient c is a left eigenvector of the one-cycle
+/// map's Jacobian M with eigenvalue 1 (cᵀM = cᵀ), and a settled run's last cycle ends where
+/// it started.
+#[test]
+fn the_cycle_map_conserves_volume() {
+    use fetalfarm_shared::model::dual::Dual;
+    use fetalfarm_shared::model::tracings::{NUM_STATES, tr};
+    use fetalfarm_shared::model::{COMPARTMENTS, Seed, blood_volume, initial_state};
+    let sim = Simulator::new(settled()).unwrap();
+    for at in [trial_point(), growth_restricted(7)] {
+        let x_s = sim.state_before_last_cycle(&at).unwrap();
+        let v0 = blood_volume(&at, &initial_state());
+        let vs = blood_volume(&at, &x_s);
+        assert!((vs - v0).abs() < 1e-12 * v0, "volume {v0} → {vs}");
+        let mut c = [0.0; NUM_STATES];
+        for &(s, ci) in &COMPARTMENTS {
+            c[s] = at.get(ci);
+        }
+        for s in [tr::V_LV, tr::V_LA, tr::V_RV, tr::V_RA] {
+            c[s] = 1.0;
+        }
+        let mut m = vec![[0.0; NUM_STATES]; NUM_STATES];
+        let mut x_end = [0.0; NUM_STATES];
+        for first in (0..NUM_STATES).step_by(CHUNK) {
+            let seeds: Vec<Seed> = (first..(first + CHUNK).min(NUM_STATES))
+                .map(Seed::State)
+                .collect();
+            let (_, end): (_, [Dual<CHUNK>; NUM_STATES]) =
+                sim.last_cycle_dual(&at, &seeds, &x_s, &[0]).unwrap();
+            for (slot, &seed) in seeds.iter().enumerate() {
+                let Seed::State(k) = seed else { unreachable!() };
+                m[k] = std::array::from_fn(|i| end[i].t[slot]);
+            }
+            x_end = std::array::from_fn(|i| end[i].v);
+        }
+        // The cycle's end is (nearly) its start: the run has settled.
+        let drift = (0..NUM_STATES)
+            .map(|i| (x_end[i] - x_s[i]).abs() / x_s[i].abs().max(1.0))
+            .fold(0.0, f64::max);
+        assert!(drift < 1e-6, "the last cycle drifts by {drift:.1e}");
+        for (k, col) in m.iter().enumerate() {
+            let ctm: f64 = (0..NUM_STATES).map(|i| c[i] * col[i]).sum();
+            assert!(
+                (ctm - c[k]).abs() < 1e-9 * (1.0 + c[k].abs()),
+                "cᵀM − cᵀ = {:.2e} at {}",
+                ctm - c[k],
+                TRACING_NAMES[k]
+            );
+        }
     }
 }
 

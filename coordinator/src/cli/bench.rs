@@ -57,6 +57,10 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             "  kernel {} ({} runs per batch); exact 72-column Jacobian of case B: {:.2} ms ({:.1} runs)",
             r.kernel, r.batch, r.jacobian_ms, r.jacobian_runs
         );
+        println!(
+            "  the periodic orbit's Jacobian (shooting on the last cycle): {:.2} ms ({:.1} runs)",
+            r.orbit_jacobian_ms, r.orbit_jacobian_runs
+        );
     }
     Ok(())
 }

@@ -427,10 +427,24 @@ impl<const K: usize> Model<Dual<K>> {
     /// Parameter `seeds[s].0` carries tangent `seeds[s].1` in slot `s` (at most `K` seeds);
     /// every other parameter is a constant.
     pub fn new_dual(params: &ParameterSet, seeds: &[(usize, f64)], dt: f64) -> Self {
-        assert!(seeds.len() <= K, "at most {K} tangents per pass");
+        let slots: Vec<(usize, usize, f64)> = seeds
+            .iter()
+            .enumerate()
+            .map(|(s, &(i, d))| (i, s, d))
+            .collect();
+        Self::new_dual_slots(params, &slots, dt)
+    }
+
+    /// Parameter `seeds[k].0` carries tangent `seeds[k].2` in slot `seeds[k].1` (slots
+    /// below `K`); every other parameter is a constant.
+    pub fn new_dual_slots(params: &ParameterSet, seeds: &[(usize, usize, f64)], dt: f64) -> Self {
+        assert!(
+            seeds.iter().all(|&(_, s, _)| s < K),
+            "at most {K} tangents per pass"
+        );
         Self::build(
-            |i| match seeds.iter().position(|&(j, _)| j == i) {
-                Some(s) => Dual::seeded(params.get(i), s, seeds[s].1),
+            |i| match seeds.iter().find(|&&(j, _, _)| j == i) {
+                Some(&(_, s, d)) => Dual::seeded(params.get(i), s, d),
                 None => Dual::constant(params.get(i)),
             },
             dt,
@@ -956,33 +970,43 @@ pub struct DualTrace<const K: usize> {
     pub tangents: Vec<Vec<[f64; K]>>,
 }
 
+/// What a tangent slot of a one-cycle dual pass ([`Simulator::last_cycle_dual`]) follows.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Seed {
+    /// Parameter `.0`, with tangent `.1` (its value, for the derivative in its logarithm).
+    Param(usize, f64),
+    /// Component `.0` of the state at the cycle's start, with tangent 1.
+    State(usize),
+}
+
+/// A sink that records nothing.
+struct NoSink;
+
+impl<R> Sink<R> for NoSink {
+    #[inline(always)]
+    fn state(&mut self, _s: usize, _x: &[R; NUM_STATES]) {}
+    #[inline(always)]
+    fn outputs(&mut self, _s: usize, _y: &[R; NUM_OUTPUTS]) {}
+}
+
 /// Where a dual pass writes the tracings it records.
 struct DualSink<'a, const K: usize> {
     /// (tracing, row of `trace`).
     states: Vec<(usize, usize)>,
     outputs: Vec<(usize, usize)>,
-    first_sample: usize,
     trace: &'a mut DualTrace<K>,
 }
 
 impl<const K: usize> Sink<Dual<K>> for DualSink<'_, K> {
     #[inline(always)]
-    fn state(&mut self, s: usize, x: &[Dual<K>; NUM_STATES]) {
-        if s < self.first_sample {
-            return;
-        }
-        let k = s - self.first_sample;
+    fn state(&mut self, k: usize, x: &[Dual<K>; NUM_STATES]) {
         for &(i, row) in &self.states {
             self.trace.values[row][k] = x[i].v;
             self.trace.tangents[row][k] = x[i].t;
         }
     }
     #[inline(always)]
-    fn outputs(&mut self, s: usize, y: &[Dual<K>; NUM_OUTPUTS]) {
-        if s < self.first_sample {
-            return;
-        }
-        let k = s - self.first_sample;
+    fn outputs(&mut self, k: usize, y: &[Dual<K>; NUM_OUTPUTS]) {
         for &(i, row) in &self.outputs {
             self.trace.values[row][k] = y[i - NUM_STATES].v;
             self.trace.tangents[row][k] = y[i - NUM_STATES].t;
@@ -1119,52 +1143,133 @@ impl Simulator {
         seeds: &[(usize, f64)],
         tracings: &[usize],
     ) -> Result<DualTrace<K>, Diverged> {
+        let seeds: Vec<Seed> = seeds.iter().map(|&(i, d)| Seed::Param(i, d)).collect();
+        let cycles = self.config.cycles as usize;
+        self.dual_cycles(params, &seeds, &initial_state(), 0..cycles, tracings)
+            .map(|(trace, _)| trace)
+    }
+
+    /// The state at the start of the last cycle of a run from the fixed initial state, bit
+    /// for bit the plain run's (nothing is recorded). A diverged run is reported as
+    /// [`Self::run`] reports it, when it diverges before the last cycle.
+    pub fn state_before_last_cycle(&self, params: &ParameterSet) -> Result<State, Diverged> {
+        let model = Model::new(params, self.config.dt);
+        let cycles = self.config.cycles as usize;
+        let mut x = initial_state();
+        let act = &self.act.table[..];
+        let mut unused = 0;
+        let mut sink = NoSink;
+        let result = match self.config.integrator {
+            Integrator::Euler => self.integrate_cycles(
+                &mut x,
+                &mut sink,
+                &EulerStepper { model: &model, act },
+                &mut unused,
+                0..cycles - 1,
+                cycles,
+            ),
+            Integrator::Heun => self.integrate_cycles(
+                &mut x,
+                &mut sink,
+                &HeunStepper { model: &model, act },
+                &mut unused,
+                0..cycles - 1,
+                cycles,
+            ),
+        };
+        result.map_err(|(saved, first_step, phases)| {
+            self.locate_divergence(params, saved, first_step, phases)
+        })?;
+        Ok(x)
+    }
+
+    /// The last cycle of a run in dual numbers, started from `x_s`, the state at its start
+    /// ([`Self::state_before_last_cycle`]): seed `s` ([`Seed`]) carries tangent slot `s`,
+    /// either a parameter's (the state `x_s` held fixed) or one of the start state's
+    /// components (tangent 1). Records the cycle of `tracings` as [`Self::run_dual`] does
+    /// (the values bit for bit the plain run's) and returns the state at the cycle's end with
+    /// its tangents: the columns of the one-cycle map's Jacobian, ∂x_end/∂x_s and
+    /// ∂x_end/∂p. A divergence names the step of the whole run.
+    pub fn last_cycle_dual<const K: usize>(
+        &self,
+        params: &ParameterSet,
+        seeds: &[Seed],
+        x_s: &State,
+        tracings: &[usize],
+    ) -> Result<(DualTrace<K>, [Dual<K>; NUM_STATES]), Diverged> {
+        let cycles = self.config.cycles as usize;
+        self.dual_cycles(params, seeds, x_s, cycles - 1..cycles, tracings)
+    }
+
+    /// Dual cycles `cycles` from state `x0`, on this simulator's kernel.
+    fn dual_cycles<const K: usize>(
+        &self,
+        params: &ParameterSet,
+        seeds: &[Seed],
+        x0: &State,
+        cycles: std::ops::Range<usize>,
+        tracings: &[usize],
+    ) -> Result<(DualTrace<K>, [Dual<K>; NUM_STATES]), Diverged> {
         #[cfg(target_arch = "x86_64")]
         {
             if self.kernel == crate::model::simd::Kernel::Avx512 {
                 // SAFETY: the AVX-512 kernel is active only where the CPU has AVX-512F.
-                return unsafe { self.run_dual_avx512(params, seeds, tracings) };
+                return unsafe { self.dual_avx512(params, seeds, x0, cycles, tracings) };
             }
             if self.kernel == crate::model::simd::Kernel::Avx2 {
                 // SAFETY: the AVX2 kernel is active only where the CPU has AVX2.
-                return unsafe { self.run_dual_avx2(params, seeds, tracings) };
+                return unsafe { self.dual_avx2(params, seeds, x0, cycles, tracings) };
             }
         }
-        self.run_dual_generic(params, seeds, tracings)
+        self.dual_generic(params, seeds, x0, cycles, tracings)
     }
 
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx512f,avx512dq,avx512vl,avx2")]
-    unsafe fn run_dual_avx512<const K: usize>(
+    unsafe fn dual_avx512<const K: usize>(
         &self,
         params: &ParameterSet,
-        seeds: &[(usize, f64)],
+        seeds: &[Seed],
+        x0: &State,
+        cycles: std::ops::Range<usize>,
         tracings: &[usize],
-    ) -> Result<DualTrace<K>, Diverged> {
-        self.run_dual_generic(params, seeds, tracings)
+    ) -> Result<(DualTrace<K>, [Dual<K>; NUM_STATES]), Diverged> {
+        self.dual_generic(params, seeds, x0, cycles, tracings)
     }
 
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2")]
-    unsafe fn run_dual_avx2<const K: usize>(
+    unsafe fn dual_avx2<const K: usize>(
         &self,
         params: &ParameterSet,
-        seeds: &[(usize, f64)],
+        seeds: &[Seed],
+        x0: &State,
+        cycles: std::ops::Range<usize>,
         tracings: &[usize],
-    ) -> Result<DualTrace<K>, Diverged> {
-        self.run_dual_generic(params, seeds, tracings)
+    ) -> Result<(DualTrace<K>, [Dual<K>; NUM_STATES]), Diverged> {
+        self.dual_generic(params, seeds, x0, cycles, tracings)
     }
 
     #[inline(always)]
-    fn run_dual_generic<const K: usize>(
+    fn dual_generic<const K: usize>(
         &self,
         params: &ParameterSet,
-        seeds: &[(usize, f64)],
+        seeds: &[Seed],
+        x0: &State,
+        cycles: std::ops::Range<usize>,
         tracings: &[usize],
-    ) -> Result<DualTrace<K>, Diverged> {
-        let model = Model::<Dual<K>>::new_dual(params, seeds, self.config.dt);
+    ) -> Result<(DualTrace<K>, [Dual<K>; NUM_STATES]), Diverged> {
+        assert!(seeds.len() <= K, "at most {K} tangents per pass");
+        let param_seeds: Vec<(usize, usize, f64)> = seeds
+            .iter()
+            .enumerate()
+            .filter_map(|(s, seed)| match *seed {
+                Seed::Param(i, d) => Some((i, s, d)),
+                Seed::State(_) => None,
+            })
+            .collect();
+        let model = Model::<Dual<K>>::new_dual_slots(params, &param_seeds, self.config.dt);
         let n = self.act.steps_per_cycle();
-        let samples = self.recorded_cycles() * n;
         let mut trace = DualTrace {
             tracings: tracings.to_vec(),
             samples: n,
@@ -1182,32 +1287,41 @@ impl Simulator {
         let mut sink = DualSink {
             states,
             outputs,
-            first_sample: samples - n,
             trace: &mut trace,
         };
-        let x0 = initial_state();
         let mut x: [Dual<K>; NUM_STATES] = std::array::from_fn(|i| Dual::constant(x0[i]));
+        for (s, seed) in seeds.iter().enumerate() {
+            if let Seed::State(i) = *seed {
+                x[i].t[s] = 1.0;
+            }
+        }
         let act = &self.act.table[..];
         let mut unused = 0;
+        // Only the last cycle is recorded.
+        let last = cycles.end - 1;
         let result = match self.config.integrator {
-            Integrator::Euler => self.integrate(
+            Integrator::Euler => self.integrate_cycles(
                 &mut x,
                 &mut sink,
                 &EulerStepper { model: &model, act },
                 &mut unused,
+                cycles,
+                last,
             ),
-            Integrator::Heun => self.integrate(
+            Integrator::Heun => self.integrate_cycles(
                 &mut x,
                 &mut sink,
                 &HeunStepper { model: &model, act },
                 &mut unused,
+                cycles,
+                last,
             ),
         };
         result.map_err(|(saved, first_step, phases)| {
             let saved: State = std::array::from_fn(|i| saved[i].v);
             self.locate_divergence(params, saved, first_step, phases)
         })?;
-        Ok(trace)
+        Ok((trace, x))
     }
 
     /// Runs many parameter sets from the fixed initial state, a batch at a time in SIMD
@@ -1337,10 +1451,33 @@ impl Simulator {
         step: &F,
         retired: &mut u32,
     ) -> Result<(), ([R; NUM_STATES], usize, std::ops::Range<usize>)> {
-        let n = self.act.steps_per_cycle();
         let cycles = self.config.cycles as usize;
-        let first_recorded_cycle = cycles - self.recorded_cycles();
-        for c in 0..cycles {
+        self.integrate_cycles(
+            x,
+            sink,
+            step,
+            retired,
+            0..cycles,
+            cycles - self.recorded_cycles(),
+        )
+    }
+
+    /// [`Self::integrate`] over the cycles `cycles` only (`x` is the state at the start of
+    /// the first), recording from cycle `first_recorded_cycle` on. Steps are numbered from
+    /// the run's start, so a divergence names the step of the whole run.
+    #[inline(always)]
+    #[allow(clippy::type_complexity)]
+    fn integrate_cycles<R: Real + Bounded, F: Stepper<R>, S: Sink<R>>(
+        &self,
+        x: &mut [R; NUM_STATES],
+        sink: &mut S,
+        step: &F,
+        retired: &mut u32,
+        cycles: std::ops::Range<usize>,
+        first_recorded_cycle: usize,
+    ) -> Result<(), ([R; NUM_STATES], usize, std::ops::Range<usize>)> {
+        let n = self.act.steps_per_cycle();
+        for c in cycles {
             let mut j0 = 0;
             while j0 < n {
                 let j1 = (j0 + CHECK_EVERY).min(n);
