@@ -428,7 +428,18 @@ fn cubic_weights(t: f64) -> ([f64; 4], [f64; 4], [f64; 4]) {
 /// and the fraction of a step past the second.
 #[inline]
 fn taps(x: f64, n: usize) -> ([usize; 4], f64) {
-    let x = x.rem_euclid(n as f64);
+    let nf = n as f64;
+    // x.rem_euclid(n), without the division for the usual −n ≤ x < 2n (x − n is exact there,
+    // and x + n is what rem_euclid computes for −n ≤ x < 0).
+    let x = if (0.0..nf).contains(&x) {
+        x
+    } else if (nf..2.0 * nf).contains(&x) {
+        x - nf
+    } else if (-nf..0.0).contains(&x) {
+        x + nf
+    } else {
+        x.rem_euclid(nf)
+    };
     let mut i = x.floor() as usize;
     let mut t = x - i as f64;
     if i >= n {
@@ -436,7 +447,16 @@ fn taps(x: f64, n: usize) -> ([usize; 4], f64) {
         i = 0;
         t = 0.0;
     }
-    ([(i + n - 1) % n, i, (i + 1) % n, (i + 2) % n], t)
+    let wrap = |j: usize| if j >= n { j - n } else { j };
+    (
+        [
+            if i == 0 { n - 1 } else { i - 1 },
+            i,
+            wrap(i + 1),
+            wrap(i + 2),
+        ],
+        t,
+    )
 }
 
 #[inline]
