@@ -2,8 +2,9 @@
 //! to the library run and nothing lost or duplicated in the store:
 //! - a hostile worker (wrong counts, a result for another guess, −∞ and NaN, invalid-input
 //!   claims, a report under another worker's id) beside an honest one;
-//! - a full disk (SQLite `max_page_count`) mid-job, after which the job goes on once space
-//!   returns;
+//! - a full disk mid-job (the store's free pages taken up, its file capped at its size with
+//!   SQLite's `max_page_count`): writes fail and are retried, the job waits, and goes on once
+//!   space returns;
 //! - a chaos run of real processes: 3 workers killed (SIGKILL) and restarted again and
 //!   again, the coordinator killed twice and restarted on the same store, one worker stopped
 //!   (SIGSTOP) for 20 s. Slow, so `#[ignore]`d; `.ci/run` runs it.
@@ -184,21 +185,35 @@ fn a_hostile_worker_cannot_spoil_a_job() {
 }
 
 #[test]
-#[ignore = "the guess drivers rewrite their state in place, so the capped store finds no write that needs a page; to be rewritten to force growth"]
 fn a_full_disk_stalls_a_job_which_goes_on_once_space_returns() {
     use fetalfarm_coordinator::farm::FarmConfig;
     use fetalfarm_coordinator::server::{ServeConfig, start};
+    use std::sync::atomic::Ordering::Relaxed;
     let _g = serial();
     let mut spec = small_job();
     spec.psi.budget = 601;
     let want = reference(&spec);
     let dir = tempfile::tempdir().unwrap();
+    let db = dir.path().join("f.db");
     let rt = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(2)
         .enable_all()
         .build()
         .unwrap();
-    rt.block_on(async {
+    let metrics_addr: std::net::SocketAddr = format!("127.0.0.1:{}", free_port()).parse().unwrap();
+    let scrape = move || -> f64 {
+        use std::io::{Read, Write};
+        let mut s = std::net::TcpStream::connect(metrics_addr).unwrap();
+        s.write_all(b"GET /metrics HTTP/1.1\r\nhost: x\r\nconnection: close\r\n\r\n")
+            .unwrap();
+        let mut out = String::new();
+        s.read_to_string(&mut out).unwrap();
+        out.lines()
+            .find_map(|l| l.strip_prefix("fetalfarm_store_write_failures_total "))
+            .map(|v| v.trim().parse().unwrap())
+            .expect("the store write failures are a metric")
+    };
+    let id = rt.block_on(async {
         let (stop_tx, mut stop_rx) = tokio::sync::watch::channel(false);
         let farm = FarmConfig {
             store_retry_max: Duration::from_millis(300),
@@ -207,11 +222,11 @@ fn a_full_disk_stalls_a_job_which_goes_on_once_space_returns() {
         let running = start(
             ServeConfig {
                 listen: "127.0.0.1:0".parse().unwrap(),
-                db: dir.path().join("f.db"),
+                db: db.clone(),
                 worker_token: Some(WORKER_TOKEN.into()),
                 client_token: Some(CLIENT_TOKEN.into()),
                 tls: None,
-                metrics: None,
+                metrics: Some(metrics_addr),
                 http: None,
                 http_token: None,
                 farm,
@@ -231,33 +246,46 @@ fn a_full_disk_stalls_a_job_which_goes_on_once_space_returns() {
             s.evaluations > 0 || s.stages_done > 0
         })
         .await;
-        // The disk is full: no page more. Writes fail and are tried again; nothing fails.
-        f.store.cap_size(Some(0)).unwrap();
+        // The disk is full: every free page taken, the file capped at its size. The job's
+        // next write that needs a page (a stage result, a driver state that grew) fails and
+        // is tried again; nothing fails, the coordinator keeps answering and counts them.
+        let capped = f.store.fill().unwrap();
         let deadline = Instant::now() + Duration::from_secs(60);
-        while f
-            .store_write_failures
-            .load(std::sync::atomic::Ordering::Relaxed)
-            < 3
-        {
+        while f.store_write_failures.load(Relaxed) < 3 {
             assert!(
                 Instant::now() < deadline,
-                "no write failed on the full store"
+                "no write failed on the full store ({capped} pages)"
             );
             tokio::time::sleep(Duration::from_millis(100)).await;
         }
         tokio::time::sleep(Duration::from_secs(2)).await;
         let st = status(&mut c, &id).await;
         assert_eq!(st.state, pb::JobState::Running as i32, "{st:?}");
+        let failures = scrape();
+        assert!(failures >= 3.0, "{failures} write failures reported");
         // Space returns: the job goes on and ends as if nothing happened.
-        f.store.cap_size(None).unwrap();
+        f.store.unfill().unwrap();
         let st = wait_for(&mut c, &id, Duration::from_secs(180), is_final).await;
         assert_eq!(st.state, pb::JobState::Done as i32, "{st:?}");
         let got = farm_results(&mut c, &id).await;
         assert_eq!(got.len(), 4);
         assert_identical(&want, &got);
+        println!(
+            "full disk: capped at {capped} pages, {} failed writes retried, job done at {} stages",
+            f.store_write_failures.load(Relaxed),
+            st.stages_done
+        );
         let _ = stop_tx.send(true);
         let _ = running.server.await;
+        id
     });
+    // Nothing lost or doubled in the store: one row per guess and stage, one driver state
+    // per guess, no piece of a block left behind.
+    let conn = rusqlite::Connection::open(&db).unwrap();
+    let count = |sql: &str| -> i64 { conn.query_row(sql, [&id], |r| r.get(0)).unwrap() };
+    assert_eq!(count("SELECT COUNT(*) FROM results WHERE job = ?1"), 4);
+    assert_eq!(count("SELECT COUNT(*) FROM drivers WHERE job = ?1"), 2);
+    assert_eq!(count("SELECT COUNT(*) FROM pieces WHERE job = ?1"), 0);
 }
 
 #[test]

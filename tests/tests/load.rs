@@ -1,6 +1,7 @@
 //! A load test of the coordinator alone: the real `fetalfarm serve` process on loopback, and
 //! 200 simulated workers in this process that answer every evaluation task at once with
-//! canned values (one objective of 1.0 per point). What is measured is the coordinator's
+//! canned values (one objective of 1.0 per point), the tasks of a lease reported together,
+//! one report per task, as a worker's slots would. What is measured is the coordinator's
 //! own cost per task — lease, report, the PSI driver's ask/tell and its store writes —
 //! with no model run anywhere: sustained tasks/s, the latency of leases that returned work
 //! (p50, p99), and the coordinator's CPU seconds per task (from /proc).
@@ -140,11 +141,16 @@ async fn sim_worker(
         if measuring.load(Ordering::Relaxed) {
             tally.leases.lock().unwrap().push(dt);
         }
+        // Its slots answer at once, each on its own (as a worker's slots do): the reports
+        // of one lease go out together, and the worker leases again once all are answered.
+        let mut reports = tokio::task::JoinSet::new();
         for t in leased.tasks {
             let n = t.params.len() / fetalfarm_shared::NUM_PARAMS;
-            let r = c
-                .complete(pb::CompleteRequest {
-                    worker_id: id.clone(),
+            let mut c = c.clone();
+            let id = id.clone();
+            reports.spawn(async move {
+                c.complete(pb::CompleteRequest {
+                    worker_id: id,
                     task_id: t.task_id,
                     attempt: t.attempt,
                     outcome: Some(pb::complete_request::Outcome::Output(pb::TaskOutput {
@@ -154,9 +160,13 @@ async fn sim_worker(
                 })
                 .await
                 .unwrap()
-                .into_inner();
+                .into_inner()
+                .accepted
+            });
+        }
+        while let Some(accepted) = reports.join_next().await {
             if measuring.load(Ordering::Relaxed) {
-                if r.accepted {
+                if accepted.unwrap() {
                     tally.done.fetch_add(1, Ordering::Relaxed);
                 } else {
                     tally.refused.fetch_add(1, Ordering::Relaxed);
@@ -206,12 +216,14 @@ fn two_hundred_simulated_workers_against_one_coordinator() {
             .collect();
         tokio::time::sleep(WARMUP).await;
         let cpu0 = cpu_seconds(pid, ticks);
+        let sim0 = cpu_seconds(std::process::id(), ticks);
         let t0 = Instant::now();
         measuring.store(true, Ordering::Relaxed);
         tokio::time::sleep(WINDOW).await;
         measuring.store(false, Ordering::Relaxed);
         let secs = t0.elapsed().as_secs_f64();
         let cpu = cpu_seconds(pid, ticks) - cpu0;
+        let sim = cpu_seconds(std::process::id(), ticks) - sim0;
         stop.store(true, Ordering::Relaxed);
         for w in workers {
             w.await.unwrap();
@@ -232,7 +244,11 @@ fn two_hundred_simulated_workers_against_one_coordinator() {
         assert!(done > 0, "no task was done");
         // An answer not used is a straggler's duplicate that lost the race (possible on a
         // loaded machine); none may be refused as wrong.
-        println!("load: {refused} answers not used (duplicates of stragglers)");
+        println!(
+            "load: {refused} answers not used (duplicates of stragglers); the simulated workers \
+             used {sim:.2} s of CPU ({:.2} cores)",
+            sim / secs
+        );
         let st = status(&mut c, &id).await;
         assert_eq!(st.state, pb::JobState::Running as i32, "{st:?}");
     });

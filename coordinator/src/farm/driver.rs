@@ -18,7 +18,7 @@ use sha2::{Digest, Sha256};
 use tokio::sync::broadcast;
 
 use super::scheduler::{Ack, Scheduler, SchedulerConfig, TaskError, TaskOutput, TaskSpec};
-use super::store::{JobRow, JobState, Store, StoreError};
+use super::store::{JobRow, JobState, Piece, Store, StoreError};
 
 /// Settings of a coordinator.
 #[derive(Debug, Clone, Copy)]
@@ -82,7 +82,9 @@ pub struct LmEvent {
 
 /// The coordinator's state: store, scheduler, running drivers.
 pub struct Farm {
-    pub store: Store,
+    pub store: Arc<Store>,
+    /// The piece writer's queue (see [`piece_writer`]).
+    pieces: std::sync::mpsc::Sender<PieceWrite>,
     pub scheduler: Arc<Scheduler>,
     pub config: FarmConfig,
     pub events: broadcast::Sender<Event>,
@@ -101,8 +103,18 @@ impl Farm {
     /// Opens the store and resumes every unfinished job.
     pub fn start(store: Store, config: FarmConfig) -> Arc<Self> {
         let (events, _) = broadcast::channel(4096);
+        let store = Arc::new(store);
+        let (pieces, queue) = std::sync::mpsc::channel();
+        {
+            let store = store.clone();
+            std::thread::Builder::new()
+                .name("piece-writer".into())
+                .spawn(move || piece_writer(&store, &queue))
+                .expect("a thread for the piece writer");
+        }
         let farm = Arc::new(Self {
             store,
+            pieces,
             scheduler: Scheduler::new(config.scheduler),
             config,
             events,
@@ -351,6 +363,40 @@ impl Farm {
             }
             tokio::time::sleep(wait).await;
             wait = (wait * 2).min(self.config.store_retry_max);
+        }
+    }
+
+    /// Stores a finished block piece through the piece writer (one transaction for all the
+    /// pieces that wait), retried like [`write`](Self::write) until it is written; the
+    /// worker's report is acknowledged (`ack`) as soon as the piece is committed.
+    async fn save_piece(self: &Arc<Self>, piece: Arc<Piece>, ack: Ack) {
+        let mut wait = Duration::from_millis(100);
+        let mut ack = Some(ack);
+        loop {
+            let (tx, rx) = tokio::sync::oneshot::channel();
+            if let Err(e) = self.pieces.send((piece.clone(), ack.take(), tx)) {
+                ack = e.0.1; // no writer (it panicked): written on its own below
+                break;
+            }
+            match rx.await {
+                Ok(Ok(())) => return,
+                Ok(Err((e, back))) => {
+                    ack = back;
+                    self.store_write_failures
+                        .fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+                    tracing::warn!(
+                        "store: writing a block piece failed, retrying in {wait:?}: {e}"
+                    );
+                }
+                Err(_) => break,
+            }
+            tokio::time::sleep(wait).await;
+            wait = (wait * 2).min(self.config.store_retry_max);
+        }
+        self.write("block piece", move |s| s.save_pieces([&*piece]))
+            .await;
+        if let Some(ack) = ack {
+            ack.stored();
         }
     }
 
@@ -739,14 +785,10 @@ impl Farm {
                 let out = rx.await.map_err(|_| DriveError::Stopped)?;
                 match out.map_err(|e| task_error(e, g, Method::Psi))? {
                     (TaskOutput::Eval(v), ack) if v.len() == n => {
-                        let v = Arc::new(v);
-                        me.write("block piece", {
-                            let v = v.clone();
-                            move |s| s.save_piece(&id, g, key, k, &v)
-                        })
-                        .await;
-                        ack.stored();
-                        Ok((k, Arc::try_unwrap(v).unwrap_or_else(|v| (*v).clone())))
+                        // Acknowledged by the piece writer once committed.
+                        me.save_piece(Arc::new(Piece::new(&id, g, key, k, &v)), ack)
+                            .await;
+                        Ok((k, v))
                     }
                     _ => Err(DriveError::WrongAnswer("the wrong number of values")),
                 }
@@ -802,6 +844,48 @@ impl FarmError {
     /// others are the request's fault, or a stored row that cannot be read.
     pub fn retryable(&self) -> bool {
         matches!(self, Self::Store(e) if e.retryable())
+    }
+}
+
+/// A piece to store, the worker's report to acknowledge once it is, and where to say
+/// whether it was (a failed write gives the acknowledgement back, for the next try).
+type PieceWrite = (
+    Arc<Piece>,
+    Option<Ack>,
+    tokio::sync::oneshot::Sender<Result<(), (String, Option<Ack>)>>,
+);
+
+/// Most pieces committed in one transaction.
+const PIECE_BATCH: usize = 4096;
+
+/// The piece writer: a thread that stores block pieces as they come, every piece that waits
+/// in one transaction (group commit), and acknowledges each worker's report once its
+/// transaction is committed (on a failure, the sender tries again). One transaction per
+/// batch instead of one per evaluation task, and no blocking-pool hand-off per task. Ends
+/// when the farm is dropped.
+fn piece_writer(store: &Store, queue: &std::sync::mpsc::Receiver<PieceWrite>) {
+    while let Ok(first) = queue.recv() {
+        let mut batch = vec![first];
+        while batch.len() < PIECE_BATCH {
+            match queue.try_recv() {
+                Ok(p) => batch.push(p),
+                Err(_) => break,
+            }
+        }
+        let r = store.save_pieces(batch.iter().map(|(p, ..)| &**p));
+        for (_, ack, tx) in batch {
+            match &r {
+                Ok(()) => {
+                    if let Some(ack) = ack {
+                        ack.stored();
+                    }
+                    let _ = tx.send(Ok(()));
+                }
+                Err(e) => {
+                    let _ = tx.send(Err((e.to_string(), ack)));
+                }
+            }
+        }
     }
 }
 

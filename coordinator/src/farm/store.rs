@@ -146,6 +146,29 @@ pub struct JobRow {
     pub seconds: f64,
 }
 
+/// A finished piece of a PSI block: its objective values (little-endian f64).
+#[derive(Debug, Clone)]
+pub struct Piece {
+    pub job: String,
+    pub guess: u32,
+    /// The guess's evaluation count when the block was asked (its key).
+    pub iteration: u32,
+    pub piece: u32,
+    pub vals: Vec<u8>,
+}
+
+impl Piece {
+    pub fn new(job: &str, guess: u32, iteration: u32, piece: u32, values: &[f64]) -> Self {
+        Self {
+            job: job.to_string(),
+            guess,
+            iteration,
+            piece,
+            vals: values.iter().flat_map(|v| v.to_le_bytes()).collect(),
+        }
+    }
+}
+
 pub struct Store {
     conn: Mutex<Connection>,
 }
@@ -393,6 +416,23 @@ impl Store {
         )
     }
 
+    /// Stores finished pieces of PSI blocks, all in one transaction (the hottest write of a
+    /// PSI job, one piece per evaluation task: the farm's piece writer gathers the pieces
+    /// that wait and commits them together).
+    pub fn save_pieces<'a>(&self, pieces: impl IntoIterator<Item = &'a Piece>) -> Res<()> {
+        let c = self.conn();
+        let tx = c.unchecked_transaction()?;
+        {
+            let mut st = tx.prepare_cached(
+                "INSERT OR REPLACE INTO pieces (job, guess, iteration, piece, vals) VALUES (?1, ?2, ?3, ?4, ?5)",
+            )?;
+            for p in pieces {
+                st.execute(params![p.job, p.guess, p.iteration, p.piece, p.vals])?;
+            }
+        }
+        Ok(tx.commit()?)
+    }
+
     pub fn save_piece(
         &self,
         job: &str,
@@ -401,14 +441,7 @@ impl Store {
         piece: u32,
         values: &[f64],
     ) -> Res<()> {
-        let bytes: Vec<u8> = values.iter().flat_map(|v| v.to_le_bytes()).collect();
-        // The hottest write of a PSI job (one per evaluation task): a cached statement.
-        self.conn()
-            .prepare_cached(
-                "INSERT OR REPLACE INTO pieces (job, guess, iteration, piece, vals) VALUES (?1, ?2, ?3, ?4, ?5)",
-            )?
-            .execute(params![job, guess, iteration, piece, bytes])?;
-        Ok(())
+        self.save_pieces([&Piece::new(job, guess, iteration, piece, values)])
     }
 
     /// The stored pieces of a PSI block. A piece whose bytes are not whole f64 values is
@@ -474,24 +507,43 @@ impl Store {
         Ok(v)
     }
 
-    /// Caps the store file at its present size (`PRAGMA max_page_count`, this connection),
-    /// so that any write needing a new page fails as on a full disk; `None` lifts the cap.
-    /// For fault drills: a coordinator must wait out a full disk and go on once space
-    /// returns.
-    pub fn cap_size(&self, cap: Option<u64>) -> Res<u64> {
+    /// Makes the store full, as a full disk would, for fault drills: the file is capped at
+    /// its present size (`PRAGMA max_page_count`, on this connection, which every write of
+    /// the coordinator goes through), then every free page, and the room left in the
+    /// ballast's own pages, is taken up by ballast rows. Writes that fit in the room left in
+    /// their own pages still succeed; the first that needs a page fails (`SQLITE_FULL`).
+    /// Returns the page count it is capped at. [`unfill`](Self::unfill) gives the space back.
+    pub fn fill(&self) -> Res<u64> {
         let c = self.conn();
-        let pages: u64 = match cap {
-            Some(extra) => {
-                let n: u64 = c.query_row("PRAGMA page_count", [], |r| r.get(0))?;
-                n + extra
+        c.execute_batch("CREATE TABLE IF NOT EXISTS ballast (data BLOB NOT NULL)")?;
+        let pages: u64 = c.query_row("PRAGMA page_count", [], |r| r.get(0))?;
+        c.query_row(&format!("PRAGMA max_page_count = {pages}"), [], |r| {
+            r.get::<_, u64>(0)
+        })?;
+        let mut st = c.prepare("INSERT INTO ballast (data) VALUES (zeroblob(?1))")?;
+        for size in [1 << 16, 1 << 12, 1 << 9, 1 << 6] {
+            loop {
+                match st.execute([size]) {
+                    Ok(_) => {}
+                    Err(rusqlite::Error::SqliteFailure(e, _))
+                        if e.code == rusqlite::ErrorCode::DiskFull =>
+                    {
+                        break;
+                    }
+                    Err(e) => return Err(e.into()),
+                }
             }
-            None => 4_294_967_294,
-        };
-        Ok(
-            c.query_row(&format!("PRAGMA max_page_count = {pages}"), [], |r| {
-                r.get::<_, u64>(0)
-            })?,
-        )
+        }
+        Ok(pages)
+    }
+
+    /// Lifts the cap of [`fill`](Self::fill) and drops its ballast.
+    pub fn unfill(&self) -> Res<()> {
+        let c = self.conn();
+        c.query_row("PRAGMA max_page_count = 4294967294", [], |r| {
+            r.get::<_, u64>(0)
+        })?;
+        Ok(c.execute_batch("DROP TABLE IF EXISTS ballast")?)
     }
 
     pub fn put_blob(&self, hash: &str, data: &[u8]) -> Res<()> {
