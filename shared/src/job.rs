@@ -395,7 +395,8 @@ fn jacobian_runs(lm: &LmConfig, free: usize) -> usize {
     match lm.jacobian {
         JacobianScheme::Stencil9 => 8 * free + 1,
         JacobianScheme::Central => 2 * free + 1,
-        JacobianScheme::Exact => free.div_ceil(crate::fit::jacobian::CHUNK) + 1,
+        JacobianScheme::Exact => crate::methods::lm::jacobian_runs(free, false) + 1,
+        JacobianScheme::Orbit => crate::methods::lm::jacobian_runs(free, true) + 1,
     }
 }
 

@@ -342,9 +342,19 @@ fn serving_beyond_loopback_without_tokens_is_refused() {
 
 #[test]
 fn exact_jacobian_lm_on_the_farm_matches_the_library() {
+    dual_jacobian_lm_on_the_farm(fetalfarm_shared::methods::lm::JacobianScheme::Exact);
+}
+
+/// The orbit's Jacobian goes out as one task per Jacobian.
+#[test]
+fn orbit_jacobian_lm_on_the_farm_matches_the_library() {
+    dual_jacobian_lm_on_the_farm(fetalfarm_shared::methods::lm::JacobianScheme::Orbit);
+}
+
+fn dual_jacobian_lm_on_the_farm(scheme: fetalfarm_shared::methods::lm::JacobianScheme) {
     let _g = serial();
     let mut spec = small_job();
-    spec.lm.jacobian = fetalfarm_shared::methods::lm::JacobianScheme::Exact;
+    spec.lm.jacobian = scheme;
     // Ten free parameters: two dual passes per Jacobian.
     spec.free = Some(
         [

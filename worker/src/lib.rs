@@ -109,12 +109,13 @@ pub fn execute_residuals(
     Ok(out)
 }
 
-/// The residuals at `point`, then the exact Jacobian's columns of the parameters `free`;
-/// empty when the run diverged.
+/// The residuals at `point`, then the exact Jacobian's columns of the parameters `free` (with
+/// `orbit`, the periodic orbit's Jacobian's); empty when the run diverged.
 pub fn execute_jacobian(
     ctx: &TaskContext,
     point: &[f64],
     free: &[u32],
+    orbit: bool,
     threads: usize,
 ) -> Result<Vec<f64>, TaskFailure> {
     let point = ParameterSet::from_slice(point)?;
@@ -123,7 +124,12 @@ pub fn execute_jacobian(
     }
     let free: Vec<usize> = free.iter().map(|&i| i as usize).collect();
     let ev = LocalEvaluator::new(Arc::new(ctx.objective.clone()), ctx.sim, threads);
-    Ok(match ev.jacobian(&point, &free) {
+    let j = if orbit {
+        ev.orbit_jacobian(&point, &free)
+    } else {
+        ev.jacobian(&point, &free)
+    };
+    Ok(match j {
         Some(j) => {
             let mut out = j.residuals;
             for c in j.columns {
@@ -647,7 +653,7 @@ fn execute(
         Ok(pb::TaskKind::Eval) => execute_eval(ctx, &task.params, threads).map(values),
         Ok(pb::TaskKind::Residuals) => execute_residuals(ctx, &task.params, threads).map(values),
         Ok(pb::TaskKind::Jacobian) => {
-            execute_jacobian(ctx, &task.params, &task.free, threads).map(values)
+            execute_jacobian(ctx, &task.params, &task.free, task.orbit, threads).map(values)
         }
         Ok(pb::TaskKind::Guess) => {
             let gt: GuessTask =

@@ -656,9 +656,12 @@ impl Farm {
                 }
                 Ok(LmAnswer::Residuals(out))
             }
-            LmAsk::Jacobian { point, free } => {
+            LmAsk::Jacobian { point, free, orbit } => {
+                // The orbit's columns share a run to the last cycle and the start state's
+                // passes: one task, its passes on the worker's threads.
+                let per = if *orbit { free.len().max(1) } else { CHUNK };
                 let waits: Vec<_> = free
-                    .chunks(CHUNK)
+                    .chunks(per)
                     .map(|chunk| {
                         let rx = self.scheduler.submit(
                             id,
@@ -667,6 +670,7 @@ impl Farm {
                                 point: point.values().to_vec(),
                                 free: chunk.iter().map(|&i| i as u32).collect(),
                                 residuals: m,
+                                orbit: *orbit,
                             },
                         );
                         (chunk.len(), rx)

@@ -66,12 +66,14 @@ pub enum TaskSpec {
         params: Vec<f64>,
         residuals: usize,
     },
-    /// Columns `free` of the exact Jacobian at `point` (one dual pass), of `residuals` rows.
+    /// Columns `free` of the exact Jacobian at `point` (one dual pass), or with `orbit` of
+    /// the periodic orbit's Jacobian, of `residuals` rows.
     Jacobian {
         context: String,
         point: Vec<f64>,
         free: Vec<u32>,
         residuals: usize,
+        orbit: bool,
     },
 }
 

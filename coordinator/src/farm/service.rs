@@ -157,11 +157,13 @@ impl WorkerService for Workers {
                         context,
                         point,
                         free,
+                        orbit,
                         ..
                     } => {
                         out.objective_hash = context.clone();
                         out.params = point.clone();
                         out.free = free.clone();
+                        out.orbit = *orbit;
                     }
                 }
                 out

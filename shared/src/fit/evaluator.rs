@@ -7,7 +7,7 @@
 
 use std::sync::Arc;
 
-use crate::fit::jacobian::{Jacobian, jacobian_on};
+use crate::fit::jacobian::{Jacobian, jacobian_on, orbit_jacobian_on};
 use crate::fit::objective::{Objective, sum_of_squares};
 use crate::{Diverged, ParameterSet, SimConfig, Simulator, Tracings};
 
@@ -31,6 +31,10 @@ pub trait Evaluator: Send + Sync {
     /// parameters `free` (dual-number passes, [`crate::fit::jacobian`]); `None` when the run
     /// at `point` diverges.
     fn jacobian(&self, point: &ParameterSet, free: &[usize]) -> Option<Jacobian>;
+
+    /// The periodic orbit's Jacobian ([`crate::fit::jacobian::orbit_jacobian_on`]) at `point`;
+    /// `None` when the run diverged.
+    fn orbit_jacobian(&self, point: &ParameterSet, free: &[usize]) -> Option<Jacobian>;
 
     /// Forward runs this evaluator can do at once (a hint for batch sizes).
     fn parallelism(&self) -> usize;
@@ -136,6 +140,10 @@ impl Evaluator for LocalEvaluator {
 
     fn jacobian(&self, point: &ParameterSet, free: &[usize]) -> Option<Jacobian> {
         jacobian_on(&self.objective, &self.sim, point, free, self.threads).ok()
+    }
+
+    fn orbit_jacobian(&self, point: &ParameterSet, free: &[usize]) -> Option<Jacobian> {
+        orbit_jacobian_on(&self.objective, &self.sim, point, free, self.threads).ok()
     }
 
     fn parallelism(&self) -> usize {

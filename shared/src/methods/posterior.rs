@@ -364,7 +364,8 @@ pub fn of_runs(
     threads: usize,
 ) -> Vec<Option<Posterior>> {
     let ev = crate::fit::evaluator::LocalEvaluator::new(job.objective.clone(), job.sim, threads);
-    let exact = job.lm.jacobian == crate::methods::lm::JacobianScheme::Exact;
+    // The posterior takes the exact Jacobian of the run under `orbit` too.
+    let exact = job.lm.jacobian.is_dual();
     runs.iter()
         .map(|r| {
             let ens = r.enkf.as_ref().map(|e| e.sd.as_slice());

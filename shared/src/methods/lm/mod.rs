@@ -43,8 +43,19 @@ pub enum JacobianScheme {
     /// Exact, by dual numbers (the derivative of the discrete scheme; one pass per 8
     /// parameters). Not the default yet: see docs/RESULTS.md, "Exact Jacobians".
     Exact,
+    /// The periodic orbit's Jacobian by shooting on the last cycle (one-cycle dual passes,
+    /// `fit::jacobian::orbit_jacobian_on`): 3–4× cheaper than `exact`, but not the 20-cycle
+    /// run's derivative (docs/MODEL.md, "The periodic orbit's Jacobian").
+    Orbit,
     /// Central differences (2 runs per parameter).
     Central,
+}
+
+impl JacobianScheme {
+    /// Whether the Jacobian comes from dual passes (`exact`, `orbit`) rather than runs.
+    pub fn is_dual(self) -> bool {
+        matches!(self, Self::Exact | Self::Orbit)
+    }
 }
 
 /// Settings of an LM search.
@@ -140,10 +151,12 @@ pub enum LmAsk {
     /// The residual vectors at these points, in order (the start point, a trial step, or
     /// the stencil of one Jacobian).
     Residuals(Vec<ParameterSet>),
-    /// The exact Jacobian at `point` with respect to the logarithms of `free`.
+    /// The exact Jacobian (or, with `orbit`, the periodic orbit's) at `point` with respect
+    /// to the logarithms of `free`.
     Jacobian {
         point: Box<ParameterSet>,
         free: Vec<usize>,
+        orbit: bool,
     },
 }
 
@@ -152,9 +165,16 @@ impl LmAsk {
     pub fn runs(&self) -> usize {
         match self {
             Self::Residuals(p) => p.len(),
-            Self::Jacobian { free, .. } => free.len().div_ceil(CHUNK),
+            Self::Jacobian { free, orbit, .. } => jacobian_runs(free.len(), *orbit),
         }
     }
+}
+
+/// Forward runs an exact Jacobian of `free` columns counts as: one per dual pass of the
+/// whole run; the orbit's, two: its run to the last cycle, and its one-cycle passes (13 for
+/// 72 columns, fewer cycles than one run steps).
+pub fn jacobian_runs(free: usize, orbit: bool) -> usize {
+    if orbit { 2 } else { free.div_ceil(CHUNK) }
 }
 
 /// The answer to an [`LmAsk`].
@@ -288,7 +308,7 @@ impl Lm {
         match self.config.jacobian {
             JacobianScheme::Stencil9 => &[-4, -3, -2, -1, 1, 2, 3, 4],
             JacobianScheme::Central => &[-1, 1],
-            JacobianScheme::Exact => &[],
+            JacobianScheme::Exact | JacobianScheme::Orbit => &[],
         }
     }
 
@@ -297,12 +317,11 @@ impl Lm {
     pub fn ask(&self) -> Option<LmAsk> {
         match &self.phase {
             Phase::Start => Some(LmAsk::Residuals(vec![self.point(&self.full(&self.x))])),
-            Phase::Jacobian if self.config.jacobian == JacobianScheme::Exact => {
-                Some(LmAsk::Jacobian {
-                    point: Box::new(self.point(&self.u)),
-                    free: self.free.clone(),
-                })
-            }
+            Phase::Jacobian if self.config.jacobian.is_dual() => Some(LmAsk::Jacobian {
+                point: Box::new(self.point(&self.u)),
+                free: self.free.clone(),
+                orbit: self.config.jacobian == JacobianScheme::Orbit,
+            }),
             Phase::Jacobian => {
                 let h = self.config.step;
                 let offsets = self.offsets();
@@ -404,12 +423,14 @@ impl Lm {
     fn tell_jacobian(&mut self, answer: LmAnswer) {
         let jac = match answer {
             LmAnswer::Jacobian(j) => {
-                assert_eq!(self.config.jacobian, JacobianScheme::Exact, "LM: {j:?}");
+                assert!(self.config.jacobian.is_dual(), "LM: {j:?}");
                 let Some(j) = j else {
                     return self.finish(reason("iteration budget"));
                 };
-                // Each pass of CHUNK tangents counts as one forward run.
-                self.evaluations += self.free.len().div_ceil(CHUNK);
+                self.evaluations += jacobian_runs(
+                    self.free.len(),
+                    self.config.jacobian == JacobianScheme::Orbit,
+                );
                 if j.columns.len() != self.free.len() || j.columns.iter().any(|c| c.len() != self.m)
                 {
                     return self.finish(reason("WrongDimensions(\"jacobian\")"));
@@ -417,7 +438,7 @@ impl Lm {
                 DMatrix::from_fn(self.m, self.free.len(), |row, col| j.columns[col][row])
             }
             LmAnswer::Residuals(r) => {
-                assert!(self.config.jacobian != JacobianScheme::Exact, "LM: {r:?}");
+                assert!(!self.config.jacobian.is_dual(), "LM: {r:?}");
                 assert_eq!(
                     r.len(),
                     self.free.len() * self.offsets().len(),
@@ -462,7 +483,7 @@ impl Lm {
                             0.0
                         }
                     }
-                    JacobianScheme::Exact => unreachable!("no stencil"),
+                    JacobianScheme::Exact | JacobianScheme::Orbit => unreachable!("no stencil"),
                     JacobianScheme::Stencil9 => {
                         // Values at offsets −4…4 (index 4 is the centre).
                         let mut f = [0.0; 9];
@@ -707,7 +728,11 @@ pub fn smoothed_slope(f: &[f64; 9], h: f64) -> f64 {
 pub fn answer(evaluator: &dyn Evaluator, ask: &LmAsk) -> LmAnswer {
     match ask {
         LmAsk::Residuals(points) => LmAnswer::Residuals(evaluator.residuals(points)),
-        LmAsk::Jacobian { point, free } => LmAnswer::Jacobian(evaluator.jacobian(point, free)),
+        LmAsk::Jacobian { point, free, orbit } => LmAnswer::Jacobian(if *orbit {
+            evaluator.orbit_jacobian(point, free)
+        } else {
+            evaluator.jacobian(point, free)
+        }),
     }
 }
 

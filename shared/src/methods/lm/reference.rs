@@ -71,10 +71,14 @@ impl Problem<'_> {
     /// side LM's clamped steps can move it).
     fn exact_jacobian(&self, u: &[f64]) -> Option<DMatrix<f64>> {
         let point = self.point(u);
-        let j = self.evaluator.jacobian(&point, &self.free)?;
-        // Each pass of 8 tangents counts as one forward run.
+        let orbit = self.config.jacobian == JacobianScheme::Orbit;
+        let j = if orbit {
+            self.evaluator.orbit_jacobian(&point, &self.free)?
+        } else {
+            self.evaluator.jacobian(&point, &self.free)?
+        };
         self.evaluations
-            .set(self.evaluations.get() + self.free.len().div_ceil(crate::fit::jacobian::CHUNK));
+            .set(self.evaluations.get() + super::jacobian_runs(self.free.len(), orbit));
         let n = self.free.len();
         Some(DMatrix::from_fn(self.m, n, |row, col| j.columns[col][row]))
     }
@@ -124,7 +128,7 @@ impl LeastSquaresProblem<f64, Dyn, Dyn> for Problem<'_> {
         }
         self.iterations.set(it + 1);
         let u = self.full(self.u.as_slice());
-        if self.config.jacobian == JacobianScheme::Exact {
+        if self.config.jacobian.is_dual() {
             return self.exact_jacobian(&u);
         }
         let h = self.config.step;
@@ -132,7 +136,7 @@ impl LeastSquaresProblem<f64, Dyn, Dyn> for Problem<'_> {
         let offsets: &[i32] = match self.config.jacobian {
             JacobianScheme::Stencil9 => &[-4, -3, -2, -1, 1, 2, 3, 4],
             JacobianScheme::Central => &[-1, 1],
-            JacobianScheme::Exact => unreachable!("handled above"),
+            JacobianScheme::Exact | JacobianScheme::Orbit => unreachable!("handled above"),
         };
         let mut points = Vec::with_capacity(n * offsets.len());
         for &i in &self.free {
@@ -161,7 +165,9 @@ impl LeastSquaresProblem<f64, Dyn, Dyn> for Problem<'_> {
                             0.0
                         }
                     }
-                    JacobianScheme::Exact => unreachable!("handled above"),
+                    JacobianScheme::Exact | JacobianScheme::Orbit => {
+                        unreachable!("handled above")
+                    }
                     JacobianScheme::Stencil9 => {
                         // Values at offsets −4…4 (index 4 is the centre).
                         let mut f = [0.0; 9];
