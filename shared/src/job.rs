@@ -11,7 +11,7 @@ use serde::{Deserialize, Serialize};
 use crate::fit::bounds::Bounds;
 use crate::fit::guesses::initial_guess;
 use crate::fit::objective::{Metric, Objective, Targets};
-use crate::fit::prior::PriorSpec;
+use crate::fit::prior::{Prior, PriorSpec};
 use crate::fit::recordings::{
     self, HeartRateEstimate, IndexSpec, RecordingError, RecordingSpec, RecordingSummary,
 };
@@ -301,9 +301,17 @@ impl JobLimits {
                 ),
             );
         }
-        // Peak memory of a PSI block (IHS keeps d free bins and d chosen bins per point,
-        // then the points) and of an EnKF ensemble.
-        if uses_psi {
+        self.check_memory(uses_psi.then_some(psi), uses_enkf.then_some(enkf))
+    }
+
+    /// Peak memory of a PSI block (IHS keeps d free bins and d chosen bins per point, then
+    /// the points) and of an EnKF ensemble, against the cap.
+    fn check_memory(
+        &self,
+        psi: Option<&PsiConfig>,
+        enkf: Option<&crate::methods::enkf::EnkfConfig>,
+    ) -> Result<(), JobError> {
+        if let Some(psi) = psi {
             let bytes = psi.block as u64 * crate::NUM_PARAMS as u64 * WORD * 4;
             if bytes > self.max_memory_bytes {
                 return bad(
@@ -317,7 +325,7 @@ impl JobLimits {
                 );
             }
         }
-        if uses_enkf {
+        if let Some(enkf) = enkf {
             let per_member = (crate::model::tracings::NUM_STATES
                 + crate::NUM_PARAMS
                 + crate::model::tracings::NUM_OUTPUTS) as u64;
@@ -585,6 +593,89 @@ impl JobSpec {
         truth_text: Option<&str>,
         targets_text: Option<&str>,
     ) -> Result<Job, JobError> {
+        let (method, metric) = self.check_fields()?;
+        let job_file = self
+            .source
+            .as_ref()
+            .map_or("the job".to_string(), |p| p.display().to_string());
+        let (loaded, index_targets) = self.measurements(&job_file)?;
+        let measured = !loaded.is_empty() || !index_targets.is_empty();
+        if measured && matches!(method, Method::Enkf | Method::EnkfLm) {
+            return bad(
+                "method",
+                "the EnKF assimilates target tracings sample by sample on the model's clock, \
+                 and a recording has no place on it (its start is unknown: its shift is fitted \
+                 with the parameters at every evaluation) nor has an index (one number of a \
+                 whole cycle); recordings and indices are fitted by psi or psi+lm",
+            );
+        }
+        let (sim, heart_rate_estimate) = self.settings(&loaded, limits)?;
+        let (case, truth) = self.case_and_truth(truth_text)?;
+        let targets_path = match (targets_text, &self.targets) {
+            (Some(_), p) => Some(p.clone().unwrap_or_else(|| "targets.csv".into())),
+            (None, p) => p.clone(),
+        };
+        let sources = Sources {
+            targets_text,
+            targets_path: targets_path.as_deref(),
+            case: case.as_ref(),
+            loaded: &loaded,
+            index_targets: &index_targets,
+            truth,
+            sim: &sim,
+        };
+        let (targets, averaged) = self.targets(&sources)?;
+        let targets = targets
+            .with_noise(self.noise, self.seed)
+            .or_else(|e| bad("noise", e.to_string()))?;
+        let observed_label = observed_label(&sources, &targets);
+        let (sigma, given_sigma, summaries) = self.sigma(&sources, &targets, &averaged, metric)?;
+        // Synthetic patients: guesses around the truth, as in the paper; measured targets:
+        // around the reference fetus (or the given truth). With a prior: around its median.
+        let free = self.free_indices()?;
+        let (prior, centre) = self.prior_and_centre(&sigma, &free, truth)?;
+        let objective = objective(
+            &sources,
+            targets,
+            metric,
+            sigma,
+            prior,
+            &averaged,
+            &given_sigma,
+        )?;
+        let (bounds, starts) = self.bounds_and_starts(&centre, free)?;
+        Ok(Job {
+            name: self.name.clone().unwrap_or_else(|| {
+                format!(
+                    "case {observed_label}, {}, {}",
+                    method.name(),
+                    metric.label()
+                )
+            }),
+            method,
+            metric,
+            observed_label,
+            seed: self.seed,
+            truth: if targets_path.is_some() || measured {
+                truth
+            } else {
+                Some(truth.unwrap_or_else(ParameterSet::reference))
+            },
+            starts,
+            bounds,
+            sim,
+            psi: self.psi,
+            lm: self.lm,
+            enkf: self.enkf,
+            objective: Arc::new(objective),
+            recordings: summaries,
+            heart_rate_estimate,
+        })
+    }
+
+    /// The fields checked on their own: method, metric, guesses, noise, threads and
+    /// bounds_factor.
+    fn check_fields(&self) -> Result<(Method, Metric), JobError> {
         let method = Method::parse(&self.method).map_or_else(
             || {
                 bad(
@@ -624,18 +715,22 @@ impl JobSpec {
                 format!("must be above 1, got {}", self.bounds_factor),
             );
         }
-        let job_file = self
-            .source
-            .as_ref()
-            .map_or("the job".to_string(), |p| p.display().to_string());
-        let mut loaded = recordings::load_all(&self.recordings, &job_file, &|p| {
+        Ok((method, metric))
+    }
+
+    /// The recordings (read, by tracing) and the index targets of the job.
+    fn measurements(
+        &self,
+        job_file: &str,
+    ) -> Result<(Vec<recordings::Loaded>, Vec<IndexTarget>), JobError> {
+        let mut loaded = recordings::load_all(&self.recordings, job_file, &|p| {
             std::fs::read_to_string(p).map_err(|e| format!("cannot read: {e}"))
         })
         .or_else(|e| recording_bad("recording", e))?;
         loaded.sort_by_key(|r| r.tracing);
         let mut index_targets = Vec::new();
         for (k, spec) in self.indices.iter().enumerate() {
-            let (tracing, kind) = recordings::check_index(spec, &job_file, k)
+            let (tracing, kind) = recordings::check_index(spec, job_file, k)
                 .or_else(|e| recording_bad("index", e))?;
             if index_targets
                 .iter()
@@ -654,19 +749,19 @@ impl JobSpec {
             }
             index_targets.push((tracing, kind, spec.value, spec.sd));
         }
-        let measured = !loaded.is_empty() || !index_targets.is_empty();
-        if measured && matches!(method, Method::Enkf | Method::EnkfLm) {
-            return bad(
-                "method",
-                "the EnKF assimilates target tracings sample by sample on the model's clock, \
-                 and a recording has no place on it (its start is unknown: its shift is fitted \
-                 with the parameters at every evaluation) nor has an index (one number of a \
-                 whole cycle); recordings and indices are fitted by psi or psi+lm",
-            );
-        }
+        Ok((loaded, index_targets))
+    }
+
+    /// The simulation settings (the heart rate given, else estimated from the recordings),
+    /// then the methods' settings and the caps that the fields alone decide.
+    fn settings(
+        &self,
+        loaded: &[recordings::Loaded],
+        limits: &JobLimits,
+    ) -> Result<(SimConfig, Option<HeartRateEstimate>), JobError> {
         let heart_rate_estimate = match (self.heart_rate, loaded.is_empty()) {
             (None, false) => Some(
-                recordings::estimate_heart_rate(&loaded)
+                recordings::estimate_heart_rate(loaded)
                     .or_else(|e| recording_bad("recording", e))?,
             ),
             _ => None,
@@ -693,6 +788,14 @@ impl JobSpec {
         self.lm.check().or_else(|(f, m)| bad(f, m))?;
         self.enkf.check().or_else(|(f, m)| bad(f, m))?;
         limits.check_spec(self)?;
+        Ok((sim, heart_rate_estimate))
+    }
+
+    /// The case observed, if one is named, and the true parameters, if given.
+    fn case_and_truth(
+        &self,
+        truth_text: Option<&str>,
+    ) -> Result<(Option<ObservationSet>, Option<ParameterSet>), JobError> {
         let case = match &self.case {
             Some(c) => Some(ObservationSet::from_case(c).map_or_else(
                 || bad("case", format!("unknown case `{c}` (expected A, B or C)")),
@@ -712,62 +815,28 @@ impl JobSpec {
             }
             (None, None) => None,
         };
-        let targets_path = match (targets_text, &self.targets) {
-            (Some(_), p) => Some(p.clone().unwrap_or_else(|| "targets.csv".into())),
-            (None, p) => p.clone(),
-        };
-        let mut summaries = Vec::new();
+        Ok((case, truth))
+    }
+
+    /// The target cycles: the recordings' averaged beats, a targets CSV (the case's
+    /// tracings of it, when a case is named), the synthetic patient's, or none (index
+    /// targets alone); and the recordings' averaged beats.
+    fn targets(&self, s: &Sources<'_>) -> Result<(Targets, Vec<recordings::Averaged>), JobError> {
         let mut averaged = Vec::new();
-        let targets = match (&targets_path, &case) {
-            _ if !loaded.is_empty() => {
-                if targets_path.is_some() {
-                    return bad(
-                        "recording",
-                        "give either a targets CSV or recordings, not both",
-                    );
-                }
-                if let Some(c) = &self.case {
-                    return bad(
-                        "case",
-                        format!(
-                            "case {c} with recordings: the recordings name what is observed; \
-                             leave case out"
-                        ),
-                    );
-                }
-                if self.noise > 0.0 {
-                    return bad(
-                        "noise",
-                        "noise is added to synthetic targets; recordings are measured",
-                    );
-                }
-                let n = sim
-                    .steps_per_cycle()
-                    .or_else(|e| bad("dt", e.to_string()))?;
-                let period = 60.0 / sim.heart_rate.expect("given or estimated");
-                for rec in &loaded {
-                    averaged.push(
-                        recordings::average_beats(rec, period, n)
-                            .or_else(|e| recording_bad("recording", e))?,
-                    );
-                }
-                Targets {
-                    observed: loaded.iter().map(|r| r.tracing).collect(),
-                    samples: n,
-                    values: averaged.iter().map(|a| a.cycle.clone()).collect(),
-                }
-            }
-            (None, None) if !index_targets.is_empty() => Targets {
+        let targets = match (s.targets_path, s.case) {
+            _ if !s.loaded.is_empty() => self.recorded_targets(s, &mut averaged)?,
+            (None, None) if !s.index_targets.is_empty() => Targets {
                 observed: Vec::new(),
-                samples: sim
+                samples: s
+                    .sim
                     .steps_per_cycle()
                     .or_else(|e| bad("dt", e.to_string()))?,
                 values: Vec::new(),
             },
             (Some(path), case) => {
-                let t = match targets_text {
-                    Some(text) => Targets::from_csv_str(text, &path.display().to_string(), &sim),
-                    None => Targets::from_csv(path, &sim),
+                let t = match s.targets_text {
+                    Some(text) => Targets::from_csv_str(text, &path.display().to_string(), s.sim),
+                    None => Targets::from_csv(path, s.sim),
                 }
                 .or_else(|e| bad("targets", e.to_string()))?;
                 match case {
@@ -800,8 +869,8 @@ impl JobSpec {
                 }
             }
             (None, Some(set)) => {
-                let patient = truth.unwrap_or_else(ParameterSet::reference);
-                Targets::synthetic(&patient, set, &sim).or_else(|e| bad("truth", e.to_string()))?
+                let patient = s.truth.unwrap_or_else(ParameterSet::reference);
+                Targets::synthetic(&patient, set, s.sim).or_else(|e| bad("truth", e.to_string()))?
             }
             (None, None) => {
                 return bad(
@@ -810,22 +879,67 @@ impl JobSpec {
                 );
             }
         };
-        let targets = targets
-            .with_noise(self.noise, self.seed)
-            .or_else(|e| bad("noise", e.to_string()))?;
-        let mut observed_label = match (&case, &targets_path) {
-            _ if !loaded.is_empty() => format!("recordings({})", loaded.len()),
-            (Some(c), _) => c.label(),
-            (None, Some(_)) => format!("custom({})", targets.observed.len()),
-            (None, None) => String::new(),
-        };
-        if !index_targets.is_empty() {
-            if !observed_label.is_empty() {
-                observed_label.push('+');
-            }
-            observed_label.push_str(&format!("indices({})", index_targets.len()));
+        Ok((targets, averaged))
+    }
+
+    /// The targets from recordings: each recording's beats averaged over its cycle.
+    fn recorded_targets(
+        &self,
+        s: &Sources<'_>,
+        averaged: &mut Vec<recordings::Averaged>,
+    ) -> Result<Targets, JobError> {
+        if s.targets_path.is_some() {
+            return bad(
+                "recording",
+                "give either a targets CSV or recordings, not both",
+            );
         }
-        let mut sigma = self.noise_levels(&targets)?;
+        if let Some(c) = &self.case {
+            return bad(
+                "case",
+                format!(
+                    "case {c} with recordings: the recordings name what is observed; \
+                     leave case out"
+                ),
+            );
+        }
+        if self.noise > 0.0 {
+            return bad(
+                "noise",
+                "noise is added to synthetic targets; recordings are measured",
+            );
+        }
+        let n = s
+            .sim
+            .steps_per_cycle()
+            .or_else(|e| bad("dt", e.to_string()))?;
+        let period = 60.0 / s.sim.heart_rate.expect("given or estimated");
+        for rec in s.loaded {
+            averaged.push(
+                recordings::average_beats(rec, period, n)
+                    .or_else(|e| recording_bad("recording", e))?,
+            );
+        }
+        Ok(Targets {
+            observed: s.loaded.iter().map(|r| r.tracing).collect(),
+            samples: n,
+            values: averaged.iter().map(|a| a.cycle.clone()).collect(),
+        })
+    }
+
+    /// The noise level σ per observed tracing (the job's, or each recording's turned into
+    /// its averaged cycle's), each recording's σ as given, and the recordings' summaries.
+    #[allow(clippy::type_complexity)]
+    fn sigma(
+        &self,
+        sources: &Sources<'_>,
+        targets: &Targets,
+        averaged: &[recordings::Averaged],
+        metric: Metric,
+    ) -> Result<(Option<Vec<f64>>, Vec<Option<f64>>, Vec<RecordingSummary>), JobError> {
+        let loaded = sources.loaded;
+        let mut sigma = self.noise_levels(targets)?;
+        let mut summaries = Vec::new();
         let mut given_sigma: Vec<Option<f64>> = Vec::with_capacity(loaded.len());
         if !loaded.is_empty() {
             // Each recording's σ (its own, else the job's), turned into the averaged cycle's.
@@ -859,8 +973,8 @@ impl JobSpec {
             }
             let eff: Option<Vec<f64>> = given
                 .iter()
-                .zip(&loaded)
-                .zip(&averaged)
+                .zip(loaded)
+                .zip(averaged)
                 .map(|((s, rec), avg)| {
                     s.map(|s| {
                         // L2 compares the recording's own samples (their σ as given); the
@@ -873,36 +987,45 @@ impl JobSpec {
                     })
                 })
                 .collect();
-            for (j, (rec, avg)) in loaded.iter().zip(&averaged).enumerate() {
+            for (j, (rec, avg)) in loaded.iter().zip(averaged).enumerate() {
                 let e = eff.as_ref().map(|e| e[j]);
                 summaries.push(RecordingSummary::of(rec, avg, given[j], e));
             }
             sigma = eff;
         }
-        if !index_targets.is_empty() {
-            match &sigma {
-                None if targets.observed.is_empty() => sigma = Some(Vec::new()),
-                None => {
-                    return bad(
-                        "sigma",
-                        "[[index]] targets are weighed by their sd: the tracings fitted with \
-                         them need a noise level σ too",
-                    );
-                }
-                Some(_) => {}
+        let sigma = match sigma {
+            None if !sources.index_targets.is_empty() && targets.observed.is_empty() => {
+                Some(Vec::new())
             }
-        }
-        // Synthetic patients: guesses around the truth, as in the paper; measured targets:
-        // around the reference fetus (or the given truth). With a prior: around its median.
-        let free = self.free_indices()?;
-        let prior_spec = match (&self.prior, &sigma) {
+            None if !sources.index_targets.is_empty() => {
+                return bad(
+                    "sigma",
+                    "[[index]] targets are weighed by their sd: the tracings fitted with \
+                     them need a noise level σ too",
+                );
+            }
+            sigma => sigma,
+        };
+        Ok((sigma, given_sigma, summaries))
+    }
+
+    /// The prior (the job's, or the default one when σ is given) and the centre of the
+    /// guesses: the truth or the reference fetus, with the free parameters at the prior's
+    /// median.
+    fn prior_and_centre(
+        &self,
+        sigma: &Option<Vec<f64>>,
+        free: &[usize],
+        truth: Option<ParameterSet>,
+    ) -> Result<(Option<Prior>, ParameterSet), JobError> {
+        let prior_spec = match (&self.prior, sigma) {
             (Some(p), _) => Some(p.clone()),
             (None, Some(_)) => Some(PriorSpec::Named("default".into())),
             (None, None) => None,
         };
         let prior = match prior_spec {
             Some(p) => p
-                .resolve(&ParameterSet::reference(), &free)
+                .resolve(&ParameterSet::reference(), free)
                 .or_else(|(f, m)| bad(f, m))?,
             None => None,
         };
@@ -915,36 +1038,23 @@ impl JobSpec {
         }
         let mut centre = truth.unwrap_or_else(ParameterSet::reference);
         if let Some(p) = &prior {
-            for &i in &free {
+            for &i in free {
                 centre
                     .set(i, p.mu[i].exp())
                     .or_else(|e| bad("prior", e.to_string()))?;
             }
         }
-        let aligned: Vec<usize> = loaded.iter().map(|r| r.tracing).collect();
-        let n_cycle = targets.samples;
-        let mut objective =
-            Objective::bayesian(targets, metric, sigma.clone(), prior).with_alignment(&aligned);
-        if metric == Metric::L2 && !loaded.is_empty() {
-            let period = 60.0 / sim.heart_rate.expect("given or estimated");
-            for (j, (rec, avg)) in loaded.iter().zip(&averaged).enumerate() {
-                let points = recordings::phase_points(rec, period, n_cycle, avg.beats);
-                let count: usize = points.iter().map(|p| p.2).sum();
-                let weight = match given_sigma.get(j).copied().flatten() {
-                    Some(s) => 1.0 / (s * rec.peak()),
-                    None => 1.0 / (rec.peak() * (count.max(1) as f64).sqrt()),
-                };
-                objective = objective.with_recording_points(rec.tracing, &points, weight);
-            }
-        }
-        let objective = objective.with_indices(&index_targets);
-        if objective.data_residual_count() == 0 {
-            return bad(
-                "targets",
-                "the observed tracings are zero throughout: nothing to fit",
-            );
-        }
-        let mut bounds = Bounds::around(&centre, self.bounds_factor);
+        Ok((prior, centre))
+    }
+
+    /// The bounds (around `centre`, with the job's own per parameter), and the initial
+    /// guesses, each checked to lie inside them.
+    fn bounds_and_starts(
+        &self,
+        centre: &ParameterSet,
+        free: Vec<usize>,
+    ) -> Result<(Bounds, Vec<ParameterSet>), JobError> {
+        let mut bounds = Bounds::around(centre, self.bounds_factor);
         for (name, [lo, hi]) in &self.bounds {
             let field = format!("bounds.{name}");
             let Some(i) = index_of(name) else {
@@ -958,7 +1068,7 @@ impl JobSpec {
         }
         bounds.free = free;
         let starts: Vec<ParameterSet> = (0..self.guesses)
-            .map(|g| initial_guess(&centre, self.seed, g, &bounds.free))
+            .map(|g| initial_guess(centre, self.seed, g, &bounds.free))
             .collect();
         for (g, s) in starts.iter().enumerate() {
             if let Some(name) = bounds.first_outside(s) {
@@ -978,34 +1088,76 @@ impl JobSpec {
                 );
             }
         }
-        Ok(Job {
-            name: self.name.clone().unwrap_or_else(|| {
-                format!(
-                    "case {observed_label}, {}, {}",
-                    method.name(),
-                    metric.label()
-                )
-            }),
-            method,
-            metric,
-            observed_label,
-            seed: self.seed,
-            truth: if targets_path.is_some() || measured {
-                truth
-            } else {
-                Some(truth.unwrap_or_else(ParameterSet::reference))
-            },
-            starts,
-            bounds,
-            sim,
-            psi: self.psi,
-            lm: self.lm,
-            enkf: self.enkf,
-            objective: Arc::new(objective),
-            recordings: summaries,
-            heart_rate_estimate,
-        })
+        Ok((bounds, starts))
     }
+}
+
+/// An [[index]] target: tracing, kind, value and sd.
+type IndexTarget = (usize, recordings::IndexKind, f64, f64);
+
+/// What the targets of a job are made from.
+struct Sources<'a> {
+    targets_text: Option<&'a str>,
+    targets_path: Option<&'a std::path::Path>,
+    case: Option<&'a ObservationSet>,
+    loaded: &'a [recordings::Loaded],
+    index_targets: &'a [IndexTarget],
+    truth: Option<ParameterSet>,
+    sim: &'a SimConfig,
+}
+
+/// How a report names what was observed: the case, custom(n), recordings(n), with
+/// +indices(n).
+fn observed_label(s: &Sources<'_>, targets: &Targets) -> String {
+    let mut observed_label = match (s.case, s.targets_path) {
+        _ if !s.loaded.is_empty() => format!("recordings({})", s.loaded.len()),
+        (Some(c), _) => c.label(),
+        (None, Some(_)) => format!("custom({})", targets.observed.len()),
+        (None, None) => String::new(),
+    };
+    if !s.index_targets.is_empty() {
+        if !observed_label.is_empty() {
+            observed_label.push('+');
+        }
+        observed_label.push_str(&format!("indices({})", s.index_targets.len()));
+    }
+    observed_label
+}
+
+/// The objective: the targets weighed by σ with the prior, each recording aligned by its
+/// best shift (and, under L2, fitted at its own samples), and the index targets.
+fn objective(
+    s: &Sources<'_>,
+    targets: Targets,
+    metric: Metric,
+    sigma: Option<Vec<f64>>,
+    prior: Option<Prior>,
+    averaged: &[recordings::Averaged],
+    given_sigma: &[Option<f64>],
+) -> Result<Objective, JobError> {
+    let aligned: Vec<usize> = s.loaded.iter().map(|r| r.tracing).collect();
+    let n_cycle = targets.samples;
+    let mut objective = Objective::bayesian(targets, metric, sigma, prior).with_alignment(&aligned);
+    if metric == Metric::L2 && !s.loaded.is_empty() {
+        let period = 60.0 / s.sim.heart_rate.expect("given or estimated");
+        for (j, (rec, avg)) in s.loaded.iter().zip(averaged).enumerate() {
+            let points = recordings::phase_points(rec, period, n_cycle, avg.beats);
+            let count: usize = points.iter().map(|p| p.2).sum();
+            let weight = match given_sigma.get(j).copied().flatten() {
+                Some(s) => 1.0 / (s * rec.peak()),
+                None => 1.0 / (rec.peak() * (count.max(1) as f64).sqrt()),
+            };
+            objective = objective.with_recording_points(rec.tracing, &points, weight);
+        }
+    }
+    let objective = objective.with_indices(s.index_targets);
+    if objective.data_residual_count() == 0 {
+        return bad(
+            "targets",
+            "the observed tracings are zero throughout: nothing to fit",
+        );
+    }
+    Ok(objective)
 }
 
 /// A checked, resolved job: plain data, everything the methods need.

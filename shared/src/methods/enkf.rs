@@ -210,6 +210,47 @@ pub fn run(
     }
 }
 
+/// The initial ensemble of free log-parameters around the guess: the paper's spread, or
+/// log-normal (the prior's sd when the job has a prior).
+fn initial_ensemble(
+    objective: &Objective,
+    config: &EnkfConfig,
+    space: &Space,
+    seed: u64,
+    g: u32,
+    dt: f64,
+) -> Vec<Vec<f64>> {
+    let mut rng = seeds::rng(seed, seeds::ENKF + ((g as u64) << 20));
+    let start = &space.start;
+    (0..config.members)
+        .map(|_| {
+            space
+                .free
+                .iter()
+                .map(|&i| {
+                    let base = start.get(i);
+                    let v = match config.spread {
+                        Spread::Paper => {
+                            let u: f64 = rng.random();
+                            let e: f64 = StandardNormal.sample(&mut rng);
+                            base * (1.0 + 0.05 * u + 0.5 * dt * e)
+                        }
+                        Spread::Lognormal => {
+                            // The prior's spread when the job has one.
+                            let sd = objective.prior.as_ref().map_or(config.log_sd, |p| p.sd[i]);
+                            let e: f64 = StandardNormal.sample(&mut rng);
+                            base * (sd * e).exp()
+                        }
+                    };
+                    v.max(f64::MIN_POSITIVE)
+                        .ln()
+                        .clamp(space.lo[i], space.hi[i])
+                })
+                .collect()
+        })
+        .collect()
+}
+
 /// Where the members live: the free parameters' log-bounds around the guess.
 struct Space {
     start: ParameterSet,
@@ -273,36 +314,8 @@ impl<'a> Filter<'a> {
             lo: bounds.log_lo(),
             hi: bounds.log_hi(),
         };
-        let mut rng = seeds::rng(seed, seeds::ENKF + ((g as u64) << 20));
         let dt = sim.dt;
-        let mut theta: Vec<Vec<f64>> = (0..n_members)
-            .map(|_| {
-                space
-                    .free
-                    .iter()
-                    .map(|&i| {
-                        let base = start.get(i);
-                        let v = match config.spread {
-                            Spread::Paper => {
-                                let u: f64 = rng.random();
-                                let e: f64 = StandardNormal.sample(&mut rng);
-                                base * (1.0 + 0.05 * u + 0.5 * dt * e)
-                            }
-                            Spread::Lognormal => {
-                                // The prior's spread when the job has one.
-                                let sd =
-                                    objective.prior.as_ref().map_or(config.log_sd, |p| p.sd[i]);
-                                let e: f64 = StandardNormal.sample(&mut rng);
-                                base * (sd * e).exp()
-                            }
-                        };
-                        v.max(f64::MIN_POSITIVE)
-                            .ln()
-                            .clamp(space.lo[i], space.hi[i])
-                    })
-                    .collect()
-            })
-            .collect();
+        let mut theta = initial_ensemble(objective, config, &space, seed, g, dt);
         let simulator = Simulator::new(SimConfig {
             record: crate::Record::LastCycle,
             ..*sim

@@ -227,6 +227,73 @@ fn recordings_section(study: &Study) -> String {
     md
 }
 
+/// One run of `results.json`, with its posterior's intervals when it has one.
+fn run_json<'a>(job: &Job, r: &'a RunResult, post: Option<&'a Posterior>) -> RunJson<'a> {
+    RunJson {
+        method: r.method.name(),
+        guess: r.guess,
+        start: &r.start,
+        estimate: &r.estimate,
+        objective: r.objective,
+        evaluations: r.evaluations,
+        seconds: r.seconds,
+        iterations: r.iterations,
+        termination: &r.termination,
+        trace: &r.trace,
+        interval95: post.map(|p| {
+            p.params
+                .iter()
+                .map(|q| (q.name.as_str(), q.interval95))
+                .collect()
+        }),
+        sd_log: post.map(|p| {
+            p.params
+                .iter()
+                .map(|q| (q.name.as_str(), q.sd_log))
+                .collect()
+        }),
+        ensemble_sd_log: post.and_then(|p| {
+            p.params
+                .iter()
+                .map(|q| q.ensemble_sd_log.map(|v| (q.name.as_str(), v)))
+                .collect()
+        }),
+        identifiability: post.map(identifiability_json),
+        coverage: match (post, job.truth) {
+            (Some(p), Some(t)) => {
+                let (h, n) = p.coverage(&t);
+                Some([h, n])
+            }
+            _ => None,
+        },
+    }
+}
+
+/// A posterior's identifiability in `results.json`: the verdict per parameter, the weakest
+/// directions, the data χ².
+fn identifiability_json(p: &Posterior) -> serde_json::Value {
+    serde_json::json!({
+        "params": p.params.iter().map(|q| (q.name.clone(), serde_json::json!({
+            "ratio": q.ratio,
+            "prior_sd_log": q.prior_sd_log,
+            "verdict": q.verdict,
+        }))).collect::<serde_json::Map<_, _>>(),
+        "weakest": p.weakest.iter().map(|d| serde_json::json!({
+            "sd_log": d.sd_log,
+            "components": d.components,
+            "describe": d.describe(),
+        })).collect::<Vec<_>>(),
+        "weakest_key": p.weakest_key.iter().map(|d| serde_json::json!({
+            "sd_log": d.sd_log,
+            "components": d.components,
+            "describe": d.describe(),
+        })).collect::<Vec<_>>(),
+        "data_chi2": p.data_chi2,
+        "data_n": p.data_n,
+        "residual_variance": p.residual_variance,
+    })
+}
+
 /// `results.json`.
 pub fn results_json(study: &Study) -> String {
     let job = &study.job;
@@ -235,66 +302,7 @@ pub fn results_json(study: &Study) -> String {
         .runs
         .iter()
         .enumerate()
-        .map(|(k, r)| (r, study.posteriors.get(k).and_then(Option::as_ref)))
-        .map(|(r, post)| RunJson {
-            method: r.method.name(),
-            guess: r.guess,
-            start: &r.start,
-            estimate: &r.estimate,
-            objective: r.objective,
-            evaluations: r.evaluations,
-            seconds: r.seconds,
-            iterations: r.iterations,
-            termination: &r.termination,
-            trace: &r.trace,
-            interval95: post.map(|p| {
-                p.params
-                    .iter()
-                    .map(|q| (q.name.as_str(), q.interval95))
-                    .collect()
-            }),
-            sd_log: post.map(|p| {
-                p.params
-                    .iter()
-                    .map(|q| (q.name.as_str(), q.sd_log))
-                    .collect()
-            }),
-            ensemble_sd_log: post.and_then(|p| {
-                p.params
-                    .iter()
-                    .map(|q| q.ensemble_sd_log.map(|v| (q.name.as_str(), v)))
-                    .collect()
-            }),
-            identifiability: post.map(|p| {
-                serde_json::json!({
-                    "params": p.params.iter().map(|q| (q.name.clone(), serde_json::json!({
-                        "ratio": q.ratio,
-                        "prior_sd_log": q.prior_sd_log,
-                        "verdict": q.verdict,
-                    }))).collect::<serde_json::Map<_, _>>(),
-                    "weakest": p.weakest.iter().map(|d| serde_json::json!({
-                        "sd_log": d.sd_log,
-                        "components": d.components,
-                        "describe": d.describe(),
-                    })).collect::<Vec<_>>(),
-                    "weakest_key": p.weakest_key.iter().map(|d| serde_json::json!({
-                        "sd_log": d.sd_log,
-                        "components": d.components,
-                        "describe": d.describe(),
-                    })).collect::<Vec<_>>(),
-                    "data_chi2": p.data_chi2,
-                    "data_n": p.data_n,
-                    "residual_variance": p.residual_variance,
-                })
-            }),
-            coverage: match (post, job.truth) {
-                (Some(p), Some(t)) => {
-                    let (h, n) = p.coverage(&t);
-                    Some([h, n])
-                }
-                _ => None,
-            },
-        })
+        .map(|(k, r)| run_json(job, r, study.posteriors.get(k).and_then(Option::as_ref)))
         .collect();
     let coverage: Vec<serde_json::Value> = coverage_by_method(study)
         .into_iter()
@@ -659,6 +667,33 @@ fn truth_section(files: &Files<'_>, study: &Study, truth: &ParameterSet) -> Resu
     )
     .unwrap();
 
+    truth_figures(files, study, &stats, &pick)?;
+    md.push_str("## Figures\n\n");
+    md.push_str(
+        "- [fit.svg](fit.svg): fitted against target tracings, observed ones framed (Fig. 3)\n",
+    );
+    writeln!(
+        md,
+        "- [spread.svg](spread.svg): σ against |x̄| for the {NUM_PARAMS} parameters (Fig. 4)"
+    )
+    .unwrap();
+    md.push_str(
+        "- [key_errors.svg](key_errors.svg): x̄ of the key parameters by method (Figs. 5–6)\n",
+    );
+    md.push_str("- [sensitivity.svg](sensitivity.svg): % change of each PI for +1% of each parameter (Fig. 7)\n\n");
+    md.push_str("![fit](fit.svg)\n\n![spread](spread.svg)\n\n![key errors](key_errors.svg)\n\n![sensitivity](sensitivity.svg)\n");
+    Ok(md)
+}
+
+/// Fig. 4, spread against error (spread.svg), and Figs. 5–6, the key parameters' x̄ by
+/// method with the minimum-variance pick (key_errors.svg).
+fn truth_figures(
+    files: &Files<'_>,
+    study: &Study,
+    stats: &[MethodStats],
+    pick: &[(Method, f64, f64)],
+) -> Result<(), String> {
+    let job = &study.job;
     let spread: Vec<(String, Vec<(f64, f64)>)> = stats
         .iter()
         .map(|m| {
@@ -703,21 +738,7 @@ fn truth_section(files: &Files<'_>, study: &Study, truth: &ParameterSet) -> Resu
             &series,
         )?,
     )?;
-    md.push_str("## Figures\n\n");
-    md.push_str(
-        "- [fit.svg](fit.svg): fitted against target tracings, observed ones framed (Fig. 3)\n",
-    );
-    writeln!(
-        md,
-        "- [spread.svg](spread.svg): σ against |x̄| for the {NUM_PARAMS} parameters (Fig. 4)"
-    )
-    .unwrap();
-    md.push_str(
-        "- [key_errors.svg](key_errors.svg): x̄ of the key parameters by method (Figs. 5–6)\n",
-    );
-    md.push_str("- [sensitivity.svg](sensitivity.svg): % change of each PI for +1% of each parameter (Fig. 7)\n\n");
-    md.push_str("![fit](fit.svg)\n\n![spread](spread.svg)\n\n![key errors](key_errors.svg)\n\n![sensitivity](sensitivity.svg)\n");
-    Ok(md)
+    Ok(())
 }
 
 /// The posterior of the best final run, and its intervals against the truth
@@ -888,8 +909,19 @@ fn enkf_section(files: &Files<'_>, study: &Study) -> Result<String, String> {
 /// report.md's posterior section for the best run: noise model, intervals beside x̄ and σ,
 /// coverage, identifiability verdicts and the weakest directions.
 fn posterior_section(study: &Study, best: &RunResult, post: &Posterior) -> String {
-    let job = &study.job;
     let mut md = String::from("\n## Posterior (Laplace approximation) and identifiability\n\n");
+    md.push_str(&noise_model(study, best, post));
+    md.push_str(&interval_table(study, best, post));
+    md.push_str(&identifiability(study, post));
+    md.push_str(&weakest_directions(post));
+    md.push('\n');
+    md
+}
+
+/// The noise model and prior of the objective, and the fit's χ² at the estimate.
+fn noise_model(study: &Study, best: &RunResult, post: &Posterior) -> String {
+    let job = &study.job;
+    let mut md = String::new();
     match (&job.objective.sigma, &job.objective.prior) {
         (Some(sig), prior) => {
             let (lo, hi) = sig
@@ -920,6 +952,13 @@ fn posterior_section(study: &Study, best: &RunResult, post: &Posterior) -> Strin
         post.evaluations
     )
     .unwrap();
+    md
+}
+
+/// The key parameters' estimates and intervals, beside the truth, x̄ and σ when known.
+fn interval_table(study: &Study, best: &RunResult, post: &Posterior) -> String {
+    let job = &study.job;
+    let mut md = String::new();
     let stats = job.truth.map(|t| method_stats(&study.runs, &t));
     let mstats = stats
         .as_ref()
@@ -973,6 +1012,13 @@ fn posterior_section(study: &Study, best: &RunResult, post: &Posterior) -> Strin
         writeln!(md, " {:.2} | {} |", p.ratio, p.verdict.label()).unwrap();
     }
     writeln!(md, "\nThe {} key parameters shown; all free parameters' intervals are in results.json (`interval95`, `sd_log`, `identifiability`). x̄ and σ are over the {} guesses of this method.\n", KEY_PARAMS.len(), job.starts.len()).unwrap();
+    md
+}
+
+/// The coverage of the intervals (with a truth) and the verdicts per parameter.
+fn identifiability(study: &Study, post: &Posterior) -> String {
+    let job = &study.job;
+    let mut md = String::new();
     let cov = coverage_by_method(study);
     if !cov.is_empty() {
         md.push_str("Coverage of the 95% intervals (free parameters × guesses whose interval holds the truth):\n\n");
@@ -1027,6 +1073,12 @@ fn posterior_section(study: &Study, best: &RunResult, post: &Posterior) -> Strin
         }
     )
     .unwrap();
+    md
+}
+
+/// The parameter combinations the data separate least.
+fn weakest_directions(post: &Posterior) -> String {
+    let mut md = String::new();
     md.push_str("The parameter combinations the data separate least, in log-parameters, by their largest components: among the key parameters (eigenvectors of their marginal posterior precision, the other parameters integrated out), then over all free parameters (eigenvectors of the posterior precision with the smallest eigenvalues; with a prior, directions the tracings do not see at all tie at the prior's sd):\n\n| # | among | posterior sd along it (log) | combination |\n|---:|---|---:|---|\n");
     for (k, d) in post.weakest_key.iter().enumerate() {
         writeln!(
@@ -1049,7 +1101,6 @@ fn posterior_section(study: &Study, best: &RunResult, post: &Posterior) -> Strin
         )
         .unwrap();
     }
-    md.push('\n');
     md
 }
 
