@@ -215,14 +215,15 @@ pub async fn shutdown_signal() {
 #[derive(Clone)]
 pub struct Token(Option<tonic::metadata::MetadataValue<tonic::metadata::Ascii>>);
 
+/// A token with characters an HTTP header cannot carry.
+#[derive(Debug, thiserror::Error)]
+#[error("the token cannot be sent as a header")]
+pub struct BadToken;
+
 impl Token {
-    pub fn new(token: Option<&str>) -> anyhow::Result<Self> {
+    pub fn new(token: Option<&str>) -> Result<Self, BadToken> {
         Ok(Self(match token {
-            Some(t) => Some(
-                format!("Bearer {t}")
-                    .parse()
-                    .map_err(|_| anyhow::anyhow!("the token cannot be sent as a header"))?,
-            ),
+            Some(t) => Some(format!("Bearer {t}").parse().map_err(|_| BadToken)?),
             None => None,
         }))
     }
@@ -289,10 +290,23 @@ pub fn reconnect_backoff(failures: u32) -> Duration {
     base.mul_f64(jitter)
 }
 
-/// Why a worker stops trying: the coordinator refused it for good (another version).
+/// Why a session with the coordinator ended.
 #[derive(Debug, thiserror::Error)]
-#[error("{0}")]
-pub struct Refused(String);
+pub enum SessionError {
+    #[error("connecting: {0}")]
+    Connect(#[from] tonic::transport::Error),
+    #[error(transparent)]
+    Token(#[from] BadToken),
+    #[error("{0}")]
+    Rpc(#[from] tonic::Status),
+    /// For good: another version. The worker stops trying.
+    #[error("the coordinator refused this worker: {0}")]
+    Refused(String),
+    #[error("the coordinator no longer knows this worker")]
+    Lost,
+    #[error("the coordinator asked to register again")]
+    Reregister,
+}
 
 impl WorkerConfig {
     pub fn new(coordinator: &str, slots: usize) -> Self {
@@ -317,7 +331,7 @@ fn hostname() -> String {
         .unwrap_or_else(|| format!("worker-{}", std::process::id()))
 }
 
-async fn connect(cfg: &WorkerConfig) -> anyhow::Result<Client> {
+async fn connect(cfg: &WorkerConfig) -> Result<Client, SessionError> {
     let mut ep = Endpoint::from_shared(cfg.coordinator.clone())?
         .connect_timeout(limits::CONNECT_TIMEOUT)
         .timeout(RPC_DEADLINE)
@@ -340,121 +354,12 @@ async fn connect(cfg: &WorkerConfig) -> anyhow::Result<Client> {
     )
 }
 
+/// The tasks running now, by (task id, attempt), each with its cancel flag.
 type Running = Arc<Mutex<HashMap<(String, u32), Arc<AtomicBool>>>>;
-type WorkerId = Arc<Mutex<String>>;
 
-/// Runs the worker until `shutdown` resolves, then drains.
-pub async fn run(cfg: WorkerConfig, shutdown: impl Future<Output = ()>) -> anyhow::Result<()> {
-    let (stop_tx, stop_rx) = watch::channel(false);
-    let cfg = Arc::new(cfg);
-    let contexts: Arc<Mutex<HashMap<String, Arc<TaskContext>>>> = Arc::default();
-    let running: Running = Arc::default();
-    let finished = Arc::new(Notify::new());
-    let current_id: WorkerId = Arc::default();
-    let main = {
-        let current_id = current_id.clone();
-        let cfg = cfg.clone();
-        let running = running.clone();
-        let finished = finished.clone();
-        let stop_rx = stop_rx.clone();
-        async move {
-            let mut failures = 0u32;
-            loop {
-                if *stop_rx.borrow() {
-                    return Ok(());
-                }
-                let started = tokio::time::Instant::now();
-                match session(
-                    &cfg,
-                    &contexts,
-                    &running,
-                    &finished,
-                    &current_id,
-                    stop_rx.clone(),
-                )
-                .await
-                {
-                    Ok(()) => return Ok(()),
-                    Err(e) if e.is::<Refused>() => return Err(e),
-                    Err(e) => {
-                        // A session that ran a while was a working one: start the backoff
-                        // anew.
-                        if started.elapsed() > Duration::from_secs(30) {
-                            failures = 0;
-                        }
-                        let backoff = reconnect_backoff(failures);
-                        failures = failures.saturating_add(1);
-                        tracing::warn!(
-                            "coordinator session ended: {e:#}; reconnecting in {backoff:?}"
-                        );
-                        let mut s = stop_rx.clone();
-                        tokio::select! {
-                            _ = tokio::time::sleep(backoff) => {}
-                            _ = s.wait_for(|v| *v) => return Ok(()),
-                        }
-                    }
-                }
-            }
-        }
-    };
-    tokio::pin!(main);
-    tokio::select! {
-        r = &mut main => r?,
-        _ = shutdown => {
-            tracing::info!("shutting down: no new tasks; draining {} running", running.lock().unwrap().len());
-            let _ = stop_tx.send(true);
-            // The session keeps heartbeating and reporting while tasks finish.
-            let deadline = tokio::time::Instant::now() + cfg.drain_timeout;
-            loop {
-                if running.lock().expect("no panics").is_empty() {
-                    break;
-                }
-                if tokio::time::timeout_at(deadline, finished.notified()).await.is_err() {
-                    break;
-                }
-            }
-            let left: Vec<_> = running.lock().expect("no panics").drain().collect();
-            if !left.is_empty() {
-                tracing::warn!("handing back {} unfinished tasks", left.len());
-                for (_, flag) in &left {
-                    flag.store(true, Ordering::Relaxed);
-                }
-                let worker_id = current_id.lock().expect("no panics").clone();
-                if let Ok(mut c) = connect(&cfg).await {
-                    for ((task_id, attempt), _) in left {
-                        let _ = c
-                            .complete(pb::CompleteRequest {
-                                worker_id: worker_id.clone(),
-                                task_id,
-                                attempt,
-                                outcome: Some(pb::complete_request::Outcome::Failure(pb::Failure {
-                                    // Handed back, not failed: it costs the task no attempt.
-                                    kind: pb::FailureKind::Cancelled as i32,
-                                    message: "worker shut down".into(),
-                                })),
-                            })
-                            .await;
-                    }
-                }
-            }
-            let _ = tokio::time::timeout(Duration::from_secs(2), &mut main).await;
-        }
-    }
-    Ok(())
-}
-
-async fn session(
-    cfg: &Arc<WorkerConfig>,
-    contexts: &Arc<Mutex<HashMap<String, Arc<TaskContext>>>>,
-    running: &Running,
-    finished: &Arc<Notify>,
-    current_id: &WorkerId,
-    stop: watch::Receiver<bool>,
-) -> anyhow::Result<()> {
-    let mut client = connect(cfg).await?;
-    // After a lost connection: the id it had and what it still runs, which it keeps.
-    let previous_id = current_id.lock().expect("no panics").clone();
-    let still_running: Vec<pb::RunningTask> = running
+/// The tasks running now, as the coordinator is told them.
+fn running_tasks(running: &Running) -> Vec<pb::RunningTask> {
+    running
         .lock()
         .expect("no panics")
         .keys()
@@ -462,141 +367,301 @@ async fn session(
             task_id: t.clone(),
             attempt: *a,
         })
-        .collect();
-    let reg = match client
-        .register(pb::RegisterRequest {
-            name: cfg.name.clone(),
-            slots: cfg.slots as u32,
-            version: env!("CARGO_PKG_VERSION").into(),
-            previous_id,
-            running: still_running,
-        })
-        .await
-    {
-        Ok(r) => r.into_inner(),
-        Err(e) if e.code() == tonic::Code::FailedPrecondition => {
-            return Err(Refused(format!(
-                "the coordinator refused this worker: {}",
-                e.message()
-            ))
-            .into());
+        .collect()
+}
+
+/// What outlives a session: the settings, the task contexts fetched, the tasks running,
+/// and the worker id the coordinator gave last.
+struct Worker {
+    cfg: Arc<WorkerConfig>,
+    contexts: Arc<Mutex<HashMap<String, Arc<TaskContext>>>>,
+    running: Running,
+    /// Notified when a task ends.
+    finished: Arc<Notify>,
+    current_id: Arc<Mutex<String>>,
+    /// Reports on their way to the coordinator (their tasks no longer hold a slot).
+    reporting: std::sync::atomic::AtomicUsize,
+    /// Tasks run, and their time in all, µs: how busy the worker was.
+    tasks_run: std::sync::atomic::AtomicU64,
+    busy_us: std::sync::atomic::AtomicU64,
+}
+
+impl Worker {
+    fn running_count(&self) -> usize {
+        self.running.lock().expect("no panics").len()
+    }
+
+    /// Whether a task runs or a report is on its way.
+    fn busy(&self) -> bool {
+        self.running_count() > 0 || self.reporting.load(Ordering::SeqCst) > 0
+    }
+}
+
+/// Runs the worker until `shutdown` resolves, then drains.
+pub async fn run(cfg: WorkerConfig, shutdown: impl Future<Output = ()>) -> anyhow::Result<()> {
+    let (stop_tx, stop_rx) = watch::channel(false);
+    let w = Arc::new(Worker {
+        cfg: Arc::new(cfg),
+        contexts: Arc::default(),
+        running: Arc::default(),
+        finished: Arc::new(Notify::new()),
+        current_id: Arc::default(),
+        reporting: Default::default(),
+        tasks_run: Default::default(),
+        busy_us: Default::default(),
+    });
+    let alive = std::time::Instant::now();
+    let main = sessions(w.clone(), stop_rx);
+    tokio::pin!(main);
+    tokio::select! {
+        r = &mut main => r?,
+        _ = shutdown => {
+            tracing::info!("shutting down: no new tasks; draining {} running", w.running_count());
+            let _ = stop_tx.send(true);
+            drain(&w).await;
+            let _ = tokio::time::timeout(Duration::from_secs(2), &mut main).await;
         }
-        Err(e) => return Err(e.into()),
-    };
-    let worker_id = reg.worker_id;
-    *current_id.lock().expect("no panics") = worker_id.clone();
-    tracing::info!(%worker_id, slots = cfg.slots, threads = cfg.threads, "registered");
-    // The heartbeat runs on its own timer, never behind the work.
-    let (lost_tx, mut lost_rx) = watch::channel(false);
-    let hb = {
-        let mut client = client.clone();
-        let running = running.clone();
-        let worker_id = worker_id.clone();
-        let every = Duration::from_millis(reg.heartbeat_interval_ms.clamp(50, 60_000));
-        tokio::spawn(async move {
-            let mut tick = tokio::time::interval(every);
-            let mut failures = 0;
-            loop {
-                tick.tick().await;
-                let list: Vec<pb::RunningTask> = running
-                    .lock()
-                    .expect("no panics")
-                    .keys()
-                    .map(|(t, a)| pb::RunningTask {
-                        task_id: t.clone(),
-                        attempt: *a,
-                    })
-                    .collect();
-                match client
-                    .heartbeat(pb::HeartbeatRequest {
-                        worker_id: worker_id.clone(),
-                        running: list,
-                    })
-                    .await
-                {
-                    Ok(r) => {
-                        failures = 0;
-                        let r = r.into_inner();
-                        let map = running.lock().expect("no panics");
-                        for c in r.cancel {
-                            if let Some(flag) = map.get(&(c.task_id.clone(), c.attempt)) {
-                                tracing::info!(task = %c.task_id, "cancelled by the coordinator");
-                                flag.store(true, Ordering::Relaxed);
-                            }
-                        }
-                        if r.reregister {
-                            let _ = lost_tx.send(true);
-                            return;
-                        }
-                    }
-                    Err(e) => {
-                        failures += 1;
-                        if failures >= 3 {
-                            tracing::warn!("heartbeats failing: {e}");
-                            let _ = lost_tx.send(true);
-                            return;
-                        }
-                    }
+    }
+    tracing::info!(
+        tasks = w.tasks_run.load(Ordering::Relaxed),
+        busy_s = format!("{:.3}", w.busy_us.load(Ordering::Relaxed) as f64 * 1e-6),
+        alive_s = format!("{:.3}", alive.elapsed().as_secs_f64()),
+        "stopped"
+    );
+    Ok(())
+}
+
+/// Sessions one after another, reconnecting with backoff, until stopped or refused.
+async fn sessions(w: Arc<Worker>, stop_rx: watch::Receiver<bool>) -> Result<(), SessionError> {
+    let mut failures = 0u32;
+    loop {
+        if *stop_rx.borrow() {
+            return Ok(());
+        }
+        let started = tokio::time::Instant::now();
+        match session(&w, stop_rx.clone()).await {
+            Ok(()) => return Ok(()),
+            Err(e @ SessionError::Refused(_)) => return Err(e),
+            Err(e) => {
+                // A session that ran a while was a working one: start the backoff anew.
+                if started.elapsed() > Duration::from_secs(30) {
+                    failures = 0;
                 }
-            }
-        })
-    };
-    let result = async {
-        loop {
-            if *stop.borrow() {
-                // Draining: keep the session (heartbeats, reports) until the tasks end.
-                loop {
-                    if running.lock().expect("no panics").is_empty() || *lost_rx.borrow() {
-                        return Ok(());
-                    }
-                    tokio::time::sleep(Duration::from_millis(100)).await;
+                let backoff = reconnect_backoff(failures);
+                failures = failures.saturating_add(1);
+                tracing::warn!("coordinator session ended: {e}; reconnecting in {backoff:?}");
+                let mut s = stop_rx.clone();
+                tokio::select! {
+                    _ = tokio::time::sleep(backoff) => {}
+                    _ = s.wait_for(|v| *v) => return Ok(()),
                 }
-            }
-            if *lost_rx.borrow() {
-                anyhow::bail!("the coordinator no longer knows this worker");
-            }
-            let free = cfg.slots.saturating_sub(running.lock().expect("no panics").len());
-            if free == 0 {
-                let _ = tokio::time::timeout(Duration::from_millis(500), finished.notified()).await;
-                continue;
-            }
-            let mut s = stop.clone();
-            let leased = tokio::select! {
-                r = client.lease(pb::LeaseRequest { worker_id: worker_id.clone(), max_tasks: free as u32, wait_ms: limits::LEASE_WAIT.as_millis() as u64 }) => r?.into_inner(),
-                _ = s.wait_for(|v| *v) => continue,
-                _ = lost_rx.wait_for(|v| *v) => anyhow::bail!("the coordinator no longer knows this worker"),
-            };
-            if leased.reregister {
-                anyhow::bail!("the coordinator asked to register again");
-            }
-            for task in leased.tasks {
-                let flag = Arc::new(AtomicBool::new(false));
-                running
-                    .lock()
-                    .expect("no panics")
-                    .insert((task.task_id.clone(), task.attempt), flag.clone());
-                let client = client.clone();
-                let running = running.clone();
-                let finished = finished.clone();
-                let contexts = contexts.clone();
-                let cfg = cfg.clone();
-                let worker_id = worker_id.clone();
-                tokio::spawn(async move {
-                    let key = (task.task_id.clone(), task.attempt);
-                    let outcome = run_task(&cfg, client.clone(), &contexts, &task, flag.clone()).await;
-                    let still_ours = running.lock().expect("no panics").contains_key(&key);
-                    if still_ours && !flag.load(Ordering::Relaxed) {
-                        report(client, &worker_id, &task, outcome).await;
-                    }
-                    running.lock().expect("no panics").remove(&key);
-                    finished.notify_one();
-                });
             }
         }
     }
-    .await;
+}
+
+/// On shutdown: waits for the running tasks (the session keeps heartbeating and reporting
+/// meanwhile) until the drain timeout, then hands back the ones left.
+async fn drain(w: &Worker) {
+    let deadline = tokio::time::Instant::now() + w.cfg.drain_timeout;
+    while w.busy() {
+        if tokio::time::timeout_at(deadline, w.finished.notified())
+            .await
+            .is_err()
+        {
+            break;
+        }
+    }
+    let left: Vec<_> = w.running.lock().expect("no panics").drain().collect();
+    if left.is_empty() {
+        return;
+    }
+    tracing::warn!("handing back {} unfinished tasks", left.len());
+    for (_, flag) in &left {
+        flag.store(true, Ordering::Relaxed);
+    }
+    let worker_id = w.current_id.lock().expect("no panics").clone();
+    if let Ok(mut c) = connect(&w.cfg).await {
+        for ((task_id, attempt), _) in left {
+            let _ = c
+                .complete(pb::CompleteRequest {
+                    worker_id: worker_id.clone(),
+                    task_id,
+                    attempt,
+                    outcome: Some(pb::complete_request::Outcome::Failure(pb::Failure {
+                        // Handed back, not failed: it costs the task no attempt.
+                        kind: pb::FailureKind::Cancelled as i32,
+                        message: "worker shut down".into(),
+                    })),
+                })
+                .await;
+        }
+    }
+}
+
+/// One session: register (keeping the id and the tasks of the session before), heartbeat
+/// on a timer of its own, lease while slots are free; ends when the coordinator is lost,
+/// or once drained after a stop.
+async fn session(w: &Arc<Worker>, stop: watch::Receiver<bool>) -> Result<(), SessionError> {
+    let mut client = connect(&w.cfg).await?;
+    let reg = register(&mut client, w).await?;
+    let worker_id = reg.worker_id.clone();
+    *w.current_id.lock().expect("no panics") = worker_id.clone();
+    tracing::info!(%worker_id, slots = w.cfg.slots, threads = w.cfg.threads, "registered");
+    let (lost_tx, lost_rx) = watch::channel(false);
+    let every = Duration::from_millis(reg.heartbeat_interval_ms.clamp(50, 60_000));
+    let hb = tokio::spawn(heartbeats(
+        client.clone(),
+        w.running.clone(),
+        worker_id.clone(),
+        every,
+        lost_tx,
+    ));
+    let result = lease_loop(w, client, &worker_id, stop, lost_rx).await;
     hb.abort();
     result
+}
+
+/// Registers, after a lost connection with the id it had and the tasks it still runs.
+async fn register(client: &mut Client, w: &Worker) -> Result<pb::RegisterResponse, SessionError> {
+    let previous_id = w.current_id.lock().expect("no panics").clone();
+    let req = pb::RegisterRequest {
+        name: w.cfg.name.clone(),
+        slots: w.cfg.slots as u32,
+        version: env!("CARGO_PKG_VERSION").into(),
+        previous_id,
+        running: running_tasks(&w.running),
+    };
+    match client.register(req).await {
+        Ok(r) => Ok(r.into_inner()),
+        Err(e) if e.code() == tonic::Code::FailedPrecondition => {
+            Err(SessionError::Refused(e.message().to_string()))
+        }
+        Err(e) => Err(e.into()),
+    }
+}
+
+/// Heartbeats every `every`, never behind the work; sets the cancel flags the coordinator
+/// sends, and `lost` when it no longer knows this worker or three beats failed.
+async fn heartbeats(
+    mut client: Client,
+    running: Running,
+    worker_id: String,
+    every: Duration,
+    lost: watch::Sender<bool>,
+) {
+    let mut tick = tokio::time::interval(every);
+    let mut failures = 0;
+    loop {
+        tick.tick().await;
+        let req = pb::HeartbeatRequest {
+            worker_id: worker_id.clone(),
+            running: running_tasks(&running),
+        };
+        match client.heartbeat(req).await {
+            Ok(r) => {
+                failures = 0;
+                let r = r.into_inner();
+                let map = running.lock().expect("no panics");
+                for c in r.cancel {
+                    if let Some(flag) = map.get(&(c.task_id.clone(), c.attempt)) {
+                        tracing::info!(task = %c.task_id, "cancelled by the coordinator");
+                        flag.store(true, Ordering::Relaxed);
+                    }
+                }
+                if r.reregister {
+                    let _ = lost.send(true);
+                    return;
+                }
+            }
+            Err(e) => {
+                failures += 1;
+                if failures >= 3 {
+                    tracing::warn!("heartbeats failing: {e}");
+                    let _ = lost.send(true);
+                    return;
+                }
+            }
+        }
+    }
+}
+
+/// Leases while slots are free and runs what it gets; after a stop, keeps the session
+/// (heartbeats, reports) until the running tasks end.
+async fn lease_loop(
+    w: &Arc<Worker>,
+    mut client: Client,
+    worker_id: &str,
+    stop: watch::Receiver<bool>,
+    mut lost: watch::Receiver<bool>,
+) -> Result<(), SessionError> {
+    loop {
+        if *stop.borrow() {
+            while w.busy() && !*lost.borrow() {
+                tokio::time::sleep(Duration::from_millis(100)).await;
+            }
+            return Ok(());
+        }
+        if *lost.borrow() {
+            return Err(SessionError::Lost);
+        }
+        let free = w.cfg.slots.saturating_sub(w.running_count());
+        if free == 0 {
+            let _ = tokio::time::timeout(Duration::from_millis(500), w.finished.notified()).await;
+            continue;
+        }
+        let mut s = stop.clone();
+        let req = pb::LeaseRequest {
+            worker_id: worker_id.to_string(),
+            max_tasks: free as u32,
+            wait_ms: limits::LEASE_WAIT.as_millis() as u64,
+        };
+        let leased = tokio::select! {
+            r = client.lease(req) => r?.into_inner(),
+            _ = s.wait_for(|v| *v) => continue,
+            _ = lost.wait_for(|v| *v) => return Err(SessionError::Lost),
+        };
+        if leased.reregister {
+            return Err(SessionError::Reregister);
+        }
+        for task in leased.tasks {
+            spawn_task(w, client.clone(), worker_id, task);
+        }
+    }
+}
+
+/// Runs a leased task on its own, and reports it unless the coordinator cancelled it or
+/// it was handed back; its slot is free again as soon as it has run.
+fn spawn_task(w: &Arc<Worker>, client: Client, worker_id: &str, task: pb::Task) {
+    let key = (task.task_id.clone(), task.attempt);
+    let flag = Arc::new(AtomicBool::new(false));
+    w.running
+        .lock()
+        .expect("no panics")
+        .insert(key.clone(), flag.clone());
+    let (w, worker_id) = (w.clone(), worker_id.to_string());
+    tokio::spawn(async move {
+        let t0 = std::time::Instant::now();
+        let outcome = run_task(&w.cfg, client.clone(), &w.contexts, &task, flag.clone()).await;
+        w.busy_us
+            .fetch_add(t0.elapsed().as_micros() as u64, Ordering::Relaxed);
+        w.tasks_run.fetch_add(1, Ordering::Relaxed);
+        // Not ours any more if it was handed back (drain) or cancelled.
+        let ours = w.running.lock().expect("no panics").remove(&key).is_some()
+            && !flag.load(Ordering::Relaxed);
+        if ours {
+            w.reporting.fetch_add(1, Ordering::SeqCst);
+        }
+        // The slot is free: the next lease goes out while this report does, so that a
+        // worker does not wait two round trips (and the storing of a PSI piece) between
+        // two tasks.
+        w.finished.notify_one();
+        if ours {
+            report(client, &worker_id, &task, outcome).await;
+            w.reporting.fetch_sub(1, Ordering::SeqCst);
+            w.finished.notify_one();
+        }
+    });
 }
 
 async fn run_task(
