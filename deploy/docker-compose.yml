@@ -1,20 +1,28 @@
-# A coordinator and two workers (`docker compose up --scale worker=N` for more).
-# Tokens come from deploy/fetalfarm.env (copy fetalfarm.env.example and change them).
+# A coordinator and two workers (`docker compose up --scale worker=N` for more), on one host.
+# Tokens come from deploy/fetalfarm.env: make it with `deploy/make-tokens.sh env`.
+#
+# Plain text (--insecure), for this reason: the coordinator's off-loopback listeners carry
+# traffic only on this project's private Docker network (coordinator and workers on the same
+# host), and the ports are published on the host's loopback address only, so no token or job
+# crosses a physical network. To reach it from other machines, give the coordinator
+# --tls-cert/--tls-key (mount them read-only), drop --insecure, publish on 0.0.0.0, and point
+# workers and clients at https:// with --ca.
 version: "2.4"
 
 services:
   coordinator:
     image: ${FETALFARM_IMAGE:-fetalfarm:local}
     command: ["serve", "--listen", "0.0.0.0:7070", "--db", "/data/fetalfarm.db",
-              "--metrics", "0.0.0.0:9090", "--lease-ttl", "5", "--no-worker-grace", "120"]
+              "--metrics", "0.0.0.0:9090", "--lease-ttl", "5", "--no-worker-grace", "120",
+              "--insecure"]
     env_file: ${FETALFARM_ENV_FILE:-fetalfarm.env}
     environment:
       RUST_LOG: info
     volumes:
       - store:/data
     ports:
-      - "${FETALFARM_PORT:-7070}:7070"
-      - "${FETALFARM_METRICS_PORT:-9090}:9090"
+      - "127.0.0.1:${FETALFARM_PORT:-7070}:7070"
+      - "127.0.0.1:${FETALFARM_METRICS_PORT:-9090}:9090"
     healthcheck:
       test: ["CMD", "/usr/local/bin/fetalfarm", "health", "--coordinator", "http://127.0.0.1:7070"]
       interval: 2s

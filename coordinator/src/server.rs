@@ -11,7 +11,7 @@ use fetalfarm_proto::v1::worker_service_server::WorkerServiceServer;
 use tokio::net::TcpListener;
 use tonic::transport::{Identity, Server, ServerTlsConfig};
 
-use crate::farm::auth::BearerAuth;
+use crate::farm::auth::{BearerAuth, Side, Tokens};
 use crate::farm::service::{Clients, Workers};
 use crate::farm::store::Store;
 use crate::farm::{Farm, FarmConfig};
@@ -25,10 +25,16 @@ pub const MAX_MESSAGE: usize = fetalfarm_shared::limits::MAX_MESSAGE_BYTES;
 pub struct ServeConfig {
     pub listen: SocketAddr,
     pub db: PathBuf,
+    /// The single-user tokens (`FETALFARM_WORKER_TOKEN`, `FETALFARM_CLIENT_TOKEN`).
     pub worker_token: Option<String>,
     pub client_token: Option<String>,
+    /// A tokens file's users and roles (`--tokens`); the single-user tokens must then be
+    /// unset.
+    pub tokens: Option<Tokens>,
     /// PEM certificate chain and key for TLS.
     pub tls: Option<(Vec<u8>, Vec<u8>)>,
+    /// Serve off loopback without TLS (`--insecure`).
+    pub insecure: bool,
     /// Address of the Prometheus endpoint (`/metrics` and `/healthz` only).
     pub metrics: Option<SocketAddr>,
     /// Address of the web page (with its API, `/metrics` and `/healthz`).
@@ -47,7 +53,9 @@ impl std::fmt::Debug for ServeConfig {
             .field("db", &self.db)
             .field("worker_token", &hidden(&self.worker_token))
             .field("client_token", &hidden(&self.client_token))
+            .field("tokens", &self.tokens)
             .field("tls", &self.tls.as_ref().map(|_| "<certificate and key>"))
+            .field("insecure", &self.insecure)
             .field("metrics", &self.metrics)
             .field("http", &self.http)
             .field("http_token", &hidden(&self.http_token))
@@ -56,22 +64,20 @@ impl std::fmt::Debug for ServeConfig {
     }
 }
 
-/// Shortest token accepted.
-pub const MIN_TOKEN_LEN: usize = 16;
+pub use crate::farm::auth::{MIN_TOKEN_LEN, check_token};
 
-/// Refuses a token that is empty, short, or one of the examples shipped in `deploy/`.
-pub fn check_token(name: &str, token: &str) -> anyhow::Result<()> {
-    if token.trim().is_empty() {
-        anyhow::bail!("{name} is empty");
-    }
-    if token.len() < MIN_TOKEN_LEN {
+/// Refuses a listener off loopback without TLS, unless `insecure`.
+fn check_listen(
+    what: &str,
+    flag: &str,
+    addr: SocketAddr,
+    tls: bool,
+    insecure: bool,
+) -> anyhow::Result<()> {
+    if !addr.ip().is_loopback() && !tls && !insecure {
         anyhow::bail!(
-            "{name} is {} characters long: use at least {MIN_TOKEN_LEN} (e.g. `openssl rand -hex 16`)",
-            token.len()
+            "refusing to serve {what} on {addr} without TLS: give --tls-cert and --tls-key, or --insecure on a network you trust (or {flag} a loopback address)"
         );
-    }
-    if token.to_ascii_lowercase().starts_with("change-me") {
-        anyhow::bail!("{name} is the example token of deploy/: set a secret of your own");
     }
     Ok(())
 }
@@ -91,41 +97,70 @@ pub async fn start(
     cfg: ServeConfig,
     shutdown: impl Future<Output = ()> + Send + 'static,
 ) -> anyhow::Result<Running> {
-    if !cfg.listen.ip().is_loopback() && (cfg.worker_token.is_none() || cfg.client_token.is_none())
+    let tokens = match cfg.tokens.clone() {
+        Some(t) => {
+            anyhow::ensure!(
+                cfg.worker_token.is_none() && cfg.client_token.is_none(),
+                "a tokens file is given: unset FETALFARM_WORKER_TOKEN and FETALFARM_CLIENT_TOKEN (put the tokens in the file)"
+            );
+            t
+        }
+        None => Tokens::single(cfg.worker_token.as_deref(), cfg.client_token.as_deref())?,
+    };
+    if !cfg.listen.ip().is_loopback()
+        && (!tokens.workers_need_token() || !tokens.clients_need_token())
     {
         anyhow::bail!(
-            "refusing to serve on {} without tokens: set FETALFARM_WORKER_TOKEN and FETALFARM_CLIENT_TOKEN (or listen on a loopback address)",
+            "refusing to serve on {} without tokens: give --tokens FILE, or set FETALFARM_WORKER_TOKEN and FETALFARM_CLIENT_TOKEN (or listen on a loopback address)",
             cfg.listen
         );
     }
-    for (name, t) in [
-        ("FETALFARM_WORKER_TOKEN", &cfg.worker_token),
-        ("FETALFARM_CLIENT_TOKEN", &cfg.client_token),
-        ("the web page's token", &cfg.http_token),
-    ] {
-        if let Some(t) = t {
-            check_token(name, t)?;
-        }
+    // The web page: the tokens file's users, or the one page token (`fetalfarm serve`: the
+    // client token).
+    let web_tokens = match &cfg.tokens {
+        Some(t) => t.clone(),
+        None => Tokens::single(None, cfg.http_token.as_deref())
+            .map_err(|e| anyhow::anyhow!("the web page's token: {e}"))?,
+    };
+    if let Some(h) = cfg.http
+        && !h.ip().is_loopback()
+        && !web_tokens.clients_need_token()
+    {
+        anyhow::bail!(
+            "refusing to serve the web page on {h} without a client token: give --tokens FILE or set FETALFARM_CLIENT_TOKEN (or use a loopback address)"
+        );
     }
-    if cfg.worker_token.is_none() || cfg.client_token.is_none() {
+    let tls = cfg.tls.is_some();
+    check_listen("gRPC", "--listen", cfg.listen, tls, cfg.insecure)?;
+    if let Some(m) = cfg.metrics {
+        check_listen("metrics", "--metrics", m, tls, cfg.insecure)?;
+    }
+    if let Some(h) = cfg.http {
+        check_listen("the web page", "--http", h, tls, cfg.insecure)?;
+    }
+    if cfg.insecure && !tls {
+        tracing::warn!("--insecure: tokens and job data cross the network in plain text");
+    }
+    if !tokens.workers_need_token() || !tokens.clients_need_token() {
         tracing::warn!(
             listen = %cfg.listen,
             "serving without {}: anyone who can reach this loopback address may use it",
-            match (&cfg.worker_token, &cfg.client_token) {
-                (None, None) => "tokens",
-                (None, Some(_)) => "a worker token",
+            match (tokens.workers_need_token(), tokens.clients_need_token()) {
+                (false, false) => "tokens",
+                (false, true) => "a worker token",
                 _ => "a client token",
             }
         );
     }
-    if let Some(h) = cfg.http
-        && !h.ip().is_loopback()
-        && cfg.http_token.is_none()
-    {
-        anyhow::bail!(
-            "refusing to serve the web page on {h} without a client token: set FETALFARM_CLIENT_TOKEN (or use a loopback address)"
-        );
+    for (user, role) in tokens.users() {
+        tracing::debug!(%user, role = role.name(), "token");
     }
+    let tokens = Arc::new(tokens);
+    // The HTTP listeners take the gRPC server's certificate.
+    let http_tls = match &cfg.tls {
+        Some((cert, key)) => Some(Arc::new(web::tls_server_config(cert, key)?)),
+        None => None,
+    };
     let store = Store::open(&cfg.db)
         .with_context(|| format!("opening the job store {}", cfg.db.display()))?;
     let farm = Farm::start(store, cfg.farm);
@@ -145,13 +180,27 @@ pub async fn start(
         shutdown.await;
         let _ = stop_tx.send(true);
     };
+    let serve_http = |l: TcpListener, router: axum::Router| -> anyhow::Result<SocketAddr> {
+        let a = l.local_addr()?;
+        match &http_tls {
+            Some(c) => {
+                let l = web::TlsListener::new(l, c.clone())?;
+                tokio::spawn(web::serve(l, router, stopped()));
+            }
+            None => {
+                tokio::spawn(web::serve(l, router, stopped()));
+            }
+        }
+        Ok(a)
+    };
+    let scheme = if http_tls.is_some() { "https" } else { "http" };
     let metrics_addr = match cfg.metrics {
         Some(m) => {
             let l = TcpListener::bind(m)
                 .await
                 .with_context(|| format!("binding the metrics address {m}"))?;
-            let a = l.local_addr()?;
-            tokio::spawn(web::serve(l, web::metrics_router(farm.clone()), stopped()));
+            let a = serve_http(l, web::metrics_router(farm.clone()))?;
+            tracing::info!("metrics on {scheme}://{a}/metrics");
             Some(a)
         }
         None => None,
@@ -161,15 +210,14 @@ pub async fn start(
             let l = TcpListener::bind(h)
                 .await
                 .with_context(|| format!("binding the web address {h}"))?;
-            let a = l.local_addr()?;
             let router = web::router(
                 farm.clone(),
                 web::WebConfig {
-                    client_token: cfg.http_token.clone(),
+                    tokens: Arc::new(web_tokens),
                 },
             );
-            tokio::spawn(web::serve(l, router, stopped()));
-            tracing::info!(%a, "web page serving");
+            let a = serve_http(l, router)?;
+            tracing::info!("web page on {scheme}://{a}/");
             Some(a)
         }
         None => None,
@@ -200,11 +248,11 @@ pub async fn start(
         .add_service(health)
         .add_service(tonic::service::interceptor::InterceptedService::new(
             workers,
-            BearerAuth::new(cfg.worker_token.clone()),
+            BearerAuth::new(tokens.clone(), Side::Worker),
         ))
         .add_service(tonic::service::interceptor::InterceptedService::new(
             clients,
-            BearerAuth::new(cfg.client_token.clone()),
+            BearerAuth::new(tokens.clone(), Side::Client),
         ));
     // Nagle off on every accepted connection: small replies (a lease, an ack) must not wait
     // for delayed ACKs.

@@ -103,7 +103,9 @@ async fn the_web_api_follows_a_job_from_submission_to_its_files() {
             db: dir.path().join("fetalfarm.db"),
             worker_token: Some(WORKER.into()),
             client_token: Some(CLIENT.into()),
+            tokens: None,
             tls: None,
+            insecure: false,
             metrics: None,
             http: None,
             http_token: None,
@@ -114,12 +116,7 @@ async fn the_web_api_follows_a_job_from_submission_to_its_files() {
     .await
     .unwrap();
     let farm = server.farm.clone();
-    let web = router(
-        farm.clone(),
-        WebConfig {
-            client_token: Some(CLIENT.into()),
-        },
-    );
+    let web = router(farm.clone(), WebConfig::single(Some(CLIENT)).unwrap());
 
     // Access: no token, a wrong one, a wrong login; then a login's session cookie.
     let a = call(&web, "GET", "/api/jobs", &[], "").await;
@@ -226,7 +223,10 @@ async fn the_web_api_follows_a_job_from_submission_to_its_files() {
         (Some(4), Some(4))
     );
     assert!(row["seconds"].as_f64().unwrap() > 0.0);
-    assert_eq!(row["owner"], Value::Null);
+    assert_eq!(
+        row["owner"], "client",
+        "the single-token user owns what it submits"
+    );
 
     // Per guess: through both stages, the objective after each iteration never rising.
     let results = farm.store.results(&id).unwrap();

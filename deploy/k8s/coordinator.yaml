@@ -50,8 +50,14 @@ spec:
       containers:
         - name: coordinator
           image: fetalfarm:0.1.0
+          # --insecure: the kubelet's gRPC probes below cannot speak TLS, and the traffic
+          # stays on the cluster network. For TLS: mount a kubernetes.io/tls Secret, give
+          # --tls-cert/--tls-key instead of --insecure, make the probes
+          # `exec: ["/usr/local/bin/fetalfarm", "health", "--coordinator",
+          # "https://localhost:7070", "--ca", CA]`, and the workers' --coordinator https://
+          # with --ca. Tokens: `deploy/make-tokens.sh k8s | kubectl apply -f -`.
           args: ["serve", "--listen", "0.0.0.0:7070", "--db", "/data/fetalfarm.db",
-                 "--metrics", "0.0.0.0:9090", "--no-worker-grace", "300"]
+                 "--metrics", "0.0.0.0:9090", "--no-worker-grace", "300", "--insecure"]
           ports:
             - name: grpc
               containerPort: 7070

@@ -3,8 +3,10 @@
 # pulling tasks from a coordinator until the allocation ends. Never one Slurm job per model
 # run: a worker takes thousands of tasks.
 #
-#   export FETALFARM_COORDINATOR=http://coordinator.example:7070
+#   export FETALFARM_COORDINATOR=https://coordinator.example:7070
 #   export FETALFARM_WORKER_TOKEN_FILE=$HOME/.fetalfarm/worker-token
+#   export FETALFARM_CA=$HOME/.fetalfarm/ca.pem   # a private CA of the coordinator's TLS
+#                                                 # certificate (optional)
 #   sbatch --nodes=8 deploy/slurm/fetalfarm-workers.sbatch
 #
 #SBATCH --job-name=fetalfarm-workers
@@ -23,9 +25,13 @@ if [ -z "${FETALFARM_WORKER_TOKEN:-}" ] && [ -z "${FETALFARM_WORKER_TOKEN_FILE:-
 fi
 WORKER="${FETALFARM_WORKER:-fetalfarm-worker}"
 CORES="${SLURM_CPUS_ON_NODE:-$(nproc)}"
+CA_ARGS=()
+if [ -n "${FETALFARM_CA:-}" ]; then
+    CA_ARGS=(--ca "$FETALFARM_CA")
+fi
 
 # Slurm sends SIGTERM 120 s before the time limit (--signal): the workers drain, finishing
 # their tasks or handing them back, well before the allocation is killed.
 srun --ntasks-per-node=1 --cpus-per-task="$CORES" --kill-on-bad-exit=0 \
     "$WORKER" --coordinator "$FETALFARM_COORDINATOR" --slots 1 --threads "$CORES" \
-    --drain-timeout 100   # named by host name
+    ${CA_ARGS[@]+"${CA_ARGS[@]}"} --drain-timeout 100   # named by host name

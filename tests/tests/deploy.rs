@@ -54,8 +54,20 @@ fn arg_after<'a>(args: &'a [Yaml], flag: &str) -> &'a str {
 
 #[test]
 fn kubernetes_manifests_parse_and_reference_each_other() {
-    let mut all = Vec::new();
-    for f in ["k8s/secret.yaml", "k8s/coordinator.yaml", "k8s/worker.yaml"] {
+    // The Secret is made by deploy/make-tokens.sh, with tokens the coordinator takes.
+    let made = std::process::Command::new("bash")
+        .arg(deploy().join("make-tokens.sh"))
+        .arg("k8s")
+        .output()
+        .unwrap();
+    assert!(
+        made.status.success(),
+        "{}",
+        String::from_utf8_lossy(&made.stderr)
+    );
+    let mut all =
+        yaml_rust2::YamlLoader::load_from_str(&String::from_utf8(made.stdout).unwrap()).unwrap();
+    for f in ["k8s/coordinator.yaml", "k8s/worker.yaml"] {
         all.extend(docs(f));
     }
     let objs = by_kind(&all);
@@ -66,6 +78,13 @@ fn kubernetes_manifests_parse_and_reference_each_other() {
         .keys()
         .map(s)
         .collect();
+    let token = |k: &str| s(&secret["stringData"][k]).to_string();
+    fetalfarm_coordinator::farm::auth::Tokens::single(
+        Some(&token("worker-token")),
+        Some(&token("client-token")),
+    )
+    .expect("the made tokens are accepted");
+    assert_eq!(token("worker-token").len(), 64);
     let service = objs["Service/fetalfarm-coordinator"];
     let sts = objs["StatefulSet/fetalfarm-coordinator"];
     let workers = objs["Deployment/fetalfarm-worker"];
@@ -105,6 +124,12 @@ fn kubernetes_manifests_parse_and_reference_each_other() {
     }
     let args = c["args"].as_vec().unwrap();
     assert!(arg_after(args, "--listen").ends_with(&format!(":{}", ports["grpc"])));
+    // Off loopback: TLS, or --insecure (documented in the manifest) for the kubelet's probes.
+    assert!(
+        args.iter()
+            .any(|a| matches!(a.as_str(), Some("--insecure" | "--tls-cert"))),
+        "the coordinator listens off loopback in plain text without --insecure"
+    );
     assert!(arg_after(args, "--metrics").ends_with(&format!(":{}", ports["metrics"])));
     assert_eq!(
         c["readinessProbe"]["grpc"]["port"].as_i64(),
@@ -171,6 +196,62 @@ fn compose_file_and_slurm_script_are_what_the_docs_say() {
     assert!(s(&svc["coordinator"]["volumes"][0]).starts_with("store:"));
     let wargs = svc["worker"]["command"].as_vec().unwrap();
     assert_eq!(arg_after(wargs, "--coordinator"), "http://coordinator:7070");
+    // Plain text on the private network only: --insecure, and the ports on loopback.
+    let cargs = svc["coordinator"]["command"].as_vec().unwrap();
+    assert!(cargs.iter().any(|a| a.as_str() == Some("--insecure")));
+    for p in svc["coordinator"]["ports"].as_vec().unwrap() {
+        assert!(
+            s(p).starts_with("127.0.0.1:"),
+            "port {p:?} published off loopback"
+        );
+    }
+    // The env file is made by deploy/make-tokens.sh.
+    let dir = tempfile::tempdir().unwrap();
+    let env = dir.path().join("fetalfarm.env");
+    let made = std::process::Command::new("bash")
+        .arg(deploy().join("make-tokens.sh"))
+        .arg("env")
+        .arg(&env)
+        .output()
+        .unwrap();
+    assert!(
+        made.status.success(),
+        "{}",
+        String::from_utf8_lossy(&made.stderr)
+    );
+    let text = std::fs::read_to_string(&env).unwrap();
+    let var = |k: &str| {
+        text.lines()
+            .find_map(|l| l.strip_prefix(&format!("{k}=")))
+            .unwrap_or_else(|| panic!("no {k} in {text}"))
+            .to_string()
+    };
+    fetalfarm_coordinator::farm::auth::Tokens::single(
+        Some(&var("FETALFARM_WORKER_TOKEN")),
+        Some(&var("FETALFARM_CLIENT_TOKEN")),
+    )
+    .expect("the made tokens are accepted");
+    #[cfg(unix)]
+    {
+        use std::os::unix::fs::PermissionsExt;
+        let mode = std::fs::metadata(&env).unwrap().permissions().mode();
+        assert_eq!(
+            mode & 0o077,
+            0,
+            "the env file is readable by others: {mode:o}"
+        );
+    }
+    let again = std::process::Command::new("bash")
+        .arg(deploy().join("make-tokens.sh"))
+        .arg("env")
+        .arg(&env)
+        .output()
+        .unwrap();
+    assert!(
+        !again.status.success(),
+        "an existing env file is left alone"
+    );
+    assert_eq!(std::fs::read_to_string(&env).unwrap(), text);
 
     let slurm = std::fs::read_to_string(deploy().join("slurm/fetalfarm-workers.sbatch")).unwrap();
     assert!(slurm.contains("#SBATCH --ntasks-per-node=1"));

@@ -1,4 +1,4 @@
-//! `serve`, `submit`, `watch`, `results`, `cancel`, `jobs`.
+//! `serve`, `submit`, `watch`, `results`, `cancel`, `delete`, `jobs`.
 
 use std::net::SocketAddr;
 use std::path::PathBuf;
@@ -6,7 +6,8 @@ use std::time::Duration;
 
 use fetalfarm_coordinator::client;
 use fetalfarm_coordinator::farm::FarmConfig;
-use fetalfarm_coordinator::farm::auth::token_from_env;
+use fetalfarm_coordinator::farm::auth::{Tokens, token_from_env};
+use fetalfarm_coordinator::farm::driver::DEFAULT_MAX_RUNNING_JOBS;
 use fetalfarm_coordinator::server::{ServeConfig, start};
 use fetalfarm_proto::v1 as pb;
 use fetalfarm_shared::limits;
@@ -36,6 +37,22 @@ pub struct ServeArgs {
     /// TLS private key (PEM).
     #[arg(long, value_name = "FILE.pem", requires = "tls_cert")]
     tls_key: Option<PathBuf>,
+    /// Serve off loopback without TLS (tokens and jobs cross the network in plain text):
+    /// only on a private network you trust.
+    #[arg(long)]
+    insecure: bool,
+    /// The tokens file (TOML): each token's user and role (researcher, admin, worker); see
+    /// docs/FARM.md. Without it, FETALFARM_WORKER_TOKEN and FETALFARM_CLIENT_TOKEN are the
+    /// tokens of one user.
+    #[arg(long, value_name = "FILE")]
+    tokens: Option<PathBuf>,
+    /// Jobs one user may have queued or running at once (0: no quota).
+    #[arg(long, default_value_t = DEFAULT_MAX_RUNNING_JOBS)]
+    max_running_jobs: usize,
+    /// Delete finished jobs (done, failed, cancelled) this many days after they finished
+    /// (default: keep them until deleted).
+    #[arg(long, value_name = "DAYS")]
+    retention_days: Option<f64>,
     /// Seconds a lease lasts without a heartbeat.
     #[arg(long, default_value_t = limits::LEASE_TTL.as_secs_f64())]
     lease_ttl: f64,
@@ -72,6 +89,14 @@ pub fn serve(a: ServeArgs) -> anyhow::Result<()> {
     farm.scheduler.speculation_factor = a.speculation_factor;
     anyhow::ensure!(a.piece >= 1, "--piece must be at least 1");
     farm.piece = a.piece;
+    farm.max_running_jobs = (a.max_running_jobs > 0).then_some(a.max_running_jobs);
+    if let Some(d) = a.retention_days {
+        farm.retention = Some(secs(d * 86_400.0, "retention-days")?);
+    }
+    let tokens = match &a.tokens {
+        Some(p) => Some(Tokens::from_file(p)?),
+        None => None,
+    };
     let tls = match (&a.tls_cert, &a.tls_key) {
         (Some(c), Some(k)) => Some((
             std::fs::read(c).map_err(|e| anyhow::anyhow!("{}: {e}", c.display()))?,
@@ -86,19 +111,22 @@ pub fn serve(a: ServeArgs) -> anyhow::Result<()> {
         worker_token: token_from_env("FETALFARM_WORKER_TOKEN").map_err(anyhow::Error::msg)?,
         http_token: client_token.clone(),
         client_token,
+        tokens,
         tls,
+        insecure: a.insecure,
         metrics: a.metrics,
         http: a.http,
         farm,
     };
+    let scheme = if cfg.tls.is_some() { "https" } else { "http" };
     tokio::runtime::Runtime::new()?.block_on(async move {
         let running = start(cfg, shutdown_signal()).await?;
         eprintln!("fetalfarm coordinator on {}", running.addr);
         if let Some(m) = running.metrics_addr {
-            eprintln!("metrics on http://{m}/metrics");
+            eprintln!("metrics on {scheme}://{m}/metrics");
         }
         if let Some(h) = running.http_addr {
-            eprintln!("web page on http://{h}/");
+            eprintln!("web page on {scheme}://{h}/");
         }
         running.server.await??;
         Ok(())
@@ -231,6 +259,19 @@ pub fn cancel(a: JobIdArgs) -> anyhow::Result<()> {
             .map_err(|s| anyhow::anyhow!("{}", s.message()))?
             .into_inner();
         println!("{}", client::status_line(&st));
+        Ok(())
+    })
+}
+
+pub fn delete(a: JobIdArgs) -> anyhow::Result<()> {
+    rt()?.block_on(async move {
+        let mut c = a.remote.connect().await?;
+        let r = c
+            .delete(pb::JobRef { job_id: a.job })
+            .await
+            .map_err(|s| anyhow::anyhow!("{}", s.message()))?
+            .into_inner();
+        println!("deleted {}", r.job_id);
         Ok(())
     })
 }

@@ -18,6 +18,9 @@ pub struct Args {
     /// The service to ask about (default: the server as a whole).
     #[arg(long, default_value = "")]
     service: String,
+    /// CA certificate (PEM) to trust for an https:// server.
+    #[arg(long, value_name = "FILE.pem")]
+    ca: Option<std::path::PathBuf>,
 }
 
 pub fn run(a: Args) -> anyhow::Result<()> {
@@ -25,9 +28,18 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         .enable_all()
         .build()?;
     rt.block_on(async move {
-        let ch = tonic::transport::Endpoint::from_shared(a.coordinator.clone())?
+        let mut ep = tonic::transport::Endpoint::from_shared(a.coordinator.clone())?
             .connect_timeout(Duration::from_secs(2))
-            .timeout(Duration::from_secs(2))
+            .timeout(Duration::from_secs(2));
+        if a.coordinator.starts_with("https://") {
+            let mut tls = tonic::transport::ClientTlsConfig::new().with_enabled_roots();
+            if let Some(p) = &a.ca {
+                let pem = std::fs::read(p).map_err(|e| anyhow::anyhow!("{}: {e}", p.display()))?;
+                tls = tls.ca_certificate(tonic::transport::Certificate::from_pem(pem));
+            }
+            ep = ep.tls_config(tls)?;
+        }
+        let ch = ep
             .connect()
             .await
             .map_err(|e| anyhow::anyhow!("{}: {e}", a.coordinator))?;

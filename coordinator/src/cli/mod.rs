@@ -32,6 +32,9 @@ pub enum Command {
     Results(farm::ResultsArgs),
     /// Cancels a job.
     Cancel(farm::JobIdArgs),
+    /// Deletes a job that is not queued or running (cancel it first), with everything the
+    /// coordinator stored for it.
+    Delete(farm::JobIdArgs),
     /// Lists the coordinator's jobs.
     Jobs(farm::JobsArgs),
     /// Checks a coordinator's or worker's gRPC health (exit status 0 when serving).
@@ -53,6 +56,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Watch(a) => farm::watch(a),
         Command::Results(a) => farm::results(a),
         Command::Cancel(a) => farm::cancel(a),
+        Command::Delete(a) => farm::delete(a),
         Command::Jobs(a) => farm::jobs(a),
         Command::Health(a) => health::run(a),
         Command::Simulate(a) => simulate::run(a),

@@ -128,10 +128,13 @@ pub struct Args {
     #[arg(long)]
     threads: Option<usize>,
     /// Serve the web page of the job here while it runs (loopback: open; elsewhere: asks for
-    /// FETALFARM_CLIENT_TOKEN). Afterwards, `fetalfarm serve --db DIR/fetalfarm.db --http
-    /// ADDR` shows it again.
+    /// FETALFARM_CLIENT_TOKEN, and --insecure since it is plain text). Afterwards,
+    /// `fetalfarm serve --db DIR/fetalfarm.db --http ADDR` shows it again.
     #[arg(long, value_name = "ADDR")]
     http: Option<std::net::SocketAddr>,
+    /// With --http off loopback: serve the page in plain text, on a network you trust.
+    #[arg(long, requires = "http")]
+    insecure: bool,
     /// Output directory (created if need be). Its `fetalfarm.db` keeps the job: run the same
     /// command again after a crash and it resumes where it stopped.
     #[arg(long, value_name = "DIR")]
@@ -194,7 +197,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         .enable_all()
         .build()?;
     rt.block_on(async move {
-        let token = random_token();
+        let (token, client_token) = (random_token(), random_token());
         let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
         let mut farm_cfg = FarmConfig::default();
         farm_cfg.scheduler.heartbeat_interval = Duration::from_millis(500);
@@ -203,8 +206,10 @@ pub fn run(a: Args) -> anyhow::Result<()> {
                 listen: "127.0.0.1:0".parse().expect("an address"),
                 db,
                 worker_token: Some(token.clone()),
-                client_token: Some(token.clone()),
+                client_token: Some(client_token.clone()),
+                tokens: None,
                 tls: None,
+                insecure: a.insecure,
                 metrics: None,
                 http: a.http,
                 http_token,
@@ -233,7 +238,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
                 let _ = rx.wait_for(|v| *v).await;
             }
         }));
-        let mut c = client::connect(&url, Some(&token), None).await?;
+        let mut c = client::connect(&url, Some(&client_token), None).await?;
         let id = match resume {
             Some(id) => id,
             None => {

@@ -38,7 +38,18 @@ pub struct FarmConfig {
     pub restart_delay: Duration,
     /// Longest wait between two tries of a failed store write.
     pub store_retry_max: Duration,
+    /// Jobs one user may have queued or running at once (`None`: no quota).
+    pub max_running_jobs: Option<usize>,
+    /// Finished jobs (done, failed, cancelled) are deleted this long after they finished
+    /// (`None`: kept until deleted by hand).
+    pub retention: Option<Duration>,
 }
+
+/// Jobs one user may have queued or running at once, unless set.
+pub const DEFAULT_MAX_RUNNING_JOBS: usize = 10;
+
+/// How often the retention sweep runs.
+const RETENTION_SWEEP: Duration = Duration::from_secs(3600);
 
 impl Default for FarmConfig {
     fn default() -> Self {
@@ -51,6 +62,8 @@ impl Default for FarmConfig {
             max_restarts: limits::DRIVER_RESTARTS,
             restart_delay: limits::RESTART_DELAY,
             store_retry_max: limits::STORE_RETRY_MAX,
+            max_running_jobs: Some(DEFAULT_MAX_RUNNING_JOBS),
+            retention: None,
         }
     }
 }
@@ -94,6 +107,17 @@ pub struct Farm {
     pub store_write_failures: std::sync::atomic::AtomicU64,
 }
 
+/// Why a job was not deleted.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum DeleteError {
+    #[error("no such job")]
+    NotFound,
+    #[error("the job is {0}: cancel it first")]
+    Running(&'static str),
+    #[error("store: {0}")]
+    Store(String),
+}
+
 /// Content hash of a blob.
 pub fn blob_hash(data: &[u8]) -> String {
     hex::encode(Sha256::digest(data))
@@ -129,6 +153,26 @@ impl Farm {
                 f.scheduler.tick();
             }
         });
+        if let Some(keep) = config.retention {
+            let f = farm.clone();
+            tokio::spawn(async move {
+                let mut tick = tokio::time::interval(RETENTION_SWEEP.min(keep));
+                loop {
+                    tick.tick().await;
+                    let g = f.clone();
+                    match tokio::task::spawn_blocking(move || g.delete_finished_before(keep)).await
+                    {
+                        Ok(Ok(ids)) if !ids.is_empty() => tracing::info!(
+                            deleted = ids.len(),
+                            "retention: deleted jobs finished more than {keep:?} ago"
+                        ),
+                        Ok(Ok(_)) => {}
+                        Ok(Err(e)) => tracing::warn!("retention: {e}"),
+                        Err(e) => tracing::error!("retention: {e}"),
+                    }
+                }
+            });
+        }
         match farm.store.unfinished() {
             Ok(jobs) => {
                 for j in jobs {
@@ -164,10 +208,21 @@ impl Farm {
         }
     }
 
-    /// Checks and stores a job, starts its driver, and returns its id. The job is durable
-    /// before this returns.
+    /// [`submit_as`](Self::submit_as) the single-token user.
     pub fn submit(
         self: &Arc<Self>,
+        spec_toml: &str,
+        truth: Option<&str>,
+        targets: Option<&str>,
+    ) -> Result<String, FarmError> {
+        self.submit_as(super::auth::CLIENT_USER, spec_toml, truth, targets)
+    }
+
+    /// Checks and stores a job of `owner` (within the quota of running jobs), starts its
+    /// driver, and returns its id. The job is durable before this returns.
+    pub fn submit_as(
+        self: &Arc<Self>,
+        owner: &str,
         spec_toml: &str,
         truth: Option<&str>,
         targets: Option<&str>,
@@ -196,7 +251,17 @@ impl Farm {
         }
         let job = spec.resolve_limited(&self.config.limits, truth, targets)?;
         let id = new_job_id();
-        self.store.insert_job(&id, spec_toml, &job)?;
+        let quota = self.config.max_running_jobs;
+        if let Err(running) = self
+            .store
+            .insert_job_for(&id, owner, spec_toml, &job, quota)?
+        {
+            return Err(FarmError::Quota {
+                user: owner.to_string(),
+                running,
+                cap: quota.unwrap_or(0),
+            });
+        }
         self.clone().spawn_driver(id.clone(), Arc::new(job));
         Ok(id)
     }
@@ -213,6 +278,42 @@ impl Farm {
             .set_state(id, JobState::Cancelled, "cancelled by the user")?;
         self.scheduler.cancel_job(id);
         Ok(())
+    }
+
+    /// Deletes a job and everything stored for it. A queued or running job is refused: it
+    /// must be cancelled first.
+    pub fn delete(&self, id: &str) -> Result<(), DeleteError> {
+        let row = self
+            .store
+            .job(id)
+            .map_err(|e| DeleteError::Store(e.to_string()))?
+            .ok_or(DeleteError::NotFound)?;
+        if !row.state.is_idle() {
+            return Err(DeleteError::Running(row.state.as_str()));
+        }
+        self.scheduler.cancel_job(id);
+        self.store
+            .delete_job(id)
+            .map_err(|e| DeleteError::Store(e.to_string()))?;
+        tracing::info!(job = %id, "deleted");
+        Ok(())
+    }
+
+    /// Deletes the jobs that finished (done, failed or cancelled) more than `age` ago;
+    /// returns their ids.
+    pub fn delete_finished_before(&self, age: Duration) -> Result<Vec<String>, String> {
+        let now = std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map_err(|e| e.to_string())?;
+        let cutoff = now.saturating_sub(age).as_secs_f64();
+        let ids = self
+            .store
+            .finished_before(cutoff)
+            .map_err(|e| e.to_string())?;
+        for id in &ids {
+            self.store.delete_job(id).map_err(|e| e.to_string())?;
+        }
+        Ok(ids)
     }
 
     /// Seconds the job has run, this process included.
@@ -426,7 +527,8 @@ impl Farm {
         let hash = blob_hash(&context);
         self.write("objective", {
             let (hash, context) = (hash.clone(), context.clone());
-            move |s| s.put_blob(&hash, &context)
+            let id = id.to_string();
+            move |s| s.put_job_blob(&id, &hash, &context)
         })
         .await;
         let started = {
@@ -839,6 +941,14 @@ pub enum FarmError {
     Job(#[from] JobError),
     #[error("no job {0}")]
     NoSuchJob(String),
+    #[error(
+        "quota `max_running_jobs`: user `{user}` has {running} jobs queued or running, at most {cap} are allowed; wait for one to end or cancel one"
+    )]
+    Quota {
+        user: String,
+        running: usize,
+        cap: usize,
+    },
     #[error(transparent)]
     Store(#[from] StoreError),
 }

@@ -12,7 +12,8 @@ use tokio_stream::Stream;
 use tonic::{Request, Response, Status};
 
 use super::Farm;
-use super::driver::FarmError;
+use super::auth::Principal;
+use super::driver::{DeleteError, FarmError};
 use super::scheduler::{FailureKind, TaskKind, TaskOutput, TaskSpec};
 use super::store::{JobRow, JobState, StoreError};
 
@@ -41,6 +42,7 @@ impl From<FarmError> for Status {
                 Status::invalid_argument(msg)
             }
             FarmError::NoSuchJob(_) => Status::not_found(msg),
+            FarmError::Quota { .. } => Status::resource_exhausted(msg),
             FarmError::Store(e) => e.into(),
         }
     }
@@ -297,12 +299,32 @@ pub fn status_of(farm: &Farm, row: &JobRow) -> Result<pb::JobStatus, StoreError>
         error: row.error.clone(),
         evaluations,
         seconds: farm.seconds(row),
+        owner: row.owner.clone(),
     })
 }
 
-async fn job_row_async(farm: &Arc<Farm>, id: &str) -> Result<JobRow, Status> {
-    let (farm, id) = (farm.clone(), id.to_string());
-    blocking(move || job_row(&farm, &id)).await
+/// The caller, as the client interceptor found it.
+fn principal<T>(req: &Request<T>) -> Result<Principal, Status> {
+    req.extensions()
+        .get::<Principal>()
+        .cloned()
+        .ok_or_else(|| Status::unauthenticated("no client identity"))
+}
+
+async fn job_row_async(farm: &Arc<Farm>, who: &Principal, id: &str) -> Result<JobRow, Status> {
+    let (farm, id, who) = (farm.clone(), id.to_string(), who.clone());
+    blocking(move || visible_row(&farm, &who, &id)).await
+}
+
+/// The job `id` if `who` may see it; someone else's job is "not found", as a job that does
+/// not exist.
+fn visible_row(farm: &Farm, who: &Principal, id: &str) -> Result<JobRow, Status> {
+    let row = job_row(farm, id)?;
+    if who.may_see(&row.owner) {
+        Ok(row)
+    } else {
+        Err(Status::not_found(format!("no job {id}")))
+    }
 }
 
 async fn status_async(farm: &Arc<Farm>, row: JobRow) -> Result<pb::JobStatus, Status> {
@@ -327,17 +349,19 @@ impl ClientService for Clients {
         &self,
         req: Request<pb::SubmitRequest>,
     ) -> Result<Response<pb::SubmitResponse>, Status> {
+        let who = principal(&req)?;
         let r = req.into_inner();
         let nonempty = |s: &str| (!s.is_empty()).then_some(s.to_string());
         let (truth, targets) = (nonempty(&r.truth_toml), nonempty(&r.targets_csv));
         let farm = self.farm.clone();
+        let user = who.user.clone();
         // Resolving runs the synthetic patient and reads the targets: off the async threads.
         let id = tokio::task::spawn_blocking(move || {
-            farm.submit(&r.spec_toml, truth.as_deref(), targets.as_deref())
+            farm.submit_as(&user, &r.spec_toml, truth.as_deref(), targets.as_deref())
         })
         .await
         .map_err(internal)??;
-        tracing::info!(job = %id, "job accepted");
+        tracing::info!(job = %id, user = %who.user, "job accepted");
         Ok(Response::new(pb::SubmitResponse { job_id: id }))
     }
 
@@ -347,10 +371,11 @@ impl ClientService for Clients {
         &self,
         req: Request<pb::WatchRequest>,
     ) -> Result<Response<Self::WatchStream>, Status> {
+        let who = principal(&req)?;
         let id = req.into_inner().job_id;
         let farm = self.farm.clone();
         let mut rx = farm.events.subscribe();
-        let row = job_row_async(&farm, &id).await?;
+        let row = job_row_async(&farm, &who, &id).await?;
         let done_already = row.state.is_idle();
         let first = status_async(&farm, row).await?;
         let stream = async_stream(move |tx| async move {
@@ -373,7 +398,7 @@ impl ClientService for Clients {
                     Ok(Err(_)) => return,
                     Err(_) => None, // a periodic status
                 };
-                let Ok(row) = job_row_async(&farm, &id).await else {
+                let Ok(row) = job_row_async(&farm, &who, &id).await else {
                     return;
                 };
                 let idle = row.state.is_idle();
@@ -406,7 +431,8 @@ impl ClientService for Clients {
     }
 
     async fn status(&self, req: Request<pb::JobRef>) -> Result<Response<pb::JobStatus>, Status> {
-        let row = job_row_async(&self.farm, &req.into_inner().job_id).await?;
+        let who = principal(&req)?;
+        let row = job_row_async(&self.farm, &who, &req.into_inner().job_id).await?;
         Ok(Response::new(status_async(&self.farm, row).await?))
     }
 
@@ -414,7 +440,8 @@ impl ClientService for Clients {
         &self,
         req: Request<pb::JobRef>,
     ) -> Result<Response<pb::ResultsResponse>, Status> {
-        let row = job_row_async(&self.farm, &req.into_inner().job_id).await?;
+        let who = principal(&req)?;
+        let row = job_row_async(&self.farm, &who, &req.into_inner().job_id).await?;
         let farm = self.farm.clone();
         let study = tokio::task::spawn_blocking(move || farm.study(&row))
             .await
@@ -425,11 +452,13 @@ impl ClientService for Clients {
     }
 
     async fn cancel(&self, req: Request<pb::JobRef>) -> Result<Response<pb::JobStatus>, Status> {
+        let who = principal(&req)?;
         let id = req.into_inner().job_id;
         let farm = self.farm.clone();
         let status = blocking(move || {
-            job_row(&farm, &id)?;
+            visible_row(&farm, &who, &id)?;
             farm.cancel(&id)?;
+            tracing::info!(job = %id, user = %who.user, "cancelled");
             let row = job_row(&farm, &id)?;
             Ok(status_of(&farm, &row)?)
         })
@@ -439,18 +468,40 @@ impl ClientService for Clients {
 
     async fn list(
         &self,
-        _req: Request<pb::ListRequest>,
+        req: Request<pb::ListRequest>,
     ) -> Result<Response<pb::ListResponse>, Status> {
+        let who = principal(&req)?;
         let farm = self.farm.clone();
         let jobs = blocking(move || {
             let rows = farm.store.jobs()?;
             Ok(rows
                 .iter()
+                .filter(|r| who.may_see(&r.owner))
                 .map(|r| status_of(&farm, r))
                 .collect::<Result<_, _>>()?)
         })
         .await?;
         Ok(Response::new(pb::ListResponse { jobs }))
+    }
+
+    async fn delete(
+        &self,
+        req: Request<pb::JobRef>,
+    ) -> Result<Response<pb::DeleteResponse>, Status> {
+        let who = principal(&req)?;
+        let id = req.into_inner().job_id;
+        let farm = self.farm.clone();
+        blocking(move || {
+            visible_row(&farm, &who, &id)?;
+            farm.delete(&id).map_err(|e| match e {
+                DeleteError::NotFound => Status::not_found(format!("no job {id}")),
+                DeleteError::Running(_) => Status::failed_precondition(format!("job {id}: {e}")),
+                DeleteError::Store(_) => Status::internal(e.to_string()),
+            })?;
+            tracing::info!(job = %id, user = %who.user, "deleted");
+            Ok(Response::new(pb::DeleteResponse { job_id: id }))
+        })
+        .await
     }
 }
 

@@ -7,6 +7,12 @@
 //! from this state, so a restarted coordinator re-creates exactly the work still missing.
 //! Every write is committed before the RPC that caused it is answered.
 //!
+//! Each job has an owner (the user who submitted it; jobs stored before owners existed
+//! belong to [`CLIENT_USER`], the single-token user). Deleting a job removes its rows from
+//! every table, and the blobs no other job uses, in one transaction; the writes of a job's
+//! driver are made only while its job row exists, so a driver still winding down after a
+//! cancel cannot leave rows behind a deleted job.
+//!
 //! Jobs, PSI states and results are CBOR (`fetalfarm_shared::codec`), which keeps NaN and
 //! ±∞; rows written as JSON by earlier versions are still read. A row that cannot be read is
 //! an error, never taken for a missing one.
@@ -22,6 +28,8 @@ use fetalfarm_shared::job::{Job, Method};
 use fetalfarm_shared::methods::driver::GuessDriver;
 use fetalfarm_shared::methods::psi::Psi;
 use fetalfarm_shared::methods::study::RunResult;
+
+use super::auth::CLIENT_USER;
 
 /// State of a job.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -130,6 +138,7 @@ struct RawJob {
     created: f64,
     finished: Option<f64>,
     seconds: f64,
+    owner: String,
 }
 
 /// A job row.
@@ -137,6 +146,8 @@ struct RawJob {
 pub struct JobRow {
     pub id: String,
     pub name: String,
+    /// The user who submitted it.
+    pub owner: String,
     pub job: Job,
     pub state: JobState,
     pub error: String,
@@ -193,7 +204,7 @@ impl Store {
                  id TEXT PRIMARY KEY, seq INTEGER NOT NULL, name TEXT NOT NULL,
                  spec TEXT NOT NULL, job TEXT NOT NULL, state TEXT NOT NULL,
                  error TEXT NOT NULL DEFAULT '', created REAL NOT NULL, finished REAL,
-                 seconds REAL NOT NULL DEFAULT 0);
+                 seconds REAL NOT NULL DEFAULT 0, owner TEXT NOT NULL DEFAULT 'client');
              CREATE TABLE IF NOT EXISTS psi (
                  job TEXT NOT NULL, guess INTEGER NOT NULL, state TEXT NOT NULL,
                  PRIMARY KEY (job, guess));
@@ -209,25 +220,177 @@ impl Store {
                  result TEXT NOT NULL, PRIMARY KEY (job, guess, method));
              CREATE TABLE IF NOT EXISTS blobs (hash TEXT PRIMARY KEY, data BLOB NOT NULL);",
         )?;
+        Self::migrate(&conn)?;
         Ok(Self {
             conn: Mutex::new(conn),
         })
+    }
+
+    /// Brings a store written by an earlier version up to date, in one transaction: jobs get
+    /// an owner (`client`, the single-token user), and the blobs each job uses are recorded.
+    fn migrate(conn: &Connection) -> Res<()> {
+        let tx = conn.unchecked_transaction()?;
+        let has_owner = tx
+            .prepare("SELECT 1 FROM pragma_table_info('jobs') WHERE name = 'owner'")?
+            .exists([])?;
+        if !has_owner {
+            tx.execute_batch(&format!(
+                "ALTER TABLE jobs ADD COLUMN owner TEXT NOT NULL DEFAULT '{CLIENT_USER}'"
+            ))?;
+        }
+        let has_refs = tx
+            .prepare("SELECT 1 FROM sqlite_master WHERE type = 'table' AND name = 'job_blobs'")?
+            .exists([])?;
+        if !has_refs {
+            tx.execute_batch(
+                "CREATE TABLE job_blobs (job TEXT NOT NULL, hash TEXT NOT NULL,
+                     PRIMARY KEY (job, hash));
+                 CREATE INDEX job_blobs_hash ON job_blobs (hash);
+                 CREATE INDEX IF NOT EXISTS jobs_owner ON jobs (owner, state);",
+            )?;
+            // The objective blob of every job stored so far (its hash follows from the job).
+            let jobs: Vec<(String, Job)> = {
+                let mut st = tx.prepare("SELECT id, job FROM jobs")?;
+                let rows =
+                    st.query_map([], |r| Ok((r.get::<_, String>(0)?, r.get::<_, Value>(1)?)))?;
+                rows.filter_map(Result::ok)
+                    .filter_map(|(id, v)| {
+                        let what = format!("job {id}");
+                        decode::<Job>(v, &what).ok().map(|j| (id, j))
+                    })
+                    .collect()
+            };
+            for (id, job) in jobs {
+                let hash = super::driver::blob_hash(&fetalfarm_shared::farm_context(&job));
+                tx.execute(
+                    "INSERT OR IGNORE INTO job_blobs (job, hash) VALUES (?1, ?2)",
+                    params![id, hash],
+                )?;
+            }
+        }
+        Ok(tx.commit()?)
     }
 
     fn conn(&self) -> std::sync::MutexGuard<'_, Connection> {
         self.conn.lock().expect("no panics while the store is held")
     }
 
+    /// Stores a job of the single-token user ([`CLIENT_USER`]), with no quota.
     pub fn insert_job(&self, id: &str, spec: &str, job: &Job) -> Res<()> {
+        self.insert_job_for(id, CLIENT_USER, spec, job, None)?
+            .expect("no quota");
+        Ok(())
+    }
+
+    /// Stores a job of `owner`, unless `owner` already has `quota` jobs queued or running:
+    /// then `Ok(Err(n))` with their number. The count and the insert are one transaction.
+    pub fn insert_job_for(
+        &self,
+        id: &str,
+        owner: &str,
+        spec: &str,
+        job: &Job,
+        quota: Option<usize>,
+    ) -> Res<Result<(), usize>> {
         let c = self.conn();
-        let seq: i64 = c.query_row("SELECT COALESCE(MAX(seq), 0) + 1 FROM jobs", [], |r| {
+        let tx = c.unchecked_transaction()?;
+        if let Some(q) = quota {
+            let n: usize = tx.query_row(
+                "SELECT COUNT(*) FROM jobs WHERE owner = ?1 AND state IN ('queued', 'running')",
+                [owner],
+                |r| r.get(0),
+            )?;
+            if n >= q {
+                return Ok(Err(n));
+            }
+        }
+        let seq: i64 = tx.query_row("SELECT COALESCE(MAX(seq), 0) + 1 FROM jobs", [], |r| {
             r.get(0)
         })?;
-        c.execute(
-            "INSERT INTO jobs (id, seq, name, spec, job, state, created) VALUES (?1, ?2, ?3, ?4, ?5, 'queued', ?6)",
-            params![id, seq, job.name, spec, codec::to_bytes(job), now()],
+        tx.execute(
+            "INSERT INTO jobs (id, seq, name, spec, job, state, created, owner) VALUES (?1, ?2, ?3, ?4, ?5, 'queued', ?6, ?7)",
+            params![id, seq, job.name, spec, codec::to_bytes(job), now(), owner],
         )?;
-        Ok(())
+        tx.commit()?;
+        Ok(Ok(()))
+    }
+
+    /// Deletes a job: its rows in every table and the blobs no other job uses, in one
+    /// transaction (a crash leaves all of it or none). Returns whether the job existed.
+    pub fn delete_job(&self, id: &str) -> Res<bool> {
+        let c = self.conn();
+        let tx = c.unchecked_transaction()?;
+        tx.execute(
+            "DELETE FROM blobs WHERE hash IN (SELECT hash FROM job_blobs WHERE job = ?1)
+                 AND hash NOT IN (SELECT hash FROM job_blobs WHERE job <> ?1)",
+            [id],
+        )?;
+        for table in ["job_blobs", "results", "pieces", "drivers", "psi"] {
+            tx.execute(&format!("DELETE FROM {table} WHERE job = ?1"), [id])?;
+        }
+        let n = tx.execute("DELETE FROM jobs WHERE id = ?1", [id])?;
+        tx.commit()?;
+        Ok(n == 1)
+    }
+
+    /// The jobs in a final state (done, failed, cancelled) that finished before `cutoff`
+    /// (Unix time, s), oldest first.
+    pub fn finished_before(&self, cutoff: f64) -> Res<Vec<String>> {
+        let c = self.conn();
+        let mut st = c.prepare(
+            "SELECT id FROM jobs WHERE state IN ('done', 'failed', 'cancelled')
+                 AND finished IS NOT NULL AND finished < ?1 ORDER BY finished",
+        )?;
+        Ok(st
+            .query_map([cutoff], |r| r.get(0))?
+            .collect::<rusqlite::Result<_>>()?)
+    }
+
+    /// Rows per table that belong to job `id` (blobs: those it uses), for checks.
+    pub fn rows_of(&self, id: &str) -> Res<Vec<(&'static str, u64)>> {
+        let c = self.conn();
+        let mut out = Vec::new();
+        for (table, col) in [
+            ("jobs", "id"),
+            ("psi", "job"),
+            ("drivers", "job"),
+            ("pieces", "job"),
+            ("results", "job"),
+            ("job_blobs", "job"),
+        ] {
+            let n: u64 = c.query_row(
+                &format!("SELECT COUNT(*) FROM {table} WHERE {col} = ?1"),
+                [id],
+                |r| r.get(0),
+            )?;
+            out.push((table, n));
+        }
+        let n: u64 = c.query_row(
+            "SELECT COUNT(*) FROM blobs WHERE hash IN (SELECT hash FROM job_blobs WHERE job = ?1)",
+            [id],
+            |r| r.get(0),
+        )?;
+        out.push(("blobs", n));
+        Ok(out)
+    }
+
+    /// Rows in each table, for checks.
+    pub fn table_rows(&self) -> Res<Vec<(&'static str, u64)>> {
+        let c = self.conn();
+        let mut out = Vec::new();
+        for table in [
+            "jobs",
+            "psi",
+            "drivers",
+            "pieces",
+            "results",
+            "job_blobs",
+            "blobs",
+        ] {
+            let n: u64 = c.query_row(&format!("SELECT COUNT(*) FROM {table}"), [], |r| r.get(0))?;
+            out.push((table, n));
+        }
+        Ok(out)
     }
 
     pub fn set_state(&self, id: &str, state: JobState, error: &str) -> Res<()> {
@@ -268,6 +431,7 @@ impl Store {
             created: r.get(5)?,
             finished: r.get(6)?,
             seconds: r.get(7)?,
+            owner: r.get(8)?,
         })
     }
 
@@ -284,10 +448,11 @@ impl Store {
             created: raw.created,
             finished: raw.finished,
             seconds: raw.seconds,
+            owner: raw.owner,
         })
     }
 
-    const COLS: &'static str = "id, name, job, state, error, created, finished, seconds";
+    const COLS: &'static str = "id, name, job, state, error, created, finished, seconds, owner";
 
     pub fn job(&self, id: &str) -> Res<Option<JobRow>> {
         self.conn()
@@ -369,8 +534,10 @@ impl Store {
     pub fn save_psi(&self, job: &str, guess: u32, psi: &Psi) -> Res<()> {
         let c = self.conn();
         let tx = c.unchecked_transaction()?;
-        tx.prepare_cached("INSERT OR REPLACE INTO psi (job, guess, state) VALUES (?1, ?2, ?3)")?
-            .execute(params![job, guess, codec::to_bytes(psi)])?;
+        tx.prepare_cached(
+            "INSERT OR REPLACE INTO psi (job, guess, state) SELECT ?1, ?2, ?3 WHERE EXISTS (SELECT 1 FROM jobs WHERE id = ?1)",
+        )?
+        .execute(params![job, guess, codec::to_bytes(psi)])?;
         // The block just told is no longer needed piece by piece.
         tx.prepare_cached("DELETE FROM pieces WHERE job = ?1 AND guess = ?2")?
             .execute(params![job, guess])?;
@@ -396,7 +563,7 @@ impl Store {
         let c = self.conn();
         let tx = c.unchecked_transaction()?;
         tx.execute(
-            "INSERT OR REPLACE INTO drivers (job, guess, state) VALUES (?1, ?2, ?3)",
+            "INSERT OR REPLACE INTO drivers (job, guess, state) SELECT ?1, ?2, ?3 WHERE EXISTS (SELECT 1 FROM jobs WHERE id = ?1)",
             params![job, guess, codec::to_bytes(driver)],
         )?;
         tx.execute(
@@ -424,7 +591,7 @@ impl Store {
         let tx = c.unchecked_transaction()?;
         {
             let mut st = tx.prepare_cached(
-                "INSERT OR REPLACE INTO pieces (job, guess, iteration, piece, vals) VALUES (?1, ?2, ?3, ?4, ?5)",
+                "INSERT OR REPLACE INTO pieces (job, guess, iteration, piece, vals) SELECT ?1, ?2, ?3, ?4, ?5 WHERE EXISTS (SELECT 1 FROM jobs WHERE id = ?1)",
             )?;
             for p in pieces {
                 st.execute(params![p.job, p.guess, p.iteration, p.piece, p.vals])?;
@@ -476,7 +643,7 @@ impl Store {
 
     pub fn save_result(&self, job: &str, r: &RunResult) -> Res<()> {
         self.conn().execute(
-            "INSERT OR REPLACE INTO results (job, guess, method, result) VALUES (?1, ?2, ?3, ?4)",
+            "INSERT OR REPLACE INTO results (job, guess, method, result) SELECT ?1, ?2, ?3, ?4 WHERE EXISTS (SELECT 1 FROM jobs WHERE id = ?1)",
             params![job, r.guess, r.method.name(), codec::to_bytes(r)],
         )?;
         Ok(())
@@ -546,12 +713,26 @@ impl Store {
         Ok(c.execute_batch("DROP TABLE IF EXISTS ballast")?)
     }
 
-    pub fn put_blob(&self, hash: &str, data: &[u8]) -> Res<()> {
-        self.conn().execute(
-            "INSERT OR IGNORE INTO blobs (hash, data) VALUES (?1, ?2)",
-            params![hash, data],
+    /// Stores a blob that job `job` uses, recording the use (nothing while the job row is
+    /// gone).
+    pub fn put_job_blob(&self, job: &str, hash: &str, data: &[u8]) -> Res<()> {
+        let c = self.conn();
+        let tx = c.unchecked_transaction()?;
+        let n = tx.execute(
+            "INSERT OR IGNORE INTO job_blobs (job, hash) SELECT ?1, ?2 WHERE EXISTS (SELECT 1 FROM jobs WHERE id = ?1)",
+            params![job, hash],
         )?;
-        Ok(())
+        let used = n == 1
+            || tx
+                .prepare("SELECT 1 FROM job_blobs WHERE job = ?1 AND hash = ?2")?
+                .exists(params![job, hash])?;
+        if used {
+            tx.execute(
+                "INSERT OR IGNORE INTO blobs (hash, data) VALUES (?1, ?2)",
+                params![hash, data],
+            )?;
+        }
+        Ok(tx.commit()?)
     }
 
     pub fn blob(&self, hash: &str) -> Res<Option<Vec<u8>>> {
@@ -619,6 +800,183 @@ mod tests {
         );
         assert!(store.results("j1").is_err());
         assert_eq!(store.psi("j1", 0).unwrap(), None, "absent is still absent");
+    }
+
+    /// Fills every table for job `id`: a PSI row, a driver, two pieces, a result, and the
+    /// blobs `shared` and one of its own.
+    fn fill(store: &Store, id: &str, job: &Job) {
+        store.insert_job(id, "spec", job).unwrap();
+        let psi = Psi::new(job.psi, &job.starts[0], &job.bounds, job.seed, 0);
+        {
+            // The psi table is only read now (earlier versions wrote it): write it by hand.
+            let c = store.conn();
+            c.execute(
+                "INSERT INTO psi (job, guess, state) VALUES (?1, 1, ?2)",
+                params![id, codec::to_bytes(&psi)],
+            )
+            .unwrap();
+        }
+        store.save_driver(id, 0, &GuessDriver::new(job, 0)).unwrap();
+        store.save_piece(id, 1, 0, 0, &[1.0, 2.0]).unwrap();
+        store.save_piece(id, 1, 0, 1, &[3.0]).unwrap();
+        store
+            .save_result(id, &psi_result(job, 0, &psi, 0.5))
+            .unwrap();
+        store.put_job_blob(id, "shared", b"objective").unwrap();
+        store
+            .put_job_blob(id, &format!("own-{id}"), b"own")
+            .unwrap();
+    }
+
+    #[test]
+    fn deleting_a_job_removes_every_row_of_it_and_nothing_else() {
+        let dir = tempfile::tempdir().unwrap();
+        let store = Store::open(&dir.path().join("s.db")).unwrap();
+        let job = job();
+        fill(&store, "a", &job);
+        fill(&store, "b", &job);
+        let all = |id: &str| store.rows_of(id).unwrap();
+        let want: Vec<(&str, u64)> = vec![
+            ("jobs", 1),
+            ("psi", 1),
+            ("drivers", 1),
+            ("pieces", 2),
+            ("results", 1),
+            ("job_blobs", 2),
+            ("blobs", 2),
+        ];
+        assert_eq!(all("a"), want);
+        assert_eq!(all("b"), want);
+        let before = store.table_rows().unwrap();
+        assert_eq!(before.iter().find(|t| t.0 == "blobs").unwrap().1, 3);
+
+        assert!(store.delete_job("a").unwrap());
+        assert!(all("a").iter().all(|(_, n)| *n == 0), "{:?}", all("a"));
+        assert_eq!(all("b"), want, "the other job is untouched");
+        // Every table lost exactly job a's rows; the shared blob stays for b.
+        let after = store.table_rows().unwrap();
+        for ((t, n0), (_, n1)) in before.iter().zip(&after) {
+            let of_a = want.iter().find(|w| w.0 == *t).unwrap().1;
+            let lost = if *t == "blobs" { 1 } else { of_a };
+            assert_eq!(n0 - n1, lost, "table {t}");
+        }
+        assert_eq!(
+            store.blob("shared").unwrap().as_deref(),
+            Some(&b"objective"[..])
+        );
+        assert_eq!(store.blob("own-a").unwrap(), None);
+        assert!(
+            !store.delete_job("a").unwrap(),
+            "deleting twice finds nothing"
+        );
+
+        // A driver still winding down writes nothing behind a deleted job.
+        let psi = Psi::new(job.psi, &job.starts[0], &job.bounds, job.seed, 0);
+        store.save_piece("a", 1, 0, 0, &[1.0]).unwrap();
+        store
+            .save_driver("a", 0, &GuessDriver::new(&job, 0))
+            .unwrap();
+        store.save_psi("a", 1, &psi).unwrap();
+        store
+            .save_result("a", &psi_result(&job, 0, &psi, 0.5))
+            .unwrap();
+        store.put_job_blob("a", "own-a", b"own").unwrap();
+        store.set_state("a", JobState::Done, "").unwrap();
+        assert!(all("a").iter().all(|(_, n)| *n == 0), "{:?}", all("a"));
+        assert_eq!(store.blob("own-a").unwrap(), None);
+
+        assert!(store.delete_job("b").unwrap());
+        assert!(store.table_rows().unwrap().iter().all(|(_, n)| *n == 0));
+    }
+
+    #[test]
+    fn retention_finds_only_jobs_that_finished_before_the_cutoff() {
+        let dir = tempfile::tempdir().unwrap();
+        let store = Store::open(&dir.path().join("s.db")).unwrap();
+        let job = job();
+        let day = 86_400.0;
+        let t = now();
+        // (id, state, finished days ago)
+        let jobs = [
+            ("old-done", JobState::Done, Some(10.0)),
+            ("old-failed", JobState::Failed, Some(8.0)),
+            ("old-cancelled", JobState::Cancelled, Some(30.0)),
+            ("new-done", JobState::Done, Some(1.0)),
+            ("old-running", JobState::Running, None),
+            ("old-parked", JobState::Parked, None),
+        ];
+        for (id, state, ago) in jobs {
+            store.insert_job(id, "", &job).unwrap();
+            store.set_state(id, state, "").unwrap();
+            let c = store.conn();
+            c.execute(
+                "UPDATE jobs SET created = ?2, finished = ?3 WHERE id = ?1",
+                params![id, t - 40.0 * day, ago.map(|a: f64| t - a * day)],
+            )
+            .unwrap();
+        }
+        assert_eq!(
+            store.finished_before(t - 7.0 * day).unwrap(),
+            ["old-cancelled", "old-done", "old-failed"]
+        );
+        assert_eq!(
+            store.finished_before(t - 60.0 * day).unwrap(),
+            Vec::<String>::new()
+        );
+    }
+
+    #[test]
+    fn a_store_of_an_earlier_version_gets_owners_and_blob_uses() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("old.db");
+        let job = job();
+        let hash = super::super::driver::blob_hash(&fetalfarm_shared::farm_context(&job));
+        {
+            // The schema before owners and blob uses.
+            let c = Connection::open(&path).unwrap();
+            c.execute_batch(
+                "CREATE TABLE jobs (
+                     id TEXT PRIMARY KEY, seq INTEGER NOT NULL, name TEXT NOT NULL,
+                     spec TEXT NOT NULL, job TEXT NOT NULL, state TEXT NOT NULL,
+                     error TEXT NOT NULL DEFAULT '', created REAL NOT NULL, finished REAL,
+                     seconds REAL NOT NULL DEFAULT 0);
+                 CREATE TABLE blobs (hash TEXT PRIMARY KEY, data BLOB NOT NULL);",
+            )
+            .unwrap();
+            c.execute(
+                "INSERT INTO jobs (id, seq, name, spec, job, state, created) VALUES ('old', 1, 'n', '', ?1, 'done', 0)",
+                [codec::to_bytes(&job)],
+            )
+            .unwrap();
+            c.execute("INSERT INTO blobs (hash, data) VALUES (?1, x'00')", [&hash])
+                .unwrap();
+        }
+        let store = Store::open(&path).unwrap();
+        assert_eq!(store.job("old").unwrap().unwrap().owner, CLIENT_USER);
+        assert_eq!(store.rows_of("old").unwrap().last(), Some(&("blobs", 1)));
+        assert!(store.delete_job("old").unwrap());
+        assert_eq!(store.blob(&hash).unwrap(), None);
+        // Opening again changes nothing.
+        drop(store);
+        let store = Store::open(&path).unwrap();
+        assert!(store.jobs().unwrap().is_empty());
+    }
+
+    #[test]
+    fn the_quota_counts_an_owners_queued_and_running_jobs() {
+        let dir = tempfile::tempdir().unwrap();
+        let store = Store::open(&dir.path().join("s.db")).unwrap();
+        let job = job();
+        let ins =
+            |id: &str, owner: &str| store.insert_job_for(id, owner, "", &job, Some(2)).unwrap();
+        assert_eq!(ins("a1", "alice"), Ok(()));
+        assert_eq!(ins("a2", "alice"), Ok(()));
+        assert_eq!(ins("a3", "alice"), Err(2));
+        assert_eq!(ins("b1", "bob"), Ok(()), "another user's jobs do not count");
+        store.set_state("a1", JobState::Done, "").unwrap();
+        assert_eq!(ins("a3", "alice"), Ok(()), "a finished job frees its place");
+        assert_eq!(store.job("a3").unwrap().unwrap().owner, "alice");
+        assert_eq!(store.job("a4").unwrap().map(|r| r.id), None);
     }
 
     #[test]

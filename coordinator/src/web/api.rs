@@ -17,6 +17,7 @@ use fetalfarm_shared::{NUM_PARAMS, PARAM_NAMES, ParameterSet, Simulator, TRACING
 use super::App;
 use crate::farm::Farm;
 use crate::farm::auth::Principal;
+use crate::farm::driver::DeleteError;
 use crate::farm::scheduler::WorkerView;
 use crate::farm::service::status_of;
 use crate::farm::store::{JobRow, JobState};
@@ -59,8 +60,8 @@ pub struct JobSummary {
     pub name: String,
     pub state: &'static str,
     pub error: String,
-    /// Who submitted it, as the store has it (`null`: stored without an owner).
-    pub owner: Option<String>,
+    /// Who submitted it.
+    pub owner: String,
     pub method: &'static str,
     pub case: String,
     pub guesses: usize,
@@ -76,11 +77,6 @@ pub struct JobSummary {
     pub finished: Option<f64>,
 }
 
-/// The owner of a stored job. The store keeps none yet: every job is the one client's.
-fn owner_of(_row: &JobRow) -> Option<String> {
-    None
-}
-
 fn summary(farm: &Farm, row: &JobRow) -> ApiResult<JobSummary> {
     let st = status_of(farm, row).map_err(ApiError::internal)?;
     Ok(JobSummary {
@@ -88,7 +84,7 @@ fn summary(farm: &Farm, row: &JobRow) -> ApiResult<JobSummary> {
         name: row.name.clone(),
         state: row.state.as_str(),
         error: row.error.clone(),
-        owner: owner_of(row),
+        owner: row.owner.clone(),
         method: row.job.method.name(),
         case: row.job.observed_label.clone(),
         guesses: row.job.starts.len(),
@@ -110,7 +106,7 @@ fn visible_job(farm: &Farm, who: &Principal, id: &str) -> ApiResult<JobRow> {
         ));
     }
     match farm.store.job(id).map_err(ApiError::internal)? {
-        Some(row) if who.may_see(owner_of(&row).as_deref()) => Ok(row),
+        Some(row) if who.may_see(&row.owner) => Ok(row),
         _ => Err(ApiError::new(StatusCode::NOT_FOUND, format!("no job {id}"))),
     }
 }
@@ -138,7 +134,7 @@ pub async fn jobs(State(app): State<App>, headers: HeaderMap) -> ApiResult<Json<
         Ok(Json(JobList {
             jobs: rows
                 .iter()
-                .filter(|r| who.may_see(owner_of(r).as_deref()))
+                .filter(|r| who.may_see(&r.owner))
                 .map(|r| summary(&farm, r))
                 .collect::<ApiResult<_>>()?,
         }))
@@ -455,6 +451,36 @@ pub async fn cancel(
     .await
 }
 
+#[derive(Serialize)]
+pub struct Deleted {
+    deleted: String,
+}
+
+/// `POST /api/jobs/{id}/delete`: deletes a job that is not queued or running, with
+/// everything stored for it.
+pub async fn delete(
+    State(app): State<App>,
+    Path(id): Path<String>,
+    headers: HeaderMap,
+) -> ApiResult<Json<Deleted>> {
+    let who = app.sessions.who_for_change(&headers)?;
+    let a = app.clone();
+    blocking(move || {
+        visible_job(&a.farm, &who, &id)?;
+        a.farm.delete(&id).map_err(|e| match e {
+            DeleteError::NotFound => ApiError::new(StatusCode::NOT_FOUND, format!("no job {id}")),
+            DeleteError::Running(_) => {
+                ApiError::new(StatusCode::CONFLICT, format!("job {id}: {e}"))
+            }
+            DeleteError::Store(_) => ApiError::internal(e),
+        })?;
+        a.files.forget(&id);
+        tracing::info!(job = %id, user = %who.user, "deleted from the web page");
+        Ok(Json(Deleted { deleted: id }))
+    })
+    .await
+}
+
 /// The best parameter set of a job so far: the best finished stage of the latest kind, or
 /// the best point of the PSI searches in flight.
 fn current_best(
@@ -586,6 +612,13 @@ struct Cached {
 const CACHED_JOBS: usize = 8;
 
 impl FileCache {
+    /// Drops a job's files (a deleted job).
+    pub fn forget(&self, id: &str) {
+        let mut g = self.inner.lock().expect("no panics");
+        g.by_job.remove(id);
+        g.order.retain(|j| j != id);
+    }
+
     pub fn get_or_build(&self, farm: &Farm, row: &JobRow) -> Result<Arc<JobFiles>, String> {
         if let Some(f) = self.inner.lock().expect("no panics").by_job.get(&row.id) {
             return Ok(f.clone());

@@ -4,8 +4,9 @@
 //! The pages are plain HTML, CSS and JavaScript compiled into the binary (no CDN, nothing
 //! fetched from elsewhere); they poll the JSON API. Plots of tracings are SVG rendered here
 //! with plotters; the objective-over-iterations plots are inline SVG drawn by the page.
-//! Access takes the same client token as the gRPC API, as a bearer header or through a login
-//! that sets a session cookie. API routes are documented in docs/WEB.md.
+//! Access takes the same client tokens as the gRPC API (a researcher sees their own jobs, an
+//! admin every job, a worker token nothing), as a bearer header or through a login that sets
+//! a session cookie. API routes are documented in docs/WEB.md.
 
 mod api;
 mod live;
@@ -25,10 +26,19 @@ use crate::farm::Farm;
 use crate::farm::metrics;
 
 /// How the page is reached.
-#[derive(Debug, Clone, Default)]
+#[derive(Debug, Clone)]
 pub struct WebConfig {
-    /// The client token the page and its API ask for (`None`: open, loopback only).
-    pub client_token: Option<String>,
+    /// The client tokens the page and its API take (open ones: loopback only).
+    pub tokens: Arc<crate::farm::auth::Tokens>,
+}
+
+impl WebConfig {
+    /// One client token (`None`: open, loopback only).
+    pub fn single(client_token: Option<&str>) -> anyhow::Result<Self> {
+        Ok(Self {
+            tokens: Arc::new(crate::farm::auth::Tokens::single(None, client_token)?),
+        })
+    }
 }
 
 /// Shared state of the handlers.
@@ -68,7 +78,7 @@ pub fn router(farm: Arc<Farm>, cfg: WebConfig) -> Router {
     let app = App {
         live: live::Live::follow(&farm),
         metrics: Arc::new(metrics::registry(farm.clone())),
-        sessions: Arc::new(session::Sessions::new(cfg.client_token)),
+        sessions: Arc::new(session::Sessions::new(cfg.tokens)),
         files: Arc::new(api::FileCache::default()),
         farm,
     };
@@ -91,6 +101,7 @@ pub fn router(farm: Arc<Farm>, cfg: WebConfig) -> Router {
         .route("/api/jobs", get(api::jobs))
         .route("/api/jobs/{id}", get(api::job))
         .route("/api/jobs/{id}/cancel", post(api::cancel))
+        .route("/api/jobs/{id}/delete", post(api::delete))
         .route("/api/jobs/{id}/fit", get(api::fit))
         .route("/api/jobs/{id}/files", get(api::files))
         .route("/api/jobs/{id}/files/{name}", get(api::file))
@@ -148,13 +159,109 @@ async fn healthz() -> &'static str {
     "ok\n"
 }
 
-/// Serves `router` on `listener` until `shutdown` resolves.
-pub async fn serve(
-    listener: TcpListener,
+/// Serves `router` on `listener` (a [`TcpListener`] or a [`TlsListener`]) until `shutdown`
+/// resolves.
+pub async fn serve<L>(
+    listener: L,
     router: Router,
     shutdown: impl Future<Output = ()> + Send + 'static,
-) -> std::io::Result<()> {
+) -> std::io::Result<()>
+where
+    L: axum::serve::Listener,
+    L::Addr: std::fmt::Debug,
+{
     axum::serve(listener, router)
         .with_graceful_shutdown(shutdown)
         .await
+}
+
+/// The rustls settings of a PEM certificate chain and key (ring, TLS 1.2 and 1.3, HTTP/2
+/// and HTTP/1.1 by ALPN).
+pub fn tls_server_config(cert_pem: &[u8], key_pem: &[u8]) -> anyhow::Result<rustls::ServerConfig> {
+    use anyhow::Context;
+    use rustls::pki_types::pem::PemObject;
+    use rustls::pki_types::{CertificateDer, PrivateKeyDer};
+    let certs = CertificateDer::pem_slice_iter(cert_pem)
+        .collect::<Result<Vec<_>, _>>()
+        .context("the TLS certificate (--tls-cert)")?;
+    anyhow::ensure!(
+        !certs.is_empty(),
+        "the TLS certificate (--tls-cert): no certificate in the file"
+    );
+    let key = PrivateKeyDer::from_pem_slice(key_pem).context("the TLS key (--tls-key)")?;
+    // ring, the provider tonic's TLS uses here too (deprecated by rustls for lacking
+    // post-quantum key exchange; aws-lc-rs would need a C toolchain at build time).
+    #[allow(deprecated)]
+    let provider = rustls::crypto::ring::default_provider();
+    let mut c = rustls::ServerConfig::builder_with_provider(Arc::new(provider))
+        .with_safe_default_protocol_versions()
+        .context("TLS settings")?
+        .with_no_client_auth()
+        .with_single_cert(certs, key)
+        .context("the TLS certificate and key")?;
+    c.alpn_protocols = vec![b"h2".to_vec(), b"http/1.1".to_vec()];
+    Ok(c)
+}
+
+type TlsStream = tokio_rustls::server::TlsStream<tokio::net::TcpStream>;
+
+/// A TLS listener for the HTTP side (the web page, `/metrics`). Handshakes run in tasks of
+/// their own, each bounded in time, so that a slow or silent client holds up no other.
+pub struct TlsListener {
+    rx: tokio::sync::mpsc::Receiver<(TlsStream, std::net::SocketAddr)>,
+    addr: std::net::SocketAddr,
+}
+
+/// Longest TLS handshake.
+const HANDSHAKE_TIMEOUT: std::time::Duration = std::time::Duration::from_secs(10);
+
+impl TlsListener {
+    pub fn new(tcp: TcpListener, config: Arc<rustls::ServerConfig>) -> std::io::Result<Self> {
+        let addr = tcp.local_addr()?;
+        let acceptor = tokio_rustls::TlsAcceptor::from(config);
+        let (tx, rx) = tokio::sync::mpsc::channel(64);
+        tokio::spawn(async move {
+            loop {
+                let (s, peer) = tokio::select! {
+                    _ = tx.closed() => return,
+                    a = tcp.accept() => match a {
+                        Ok(a) => a,
+                        Err(e) => {
+                            tracing::debug!("accepting: {e}");
+                            tokio::time::sleep(std::time::Duration::from_millis(50)).await;
+                            continue;
+                        }
+                    },
+                };
+                let _ = s.set_nodelay(true);
+                let (acceptor, tx) = (acceptor.clone(), tx.clone());
+                tokio::spawn(async move {
+                    match tokio::time::timeout(HANDSHAKE_TIMEOUT, acceptor.accept(s)).await {
+                        Ok(Ok(t)) => {
+                            let _ = tx.send((t, peer)).await;
+                        }
+                        Ok(Err(e)) => tracing::debug!(%peer, "TLS handshake failed: {e}"),
+                        Err(_) => tracing::debug!(%peer, "TLS handshake timed out"),
+                    }
+                });
+            }
+        });
+        Ok(Self { rx, addr })
+    }
+}
+
+impl axum::serve::Listener for TlsListener {
+    type Io = TlsStream;
+    type Addr = std::net::SocketAddr;
+
+    async fn accept(&mut self) -> (Self::Io, Self::Addr) {
+        match self.rx.recv().await {
+            Some(v) => v,
+            None => std::future::pending().await,
+        }
+    }
+
+    fn local_addr(&self) -> std::io::Result<Self::Addr> {
+        Ok(self.addr)
+    }
 }

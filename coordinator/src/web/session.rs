@@ -17,7 +17,9 @@ use rand::RngCore;
 
 use super::App;
 use super::api::ApiError;
-use crate::farm::auth::{AuthError, Principal, client_principal};
+use std::sync::Arc;
+
+use crate::farm::auth::{AuthError, Principal, Tokens};
 
 /// The session cookie's name.
 pub const COOKIE: &str = "fetalfarm_session";
@@ -27,7 +29,7 @@ pub const SESSION_TTL: Duration = Duration::from_secs(12 * 3600);
 const MAX_SESSIONS: usize = 10_000;
 
 pub struct Sessions {
-    client_token: Option<String>,
+    tokens: Arc<Tokens>,
     live: Mutex<HashMap<String, (Principal, Instant)>>,
 }
 
@@ -53,15 +55,15 @@ fn cookie_value<'a>(headers: &'a HeaderMap, name: &str) -> Option<&'a str> {
 }
 
 impl Sessions {
-    pub fn new(client_token: Option<String>) -> Self {
+    pub fn new(tokens: Arc<Tokens>) -> Self {
         Self {
-            client_token,
+            tokens,
             live: Mutex::new(HashMap::new()),
         }
     }
 
     pub fn open(&self) -> bool {
-        self.client_token.is_none()
+        !self.tokens.clients_need_token()
     }
 
     fn lock(&self) -> std::sync::MutexGuard<'_, HashMap<String, (Principal, Instant)>> {
@@ -70,7 +72,12 @@ impl Sessions {
 
     /// The principal of a request, or why not.
     pub fn who(&self, headers: &HeaderMap) -> Result<(Principal, Via), ApiError> {
-        let refuse = |e: AuthError| ApiError::new(StatusCode::UNAUTHORIZED, e.to_string());
+        let refuse = |e: AuthError| match e {
+            AuthError::Missing | AuthError::Wrong => {
+                ApiError::new(StatusCode::UNAUTHORIZED, e.to_string())
+            }
+            _ => ApiError::new(StatusCode::FORBIDDEN, e.to_string()),
+        };
         if let Some(v) = headers.get(header::AUTHORIZATION) {
             let t = v.to_str().ok().and_then(|v| v.strip_prefix("Bearer "));
             let Some(t) = t else {
@@ -79,12 +86,16 @@ impl Sessions {
                     "authorization: expected `Bearer <token>`",
                 ));
             };
-            return client_principal(self.client_token.as_deref(), Some(t))
+            return self
+                .tokens
+                .client(Some(t))
                 .map(|p| (p, Via::Bearer))
                 .map_err(refuse);
         }
         if self.open() {
-            return client_principal(None, None)
+            return self
+                .tokens
+                .client(None)
                 .map(|p| (p, Via::Open))
                 .map_err(refuse);
         }
@@ -160,9 +171,12 @@ pub async fn login(State(app): State<App>, body: Option<Json<Login>>) -> Respons
         return ApiError::new(StatusCode::BAD_REQUEST, "token: too long").into_response();
     }
     let s = &app.sessions;
-    let p = match client_principal(s.client_token.as_deref(), Some(&l.token)) {
+    let p = match s.tokens.client(Some(&l.token)) {
         Ok(p) => p,
-        Err(e) => return ApiError::new(StatusCode::UNAUTHORIZED, e.to_string()).into_response(),
+        Err(e @ (AuthError::Missing | AuthError::Wrong)) => {
+            return ApiError::new(StatusCode::UNAUTHORIZED, e.to_string()).into_response();
+        }
+        Err(e) => return ApiError::new(StatusCode::FORBIDDEN, e.to_string()).into_response(),
     };
     let id = s.create(p.clone());
     let cookie = format!(

@@ -137,6 +137,26 @@ function cancelButton(j) {
   return b;
 }
 
+async function deleteJob(id, button) {
+  if (!confirm("Delete job " + id + " and everything stored for it? This cannot be undone.")) return;
+  button.disabled = true;
+  try {
+    await api("/api/jobs/" + encodeURIComponent(id) + "/delete", { method: "POST" });
+    if (location.pathname !== "/") location.href = "/";
+  } catch (e) {
+    setStatus("Delete failed: " + e.message, true);
+    button.disabled = false;
+  }
+}
+
+// Cancel while a job is not ended; delete once it has.
+function actionButton(j) {
+  if (!FINAL.has(j.state)) return cancelButton(j);
+  const b = el("button", { type: "button", class: "danger" }, "Delete");
+  b.addEventListener("click", () => deleteJob(j.id, b));
+  return b;
+}
+
 // Polls `f` every POLL_MS until it returns true (done); shows errors; sends to the login.
 function poll(f) {
   let stopped = false;
@@ -169,7 +189,7 @@ function jobsPage() {
         td("Forward runs", fmtInt(j.evaluations), "num"),
         td("Elapsed", fmtSeconds(j.seconds), "num"),
         td("Owner", j.owner || "–"),
-        td("", cancelButton(j)));
+        td("", actionButton(j)));
     }));
     const running = r.jobs.filter((j) => !FINAL.has(j.state)).length;
     setStatus(r.jobs.length + " jobs, " + running + " queued or running · updated " + new Date().toLocaleTimeString("en-GB"));
@@ -326,7 +346,7 @@ function jobPage() {
       item("Free parameters", j.free.length === 72 ? "all 72" : j.free.join(", ")),
       item("Owner", j.owner || "–"),
       j.error ? item("Error", j.error) : null,
-      FINAL.has(j.state) ? null : el("div", { class: "actions" }, cancelButton(j)),
+      el("div", { class: "actions" }, actionButton(j)),
     ].filter((x) => x !== null));
     $("guesses").replaceChildren(...j.guess_list.map(guessCard));
     await drawFit(j);
