@@ -267,8 +267,24 @@ fn compose_worker_cut_off_and_coordinator_restarted_identical_results() {
         // The coordinator container restarted (SIGTERM, then a new process on the same
         // store volume): the job resumes where its store says, the workers reconnect.
         docker(&["restart", "-t", "5", &compose.container("coordinator", 1)]);
-        let mut c2 = compose.client().await;
-        let st = status(&mut c2, &id).await;
+        // The published port may accept a connection before the new process listens, so
+        // the first calls may be refused: ask again until it answers.
+        let (c2, st) = {
+            let deadline = Instant::now() + Duration::from_secs(60);
+            loop {
+                let mut c2 = compose.client().await;
+                match c2.status(pb::JobRef { job_id: id.clone() }).await {
+                    Ok(st) => break (c2, st.into_inner()),
+                    Err(e) => {
+                        assert!(
+                            Instant::now() < deadline,
+                            "the restarted coordinator does not answer: {e}"
+                        );
+                        tokio::time::sleep(Duration::from_millis(500)).await;
+                    }
+                }
+            }
+        };
         assert!(!is_final(&st), "the job ended before the restart: {st:?}");
         drop(c);
         c = c2;
