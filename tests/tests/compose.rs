@@ -244,10 +244,11 @@ fn compose_worker_cut_off_and_coordinator_restarted_identical_results() {
     let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
     let t0 = Instant::now();
     let compose = Compose::up("cut");
-    // Long enough to outlast both faults on one worker: six guesses of 20 000 PSI runs (a box
-    // that shrinks slowly, so PSI uses its whole budget), then LM.
+    // Long enough to outlast both faults (about 30 s from the first task to the end of the
+    // cut): 36 guesses of a PSI box that shrinks slowly, then LM, about a minute of work for
+    // the two workers on an idle 2-core machine (six guesses ended in 10 s, before the cut).
     let mut spec = small_job();
-    spec.guesses = 6;
+    spec.guesses = 36;
     spec.psi.budget = 20_001;
     spec.psi.shrink_failure = 0.9;
     // The library run, in this process while the deployment works.
