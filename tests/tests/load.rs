@@ -30,19 +30,11 @@ const WINDOW: Duration = Duration::from_secs(20);
 /// pieces of 4 (50 tasks per block), a budget of 10⁵ runs per guess, and a box that shrinks
 /// slowly enough (canned values never improve) that no guess stops first.
 fn load_job() -> JobSpec {
-    let mut s = JobSpec {
-        case: Some("C".into()),
-        method: "psi".into(),
-        guesses: 100,
-        seed: 11,
-        free: Some(
-            ["R_BR", "R_PLAC", "C_PLAC", "E_sysL"]
-                .iter()
-                .map(|s| s.to_string())
-                .collect(),
-        ),
-        ..JobSpec::default()
-    };
+    // small_job's case and free parameters, as PSI alone.
+    let mut s = small_job();
+    s.method = "psi".into();
+    s.guesses = 100;
+    s.seed = 11;
     s.psi.block = 200;
     s.psi.budget = 100_001;
     s.psi.shrink_failure = 0.999;
