@@ -4,23 +4,22 @@
 //! retention through the farm; the listen rules (no plain text off loopback without
 //! `--insecure`) and TLS on the HTTP side.
 
+mod support;
+
 use std::sync::Arc;
 use std::time::Duration;
 
 use axum::Router;
-use axum::body::Body;
-use axum::http::{Request, StatusCode};
+use axum::http::StatusCode;
 use fetalfarm_coordinator::client;
-use fetalfarm_coordinator::farm::FarmConfig;
 use fetalfarm_coordinator::farm::auth::Tokens;
 use fetalfarm_coordinator::server::{Running, ServeConfig, start};
 use fetalfarm_coordinator::web::{WebConfig, router};
 use fetalfarm_proto::v1 as pb;
 use fetalfarm_proto::v1::worker_service_client::WorkerServiceClient;
-use http_body_util::BodyExt;
 use serde_json::Value;
+use support::serve;
 use tonic::Code;
-use tower::ServiceExt;
 
 const ALICE: &str = "alice-token-0123456789";
 const BOB: &str = "bob-token-0123456789ab";
@@ -70,34 +69,12 @@ block = 20
 budget = 41
 "#;
 
+/// A coordinator with the tokens file's users, at most `quota` running jobs per user.
 fn cfg(dir: &std::path::Path, quota: usize) -> ServeConfig {
-    let farm = FarmConfig {
-        max_running_jobs: Some(quota),
-        ..FarmConfig::default()
-    };
-    ServeConfig {
-        listen: "127.0.0.1:0".parse().unwrap(),
-        db: dir.join("fetalfarm.db"),
-        worker_token: None,
-        client_token: None,
-        tokens: Some(Tokens::parse(&tokens_file(), "tokens.toml").unwrap()),
-        tls: None,
-        insecure: false,
-        metrics: None,
-        http: None,
-        http_token: None,
-        farm,
-    }
-}
-
-async fn serve(cfg: ServeConfig) -> (Running, tokio::sync::watch::Sender<bool>) {
-    let (tx, mut rx) = tokio::sync::watch::channel(false);
-    let r = start(cfg, async move {
-        let _ = rx.wait_for(|v| *v).await;
-    })
-    .await
-    .unwrap();
-    (r, tx)
+    let mut c = support::serve_config(dir);
+    c.tokens = Some(Tokens::parse(&tokens_file(), "tokens.toml").unwrap());
+    c.farm.max_running_jobs = Some(quota);
+    c
 }
 
 async fn as_user(r: &Running, token: &str) -> client::Client {
@@ -137,16 +114,12 @@ fn jref(id: &str) -> pb::JobRef {
 }
 
 async fn call(r: &Router, method: &str, uri: &str, token: &str) -> (StatusCode, Value) {
-    let req = Request::builder()
-        .method(method)
-        .uri(uri)
-        .header("authorization", format!("Bearer {token}"))
-        .body(Body::empty())
-        .unwrap();
-    let resp = r.clone().oneshot(req).await.unwrap();
-    let status = resp.status();
-    let body = resp.into_body().collect().await.unwrap().to_bytes();
-    (status, serde_json::from_slice(&body).unwrap_or(Value::Null))
+    let bearer = format!("Bearer {token}");
+    let a = support::call(r, method, uri, &[("authorization", &bearer)], "").await;
+    (
+        a.status,
+        serde_json::from_slice(&a.body).unwrap_or(Value::Null),
+    )
 }
 
 fn web_ids(v: &Value) -> Vec<String> {
@@ -424,7 +397,7 @@ async fn retention_deletes_only_finished_jobs_older_than_the_setting() {
     );
     // The retention setting sweeps by itself: once `recent` is older than it, it goes; the
     // queued job stays.
-    stop.send(true).unwrap();
+    stop.stop();
     let _ = r.server.await;
     let mut c = cfg(dir.path(), 10);
     c.farm.retention = Some(Duration::from_millis(100));
@@ -527,29 +500,14 @@ async fn https_get(addr: std::net::SocketAddr, ca: &[u8], path: &str) -> std::io
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn metrics_and_the_web_page_take_the_coordinators_certificate() {
-    use rcgen::{BasicConstraints, CertificateParams, IsCa, KeyPair};
-    let ca_key = KeyPair::generate().unwrap();
-    let mut ca_params = CertificateParams::new(Vec::<String>::new()).unwrap();
-    ca_params.is_ca = IsCa::Ca(BasicConstraints::Unconstrained);
-    let ca = ca_params.self_signed(&ca_key).unwrap();
-    let key = KeyPair::generate().unwrap();
-    let cert = CertificateParams::new(vec!["localhost".to_string()])
-        .unwrap()
-        .signed_by(&key, &ca, &ca_key)
-        .unwrap();
-    let other_key = KeyPair::generate().unwrap();
-    let other_ca = CertificateParams::new(Vec::<String>::new())
-        .unwrap()
-        .self_signed(&other_key)
-        .unwrap();
-
+    let certs = support::certs::localhost();
     let dir = tempfile::tempdir().unwrap();
     let mut c = cfg(dir.path(), 10);
-    c.tls = Some((cert.pem().into_bytes(), key.serialize_pem().into_bytes()));
+    c.tls = Some((certs.cert.into_bytes(), certs.key.into_bytes()));
     c.metrics = Some("127.0.0.1:0".parse().unwrap());
     c.http = Some("127.0.0.1:0".parse().unwrap());
     let (r, _stop) = serve(c).await;
-    let ca_pem = ca.pem().into_bytes();
+    let ca_pem = certs.ca.into_bytes();
     let m = https_get(r.metrics_addr.unwrap(), &ca_pem, "/metrics")
         .await
         .unwrap();
@@ -563,7 +521,7 @@ async fn metrics_and_the_web_page_take_the_coordinators_certificate() {
     assert!(
         https_get(
             r.metrics_addr.unwrap(),
-            other_ca.pem().as_bytes(),
+            support::certs::unrelated_authority().as_bytes(),
             "/metrics"
         )
         .await

@@ -2,18 +2,16 @@
 //! access by bearer token and by login, cancel from the page, per-guess progress, the fit,
 //! the parameter table, the report files, workers, metrics and health.
 
+mod support;
+
 use std::time::{Duration, Instant};
 
 use axum::Router;
-use axum::body::Body;
-use axum::http::{HeaderMap, Request, StatusCode, header};
-use fetalfarm_coordinator::farm::FarmConfig;
-use fetalfarm_coordinator::server::{ServeConfig, start};
+use axum::http::{StatusCode, header};
 use fetalfarm_coordinator::web::{WebConfig, router};
 use fetalfarm_worker::WorkerConfig;
-use http_body_util::BodyExt;
 use serde_json::Value;
-use tower::ServiceExt;
+use support::{Answer, call, serve};
 
 const CLIENT: &str = "web-test-client-token";
 const WORKER: &str = "web-test-worker-token";
@@ -37,48 +35,6 @@ budget = 161
 max_iterations = 8
 "#;
 
-struct Answer {
-    status: StatusCode,
-    headers: HeaderMap,
-    body: Vec<u8>,
-}
-
-impl Answer {
-    fn json(&self) -> Value {
-        serde_json::from_slice(&self.body)
-            .unwrap_or_else(|e| panic!("not JSON ({e}): {}", String::from_utf8_lossy(&self.body)))
-    }
-    fn text(&self) -> String {
-        String::from_utf8_lossy(&self.body).into_owned()
-    }
-}
-
-async fn call(r: &Router, method: &str, uri: &str, headers: &[(&str, &str)], body: &str) -> Answer {
-    let mut req = Request::builder().method(method).uri(uri);
-    for (k, v) in headers {
-        req = req.header(*k, *v);
-    }
-    let resp = r
-        .clone()
-        .oneshot(req.body(Body::from(body.to_string())).unwrap())
-        .await
-        .unwrap();
-    let status = resp.status();
-    let headers = resp.headers().clone();
-    let body = resp
-        .into_body()
-        .collect()
-        .await
-        .unwrap()
-        .to_bytes()
-        .to_vec();
-    Answer {
-        status,
-        headers,
-        body,
-    }
-}
-
 const BEARER: &str = "Bearer web-test-client-token";
 
 async fn get(r: &Router, uri: &str) -> Answer {
@@ -88,33 +44,11 @@ async fn get(r: &Router, uri: &str) -> Answer {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn the_web_api_follows_a_job_from_submission_to_its_files() {
     let dir = tempfile::tempdir().unwrap();
-    let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
-    let stopped = move || {
-        let mut rx = stop_rx.clone();
-        async move {
-            let _ = rx.wait_for(|v| *v).await;
-        }
-    };
-    let mut farm_cfg = FarmConfig::default();
-    farm_cfg.scheduler.heartbeat_interval = Duration::from_millis(300);
-    let server = start(
-        ServeConfig {
-            listen: "127.0.0.1:0".parse().unwrap(),
-            db: dir.path().join("fetalfarm.db"),
-            worker_token: Some(WORKER.into()),
-            client_token: Some(CLIENT.into()),
-            tokens: None,
-            tls: None,
-            insecure: false,
-            metrics: None,
-            http: None,
-            http_token: None,
-            farm: farm_cfg,
-        },
-        stopped(),
-    )
-    .await
-    .unwrap();
+    let mut cfg = support::serve_config(dir.path());
+    cfg.worker_token = Some(WORKER.into());
+    cfg.client_token = Some(CLIENT.into());
+    cfg.farm.scheduler.heartbeat_interval = Duration::from_millis(300);
+    let (server, stop) = serve(cfg).await;
     let farm = server.farm.clone();
     let web = router(farm.clone(), WebConfig::single(Some(CLIENT)).unwrap());
 
@@ -190,7 +124,7 @@ async fn the_web_api_follows_a_job_from_submission_to_its_files() {
     wcfg.name = "web-test".into();
     wcfg.token = Some(WORKER.into());
     wcfg.drain_timeout = Duration::from_secs(1);
-    let worker = tokio::spawn(fetalfarm_worker::run(wcfg, stopped()));
+    let worker = tokio::spawn(fetalfarm_worker::run(wcfg, stop.signal()));
 
     let deadline = Instant::now() + Duration::from_secs(300);
     let mut saw_running_guess = false;
@@ -369,7 +303,7 @@ async fn the_web_api_follows_a_job_from_submission_to_its_files() {
         assert!(a.text().contains("/static/app.js"), "{page}");
     }
 
-    let _ = stop_tx.send(true);
+    stop.stop();
     let _ = worker.await;
     let _ = server.server.await;
 }

@@ -13,6 +13,10 @@ use fetalfarm_shared::fit::evaluator::LocalEvaluator;
 use fetalfarm_shared::job::JobSpec;
 use fetalfarm_shared::methods::study::{RunResult, run_study};
 
+/// Test certificates, the same as the coordinator's own tests make.
+#[path = "../../coordinator/tests/support/certs.rs"]
+pub mod certs;
+
 pub const WORKER_TOKEN: &str = "test-worker-token";
 pub const CLIENT_TOKEN: &str = "test-client-token";
 
@@ -73,9 +77,20 @@ pub struct Coordinator {
     pub proc: Proc,
     pub addr: SocketAddr,
     pub metrics: SocketAddr,
+    /// Its store and extra flags, for [`Coordinator::restart`].
+    db: PathBuf,
+    extra: Vec<String>,
 }
 
 impl Coordinator {
+    /// A coordinator on a new store in a temporary directory (removed when the returned
+    /// directory is dropped), on a free port.
+    pub fn fresh(extra: &[&str]) -> (tempfile::TempDir, Self) {
+        let dir = tempfile::tempdir().unwrap();
+        let coord = Self::start(&dir.path().join("f.db"), 0, extra);
+        (dir, coord)
+    }
+
     pub fn start(db: &Path, port: u16, extra: &[&str]) -> Self {
         let metrics_port = free_port();
         let mut child = Command::new(bin_dir().join("fetalfarm"))
@@ -113,7 +128,17 @@ impl Coordinator {
             proc: Proc(child),
             addr,
             metrics: format!("127.0.0.1:{metrics_port}").parse().unwrap(),
+            db: db.to_path_buf(),
+            extra: extra.iter().map(|s| s.to_string()).collect(),
         }
+    }
+
+    /// Kills the coordinator outright (SIGKILL) and starts it again on the same store, port
+    /// and flags: workers reconnect by themselves.
+    pub fn restart(&mut self) {
+        self.proc.kill();
+        let extra: Vec<&str> = self.extra.iter().map(String::as_str).collect();
+        *self = Self::start(&self.db, self.addr.port(), &extra);
     }
 
     pub fn url(&self) -> String {
@@ -172,6 +197,18 @@ pub fn worker(url: &str, slots: usize, threads: usize, name: &str) -> Proc {
     Proc(child)
 }
 
+/// `count` workers named w0, w1, …, each with `slots` slots of `threads` threads.
+pub fn workers(url: &str, count: usize, slots: usize, threads: usize) -> Vec<Proc> {
+    (0..count)
+        .map(|k| worker(url, slots, threads, &format!("w{k}")))
+        .collect()
+}
+
+/// A job's `free` field: these parameters by name.
+pub fn free_params(names: &[&str]) -> Option<Vec<String>> {
+    Some(names.iter().map(|s| s.to_string()).collect())
+}
+
 /// A small job: case C, four free parameters, two guesses, short PSI and LM stages.
 pub fn small_job() -> JobSpec {
     let mut s = JobSpec {
@@ -179,12 +216,7 @@ pub fn small_job() -> JobSpec {
         method: "psi+lm".into(),
         guesses: 2,
         seed: 3,
-        free: Some(
-            ["R_BR", "R_PLAC", "C_PLAC", "E_sysL"]
-                .iter()
-                .map(|s| s.to_string())
-                .collect(),
-        ),
+        free: free_params(&["R_BR", "R_PLAC", "C_PLAC", "E_sysL"]),
         ..JobSpec::default()
     };
     s.psi.block = 60;
@@ -285,6 +317,28 @@ pub async fn wait_for(
         assert!(Instant::now() < deadline, "timed out; last status {st:?}");
         tokio::time::sleep(Duration::from_millis(100)).await;
     }
+}
+
+/// Waits up to `timeout` for the job to end, and asserts that it ended done.
+pub async fn wait_done(c: &mut Client, id: &str, timeout: Duration) -> pb::JobStatus {
+    let st = wait_for(c, id, timeout, is_final).await;
+    assert_eq!(st.state, pb::JobState::Done as i32, "{st:?}");
+    st
+}
+
+/// Submits `spec`, follows it with progress to its end, asserts that it ended done, and
+/// returns its id and the stage results the coordinator stored.
+pub async fn run_to_done(c: &mut Client, spec: &JobSpec) -> (String, Vec<RunResult>) {
+    let id = client::submit(c, spec).await.unwrap();
+    let st = client::watch(c, &id, true).await.unwrap();
+    assert_eq!(st.state, pb::JobState::Done as i32, "{st:?}");
+    let results = farm_results(c, &id).await;
+    (id, results)
+}
+
+/// Work on the job has begun: a run evaluated or a stage done.
+pub fn is_under_way(st: &pb::JobStatus) -> bool {
+    st.evaluations > 0 || st.stages_done > 0
 }
 
 pub fn is_final(st: &pb::JobStatus) -> bool {

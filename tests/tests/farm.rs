@@ -6,7 +6,7 @@ use std::time::Duration;
 
 use fetalfarm_coordinator::client;
 use fetalfarm_proto::v1 as pb;
-use fetalfarm_shared::job::Method;
+use fetalfarm_shared::job::{JobSpec, Method};
 use fetalfarm_tests::*;
 
 /// The scenarios share two cores and time leases: one at a time.
@@ -21,19 +21,13 @@ fn one_and_two_workers_match_the_library_bit_for_bit() {
     let _g = serial();
     let spec = small_job();
     let want = reference(&spec);
-    for workers in [1, 2] {
-        let dir = tempfile::tempdir().unwrap();
-        let coord = Coordinator::start(&dir.path().join("f.db"), 0, &[]);
-        let _ws: Vec<Proc> = (0..workers)
-            .map(|k| worker(&coord.url(), 1, 1, &format!("w{k}")))
-            .collect();
+    for count in [1, 2] {
+        let (dir, coord) = Coordinator::fresh(&[]);
+        let _ws = workers(&coord.url(), count, 1, 1);
         runtime().block_on(async {
             let mut c = connect(&coord.url()).await;
-            let id = client::submit(&mut c, &spec).await.unwrap();
-            let st = client::watch(&mut c, &id, true).await.unwrap();
-            assert_eq!(st.state, pb::JobState::Done as i32, "{st:?}");
-            assert_eq!(st.stages_done, 4);
-            let got = farm_results(&mut c, &id).await;
+            let (id, got) = run_to_done(&mut c, &spec).await;
+            assert_eq!(status(&mut c, &id).await.stages_done, 4);
             assert_identical(&want, &got);
             // The report files are written from the farm's results.
             let out = dir.path().join("out");
@@ -49,22 +43,17 @@ fn a_worker_killed_mid_task_loses_nothing() {
     let _g = serial();
     let spec = small_job();
     let want = reference(&spec);
-    let dir = tempfile::tempdir().unwrap();
-    let coord = Coordinator::start(&dir.path().join("f.db"), 0, &["--lease-ttl", "1"]);
+    let (_dir, coord) = Coordinator::fresh(&["--lease-ttl", "1"]);
     let mut victim = worker(&coord.url(), 1, 1, "victim");
     let _other = worker(&coord.url(), 1, 1, "survivor");
     runtime().block_on(async {
         let mut c = connect(&coord.url()).await;
         let id = client::submit(&mut c, &spec).await.unwrap();
         // Once work is under way, kill one worker outright.
-        wait_for(&mut c, &id, Duration::from_secs(60), |s| {
-            s.evaluations > 0 || s.stages_done > 0
-        })
-        .await;
+        wait_for(&mut c, &id, Duration::from_secs(60), is_under_way).await;
         tokio::time::sleep(Duration::from_millis(300)).await;
         victim.kill();
-        let st = wait_for(&mut c, &id, Duration::from_secs(120), is_final).await;
-        assert_eq!(st.state, pb::JobState::Done as i32, "{st:?}");
+        wait_done(&mut c, &id, Duration::from_secs(120)).await;
         assert_identical(&want, &farm_results(&mut c, &id).await);
     });
 }
@@ -75,10 +64,7 @@ fn a_coordinator_killed_mid_job_resumes_on_the_same_store() {
     let mut spec = small_job();
     spec.psi.budget = 601; // long enough to be caught mid-PSI
     let want = reference(&spec);
-    let dir = tempfile::tempdir().unwrap();
-    let db = dir.path().join("f.db");
-    let port = free_port();
-    let mut coord = Coordinator::start(&db, port, &[]);
+    let (_dir, mut coord) = Coordinator::fresh(&[]);
     let url = coord.url();
     let _w = worker(&url, 2, 1, "w");
     let id = runtime().block_on(async {
@@ -87,31 +73,22 @@ fn a_coordinator_killed_mid_job_resumes_on_the_same_store() {
         wait_for(&mut c, &id, Duration::from_secs(60), |s| s.stages_done >= 1).await;
         id
     });
-    coord.proc.kill();
-    let st_before = {
-        // Restart on the same file and port: the worker reconnects by itself.
-        coord = Coordinator::start(&db, port, &[]);
-        runtime().block_on(async {
-            let mut c = connect(&coord.url()).await;
-            let st = wait_for(&mut c, &id, Duration::from_secs(120), is_final).await;
-            assert_eq!(st.state, pb::JobState::Done as i32, "{st:?}");
-            assert_identical(&want, &farm_results(&mut c, &id).await);
-            st
-        })
-    };
-    assert_eq!(st_before.stages_done, 4);
+    // Restart on the same file and port: the worker reconnects by itself.
+    coord.restart();
+    let st = runtime().block_on(async {
+        let mut c = connect(&coord.url()).await;
+        let st = wait_done(&mut c, &id, Duration::from_secs(120)).await;
+        assert_identical(&want, &farm_results(&mut c, &id).await);
+        st
+    });
+    assert_eq!(st.stages_done, 4);
 }
 
 #[test]
 fn with_every_worker_gone_a_job_waits_past_the_grace_until_one_returns() {
     let _g = serial();
     let spec = small_job();
-    let dir = tempfile::tempdir().unwrap();
-    let coord = Coordinator::start(
-        &dir.path().join("f.db"),
-        0,
-        &["--lease-ttl", "1", "--no-worker-grace", "1"],
-    );
+    let (_dir, coord) = Coordinator::fresh(&["--lease-ttl", "1", "--no-worker-grace", "1"]);
     runtime().block_on(async {
         let mut c = connect(&coord.url()).await;
         // No worker yet, for three graces: the job waits (a gap between two allocations
@@ -124,15 +101,11 @@ fn with_every_worker_gone_a_job_waits_past_the_grace_until_one_returns() {
 
         // A worker comes, dies mid-job, another comes back later: the job finishes.
         let mut w = worker(&coord.url(), 1, 1, "first");
-        wait_for(&mut c, &id, Duration::from_secs(60), |s| {
-            s.evaluations > 0 || s.stages_done > 0
-        })
-        .await;
+        wait_for(&mut c, &id, Duration::from_secs(60), is_under_way).await;
         w.kill();
         tokio::time::sleep(Duration::from_millis(2500)).await;
         let _w2 = worker(&coord.url(), 1, 1, "second");
-        let st = wait_for(&mut c, &id, Duration::from_secs(120), is_final).await;
-        assert_eq!(st.state, pb::JobState::Done as i32, "{st:?}");
+        wait_done(&mut c, &id, Duration::from_secs(120)).await;
         assert_identical(&reference(&spec), &farm_results(&mut c, &id).await);
     });
 }
@@ -148,18 +121,16 @@ fn a_busy_worker_keeps_its_lease() {
     spec.psi.budget = 61;
     // Enough Jacobians to outlast the lease several times even on the widest kernel.
     spec.lm.max_iterations = 40;
-    let dir = tempfile::tempdir().unwrap();
-    let coord = Coordinator::start(&dir.path().join("f.db"), 0, &["--lease-ttl", "1"]);
+    let (_dir, coord) = Coordinator::fresh(&["--lease-ttl", "1"]);
     let _w = worker(&coord.url(), 1, 1, "busy");
     runtime().block_on(async {
         let mut c = connect(&coord.url()).await;
         let id = client::submit(&mut c, &spec).await.unwrap();
-        let st = wait_for(&mut c, &id, Duration::from_secs(180), is_final).await;
-        assert_eq!(st.state, pb::JobState::Done as i32, "{st:?}");
+        wait_done(&mut c, &id, Duration::from_secs(180)).await;
         let lm = farm_results(&mut c, &id)
             .await
             .into_iter()
-            .find(|r| r.method != fetalfarm_shared::job::Method::Psi)
+            .find(|r| r.method != Method::Psi)
             .unwrap();
         // The stage outlived the lease time several times over, without a retry.
         assert!(lm.seconds > 3.0, "LM took {} s", lm.seconds);
@@ -170,8 +141,7 @@ fn a_busy_worker_keeps_its_lease() {
 #[test]
 fn bad_input_gets_clear_errors_and_the_coordinator_stays_healthy() {
     let _g = serial();
-    let dir = tempfile::tempdir().unwrap();
-    let coord = Coordinator::start(&dir.path().join("f.db"), 0, &[]);
+    let (_dir, coord) = Coordinator::fresh(&[]);
     runtime().block_on(async {
         // Wrong and missing tokens.
         for token in [Some("nope"), None] {
@@ -293,8 +263,7 @@ fn a_stored_job_beyond_the_caps_is_parked_and_an_unreadable_one_does_not_stop_th
             .await
             .unwrap_err();
         assert!(e.message().contains("job jbroken"), "{e}");
-        let st = wait_for(&mut c, "jfine", Duration::from_secs(300), is_final).await;
-        assert_eq!(st.state, pb::JobState::Done as i32, "{st:?}");
+        wait_done(&mut c, "jfine", Duration::from_secs(300)).await;
         assert_identical(&farm_results(&mut c, "jfine").await, &reference(&spec));
         // Still serving, the parked ones still parked.
         let l = c.list(pb::ListRequest {}).await.unwrap().into_inner();
@@ -356,25 +325,16 @@ fn dual_jacobian_lm_on_the_farm(scheme: fetalfarm_shared::methods::lm::JacobianS
     let mut spec = small_job();
     spec.lm.jacobian = scheme;
     // Ten free parameters: two dual passes per Jacobian.
-    spec.free = Some(
-        [
-            "R_BR", "R_PLAC", "C_PLAC", "E_sysL", "R_DV", "K_DV", "C_BR", "U_LO", "E_diaR", "R_MCA",
-        ]
-        .iter()
-        .map(|s| s.to_string())
-        .collect(),
-    );
+    spec.free = free_params(&[
+        "R_BR", "R_PLAC", "C_PLAC", "E_sysL", "R_DV", "K_DV", "C_BR", "U_LO", "E_diaR", "R_MCA",
+    ]);
     let want = reference(&spec);
-    let dir = tempfile::tempdir().unwrap();
-    let coord = Coordinator::start(&dir.path().join("f.db"), 0, &[]);
+    let (_dir, coord) = Coordinator::fresh(&[]);
     // Two threads on the worker: the two dual passes of a Jacobian run side by side.
     let _w = worker(&coord.url(), 1, 2, "w");
     runtime().block_on(async {
         let mut c = connect(&coord.url()).await;
-        let id = client::submit(&mut c, &spec).await.unwrap();
-        let st = client::watch(&mut c, &id, true).await.unwrap();
-        assert_eq!(st.state, pb::JobState::Done as i32, "{st:?}");
-        let got = farm_results(&mut c, &id).await;
+        let (_, got) = run_to_done(&mut c, &spec).await;
         assert_identical(&want, &got);
         assert!(got.iter().any(|r| r.iterations > 0));
     });
@@ -388,15 +348,11 @@ fn enkf_jobs_on_the_farm_match_the_library() {
     spec.enkf.members = 24;
     spec.enkf.cycles = 1;
     let want = reference(&spec);
-    let dir = tempfile::tempdir().unwrap();
-    let coord = Coordinator::start(&dir.path().join("f.db"), 0, &[]);
+    let (_dir, coord) = Coordinator::fresh(&[]);
     let _w = worker(&coord.url(), 1, 2, "w");
     runtime().block_on(async {
         let mut c = connect(&coord.url()).await;
-        let id = client::submit(&mut c, &spec).await.unwrap();
-        let st = client::watch(&mut c, &id, true).await.unwrap();
-        assert_eq!(st.state, pb::JobState::Done as i32, "{st:?}");
-        let got = farm_results(&mut c, &id).await;
+        let (_, got) = run_to_done(&mut c, &spec).await;
         assert_identical(&want, &got);
         assert!(got.iter().any(|r| r.enkf.is_some()));
     });
@@ -407,8 +363,7 @@ fn a_cancelled_job_stops_its_tasks() {
     let _g = serial();
     let mut spec = small_job();
     spec.psi.budget = 4001;
-    let dir = tempfile::tempdir().unwrap();
-    let coord = Coordinator::start(&dir.path().join("f.db"), 0, &[]);
+    let (_dir, coord) = Coordinator::fresh(&[]);
     let _w = worker(&coord.url(), 1, 1, "w");
     runtime().block_on(async {
         let mut c = connect(&coord.url()).await;
@@ -447,25 +402,16 @@ fn a_cancelled_job_stops_its_tasks() {
 #[test]
 fn tls_carries_a_whole_job() {
     let _g = serial();
-    use rcgen::{BasicConstraints, CertificateParams, IsCa, KeyPair};
     let dir = tempfile::tempdir().unwrap();
-    let ca_key = KeyPair::generate().unwrap();
-    let mut ca_params = CertificateParams::new(Vec::<String>::new()).unwrap();
-    ca_params.is_ca = IsCa::Ca(BasicConstraints::Unconstrained);
-    let ca = ca_params.self_signed(&ca_key).unwrap();
-    let key = KeyPair::generate().unwrap();
-    let cert = CertificateParams::new(vec!["localhost".to_string()])
-        .unwrap()
-        .signed_by(&key, &ca, &ca_key)
-        .unwrap();
+    let certs = certs::localhost();
     let (cert_p, key_p, ca_p) = (
         dir.path().join("c.pem"),
         dir.path().join("k.pem"),
         dir.path().join("ca.pem"),
     );
-    std::fs::write(&cert_p, cert.pem()).unwrap();
-    std::fs::write(&key_p, key.serialize_pem()).unwrap();
-    std::fs::write(&ca_p, ca.pem()).unwrap();
+    std::fs::write(&cert_p, &certs.cert).unwrap();
+    std::fs::write(&key_p, &certs.key).unwrap();
+    std::fs::write(&ca_p, &certs.ca).unwrap();
     let coord = Coordinator::start(
         &dir.path().join("f.db"),
         0,
@@ -510,26 +456,19 @@ fn tls_carries_a_whole_job() {
         let mut c = client::connect(&url, Some(CLIENT_TOKEN), Some(&ca_pem))
             .await
             .unwrap();
-        let id = client::submit(&mut c, &spec).await.unwrap();
-        let st = client::watch(&mut c, &id, true).await.unwrap();
-        assert_eq!(st.state, pb::JobState::Done as i32, "{st:?}");
-        assert_identical(&want, &farm_results(&mut c, &id).await);
+        let (_, got) = run_to_done(&mut c, &spec).await;
+        assert_identical(&want, &got);
     });
 }
 
 /// A one-guess job whose LM stage has many Jacobians of 64 runs (8 free parameters on the
 /// 9-point stencil): each Jacobian is cut into several tasks.
-fn lm_heavy_job() -> fetalfarm_shared::job::JobSpec {
+fn lm_heavy_job() -> JobSpec {
     let mut spec = small_job();
     spec.guesses = 1;
-    spec.free = Some(
-        [
-            "R_BR", "R_PLAC", "C_PLAC", "E_sysL", "R_DV", "K_DV", "C_BR", "E_diaR",
-        ]
-        .iter()
-        .map(|s| s.to_string())
-        .collect(),
-    );
+    spec.free = free_params(&[
+        "R_BR", "R_PLAC", "C_PLAC", "E_sysL", "R_DV", "K_DV", "C_BR", "E_diaR",
+    ]);
     spec.psi.budget = 121;
     spec.lm.max_iterations = 10;
     spec
@@ -542,19 +481,14 @@ fn lm_fanned_out_over_one_or_three_workers_matches_the_library_bit_for_bit() {
     let want = reference(&spec);
     let lm = want.iter().find(|r| r.method != Method::Psi).unwrap();
     assert!(lm.iterations >= 4, "{}", lm.termination);
-    for workers in [1, 3] {
-        let dir = tempfile::tempdir().unwrap();
+    for count in [1, 3] {
         // Pieces of at most 20 runs: a Jacobian of 64 runs goes out as 4 tasks of 16.
-        let coord = Coordinator::start(&dir.path().join("f.db"), 0, &["--piece", "20"]);
-        let _ws: Vec<Proc> = (0..workers)
-            .map(|k| worker(&coord.url(), 1, 1, &format!("w{k}")))
-            .collect();
+        let (_dir, coord) = Coordinator::fresh(&["--piece", "20"]);
+        let _ws = workers(&coord.url(), count, 1, 1);
         runtime().block_on(async {
             let mut c = connect(&coord.url()).await;
-            let id = client::submit(&mut c, &spec).await.unwrap();
-            let st = client::watch(&mut c, &id, true).await.unwrap();
-            assert_eq!(st.state, pb::JobState::Done as i32, "{st:?}");
-            assert_identical(&want, &farm_results(&mut c, &id).await);
+            let (_, got) = run_to_done(&mut c, &spec).await;
+            assert_identical(&want, &got);
         });
         // PSI's 121 runs in 3 blocks, LM's Jacobians in 4 tasks each, its trial steps.
         let tasks = coord.metric("fetalfarm_tasks_done_total");
@@ -571,10 +505,7 @@ fn a_coordinator_killed_during_lm_resumes_bit_for_bit_redoing_at_most_one_jacobi
     let _g = serial();
     let spec = lm_heavy_job();
     let want = reference(&spec);
-    let dir = tempfile::tempdir().unwrap();
-    let db = dir.path().join("f.db");
-    let port = free_port();
-    let mut coord = Coordinator::start(&db, port, &["--piece", "20"]);
+    let (_dir, mut coord) = Coordinator::fresh(&["--piece", "20"]);
     let url = coord.url();
     let mut w = worker(&url, 2, 1, "w");
     let (id, iteration) = runtime().block_on(async {
@@ -606,13 +537,11 @@ fn a_coordinator_killed_during_lm_resumes_bit_for_bit_redoing_at_most_one_jacobi
     // The worker first, so that the runs the coordinator counted are all the runs done.
     w.kill();
     let before = coord.metric("fetalfarm_evaluations_total");
-    coord.proc.kill();
-    coord = Coordinator::start(&db, port, &["--piece", "20"]);
+    coord.restart();
     let _w = worker(&coord.url(), 2, 1, "w2");
     runtime().block_on(async {
         let mut c = connect(&coord.url()).await;
-        let st = wait_for(&mut c, &id, Duration::from_secs(180), is_final).await;
-        assert_eq!(st.state, pb::JobState::Done as i32, "{st:?}");
+        wait_done(&mut c, &id, Duration::from_secs(180)).await;
         assert_identical(&want, &farm_results(&mut c, &id).await);
     });
     let after = coord.metric("fetalfarm_evaluations_total");

@@ -2,8 +2,6 @@
 //! the coordinator estimates the heart rate and aligns the recordings exactly as the library
 //! does, and the results are bit-identical.
 
-use fetalfarm_coordinator::client;
-use fetalfarm_proto::v1 as pb;
 use fetalfarm_shared::fit::patients::scanner_patient;
 use fetalfarm_shared::fit::recordings::{Take, Unit, site_diameter_cm, synthesize};
 use fetalfarm_shared::job::JobSpec;
@@ -68,15 +66,11 @@ fn recordings_fitted_through_submit_match_the_library_bit_for_bit() {
     let bpm = local.heart_rate_estimate.as_ref().unwrap().bpm;
     assert!((bpm - 150.0).abs() < 1.0, "{bpm}");
     let want = reference(&spec);
-    let db = tempfile::tempdir().unwrap();
-    let coord = Coordinator::start(&db.path().join("f.db"), 0, &[]);
+    let (_db, coord) = Coordinator::fresh(&[]);
     let _w = worker(&coord.url(), 1, 2, "w");
     runtime().block_on(async {
         let mut c = connect(&coord.url()).await;
-        let id = client::submit(&mut c, &spec).await.unwrap();
-        let st = client::watch(&mut c, &id, true).await.unwrap();
-        assert_eq!(st.state, pb::JobState::Done as i32, "{st:?}");
-        let got = farm_results(&mut c, &id).await;
+        let (_, got) = run_to_done(&mut c, &spec).await;
         assert_identical(&want, &got);
     });
 }
