@@ -1,6 +1,9 @@
 //! The patient's heart rate: the model's period 60/HR in whole steps, activation timings
 //! scaled with it, the job field, and results.json's `heart_rate_bpm`.
 
+mod common;
+
+use common::truth_toml;
 use fetalfarm_shared::fit::evaluator::LocalEvaluator;
 use fetalfarm_shared::fit::patients::growth_restricted;
 use fetalfarm_shared::job::JobSpec;
@@ -104,14 +107,6 @@ fn a_run_at_150_bpm_has_its_own_cycle() {
         "ejection fraction of the cycle: {f_ref} vs {f_150}"
     );
     assert!(f_150 > 0.2 && f_150 < 0.6, "{f_150}");
-}
-
-fn truth_toml(ps: &ParameterSet) -> String {
-    let mut s = String::from("[parameters]\n");
-    for (k, v) in ps.to_map() {
-        s.push_str(&format!("{k} = {v:?}\n"));
-    }
-    s
 }
 
 fn spec(heart_rate: Option<f64>, targets: Option<&str>) -> JobSpec {

@@ -1,6 +1,11 @@
 //! The exact (dual-number) Jacobian against finite differences, and its invariances.
 
-use fetalfarm_shared::fit::jacobian::{CHUNK, exact_jacobian, jacobian_on, orbit_jacobian_on};
+mod common;
+
+use common::central_difference;
+use fetalfarm_shared::fit::jacobian::{
+    CHUNK, Jacobian, exact_jacobian, jacobian_on, orbit_jacobian_on,
+};
 use fetalfarm_shared::fit::objective::{Metric, Objective, Targets};
 use fetalfarm_shared::fit::patients::growth_restricted;
 use fetalfarm_shared::model::params::index_of;
@@ -34,30 +39,19 @@ fn trial_point() -> ParameterSet {
     ps
 }
 
-fn objective(metric: Metric) -> Objective {
+/// Case B's tracings of the growth-restricted fetus run with `config`.
+fn restricted_targets(config: &SimConfig) -> Targets {
     let set = ObservationSet::from_case("B").unwrap();
-    let targets = Targets::synthetic(&restricted_fetus(), &set, &SimConfig::default()).unwrap();
-    Objective::new(targets, metric)
+    Targets::synthetic(&restricted_fetus(), &set, config).unwrap()
 }
 
-/// Central differences in ln p with step h.
-fn central_column(
-    obj: &Objective,
-    sim: &Simulator,
-    at: &ParameterSet,
-    i: usize,
-    h: f64,
-) -> Vec<f64> {
-    let mut up = *at;
-    up.set(i, at.get(i) * h.exp()).unwrap();
-    let mut down = *at;
-    down.set(i, at.get(i) * (-h).exp()).unwrap();
-    let ru = obj.residuals(&sim.run(&up).unwrap());
-    let rd = obj.residuals(&sim.run(&down).unwrap());
-    ru.iter()
-        .zip(&rd)
-        .map(|(a, b)| (a - b) / (2.0 * h))
-        .collect()
+fn objective(metric: Metric) -> Objective {
+    Objective::new(restricted_targets(&SimConfig::default()), metric)
+}
+
+/// Parameter indices by name.
+fn indices(names: &[&str]) -> Vec<usize> {
+    names.iter().map(|n| index_of(n).unwrap()).collect()
 }
 
 fn norm(v: &[f64]) -> f64 {
@@ -76,7 +70,7 @@ fn check_against_central(metric: Metric, tolerance: f64) {
     let mut worst = (0.0, "");
     let mut total = 0.0;
     for (j, &i) in free.iter().enumerate() {
-        let fd = central_column(&obj, &sim, &at, i, 1e-6);
+        let fd = central_difference(|q| obj.residuals(&sim.run(q).unwrap()), &at, i, 1e-6);
         let diff: Vec<f64> = jac.columns[j].iter().zip(&fd).map(|(a, b)| a - b).collect();
         // Relative to the column's size, or to the Jacobian's typical column for the
         // parameters the tracings hardly see.
@@ -105,60 +99,49 @@ fn exact_jacobian_matches_central_differences_fft() {
     check_against_central(Metric::Fft, 1e-3);
 }
 
+/// `jacobian(sim, free, threads)` on every kernel and each of `threads` is the default
+/// kernel's on one thread, bit for bit, and a column alone in its pass is the same as beside
+/// others.
+fn assert_the_same_everywhere(
+    what: &str,
+    free: &[usize],
+    threads: &[usize],
+    jacobian: impl Fn(&Simulator, &[usize], usize) -> Jacobian,
+) {
+    let base = jacobian(&Simulator::new(SimConfig::default()).unwrap(), free, 1);
+    for kernel in Kernel::supported() {
+        let sim = Simulator::new(SimConfig::default())
+            .unwrap()
+            .with_kernel(kernel)
+            .unwrap();
+        for &t in threads {
+            let j = jacobian(&sim, free, t);
+            assert_eq!(j, base, "{what}: kernel {kernel}, {t} threads");
+        }
+        let single = jacobian(&sim, &free[3..4], 1);
+        assert_eq!(
+            single.columns[0], base.columns[3],
+            "{what}: kernel {kernel}"
+        );
+    }
+}
+
 #[test]
 fn exact_jacobian_is_the_same_on_any_threads_kernel_and_chunking() {
     let obj = objective(Metric::L2);
     let at = trial_point();
-    let free: Vec<usize> = [
+    let free = indices(&[
         "R_PLAC", "C_PLAC", "K_FO", "beta_FO", "E_sysL", "R_DV", "K_DV", "L_Li", "R_vL", "C_aR",
         "U_LO",
-    ]
-    .iter()
-    .map(|n| index_of(n).unwrap())
-    .collect();
+    ]);
     assert!(free.len() > CHUNK, "more than one pass");
-    let base = jacobian_on(
-        &obj,
-        &Simulator::new(SimConfig::default()).unwrap(),
-        &at,
-        &free,
-        1,
-    )
-    .unwrap();
-    for kernel in Kernel::supported() {
-        let sim = Simulator::new(SimConfig::default())
-            .unwrap()
-            .with_kernel(kernel)
-            .unwrap();
-        for threads in [1, 2, 3] {
-            let j = jacobian_on(&obj, &sim, &at, &free, threads).unwrap();
-            assert_eq!(j, base, "kernel {kernel}, {threads} threads");
-        }
-        // A column alone in its pass is the same as beside others.
-        let single = jacobian_on(&obj, &sim, &at, &free[3..4], 1).unwrap();
-        assert_eq!(single.columns[0], base.columns[3], "kernel {kernel}");
-    }
+    assert_the_same_everywhere("exact", &free, &[1, 2, 3], |sim, free, threads| {
+        jacobian_on(&obj, sim, &at, free, threads).unwrap()
+    });
     // The orbit's Jacobian likewise.
-    let base = orbit_jacobian_on(
-        &obj,
-        &Simulator::new(SimConfig::default()).unwrap(),
-        &at,
-        &free,
-        1,
-    )
-    .unwrap();
-    for kernel in Kernel::supported() {
-        let sim = Simulator::new(SimConfig::default())
-            .unwrap()
-            .with_kernel(kernel)
-            .unwrap();
-        for threads in [1, 2] {
-            let j = orbit_jacobian_on(&obj, &sim, &at, &free, threads).unwrap();
-            assert_eq!(j, base, "orbit: kernel {kernel}, {threads} threads");
-        }
-        let single = orbit_jacobian_on(&obj, &sim, &at, &free[3..4], 1).unwrap();
-        assert_eq!(single.columns[0], base.columns[3], "orbit: kernel {kernel}");
-    }
+    assert_the_same_everywhere("orbit", &free, &[1, 2], |sim, free, threads| {
+        orbit_jacobian_on(&obj, sim, &at, free, threads).unwrap()
+    });
 }
 
 /// The largest relative column difference between two Jacobians (relative to the column's
@@ -190,7 +173,7 @@ fn settled() -> SimConfig {
 /// two drawn patients at their truth.
 fn orbit_cases(config: &SimConfig) -> Vec<(String, Objective, ParameterSet)> {
     let set = ObservationSet::from_case("B").unwrap();
-    let targets = Targets::synthetic(&restricted_fetus(), &set, config).unwrap();
+    let targets = restricted_targets(config);
     let mut cases = vec![
         (
             "growth-restricted fetus, trial point, L2".to_string(),
@@ -283,9 +266,7 @@ fn one_cycle_runs_take_the_whole_runs_derivative() {
         ..SimConfig::default()
     };
     let sim = Simulator::new(config).unwrap();
-    let set = ObservationSet::from_case("B").unwrap();
-    let targets = Targets::synthetic(&restricted_fetus(), &set, &config).unwrap();
-    let obj = Objective::new(targets, Metric::L2);
+    let obj = Objective::new(restricted_targets(&config), Metric::L2);
     let free: Vec<usize> = (0..NUM_PARAMS).step_by(5).collect();
     let at = trial_point();
     assert_eq!(
@@ -352,12 +333,8 @@ fn the_cycle_map_conserves_volume() {
 #[test]
 fn exact_jacobian_carries_the_noise_weights_and_the_prior_rows() {
     use fetalfarm_shared::fit::prior::Prior;
-    let set = ObservationSet::from_case("B").unwrap();
-    let targets = Targets::synthetic(&restricted_fetus(), &set, &SimConfig::default()).unwrap();
-    let free: Vec<usize> = ["R_PLAC", "C_PLAC", "E_diaL", "R_DV", "K_DV"]
-        .iter()
-        .map(|n| index_of(n).unwrap())
-        .collect();
+    let targets = restricted_targets(&SimConfig::default());
+    let free = indices(&["R_PLAC", "C_PLAC", "E_diaL", "R_DV", "K_DV"]);
     let prior = Prior::around(&ParameterSet::reference(), 0.5, &free);
     let sigma = vec![0.02; targets.observed.len()];
     let obj = Objective::bayesian(targets, Metric::L2, Some(sigma), Some(prior));
@@ -369,18 +346,7 @@ fn exact_jacobian_carries_the_noise_weights_and_the_prior_rows() {
     assert_eq!(jac.residuals.len(), obj.residual_count());
     let data = obj.data_residual_count();
     for (j, &i) in free.iter().enumerate() {
-        let h = 1e-6;
-        let mut up = at;
-        up.set(i, at.get(i) * f64::exp(h)).unwrap();
-        let mut down = at;
-        down.set(i, at.get(i) * f64::exp(-h)).unwrap();
-        let ru = obj.residuals_at(&up, &sim.run(&up).unwrap());
-        let rd = obj.residuals_at(&down, &sim.run(&down).unwrap());
-        let fd: Vec<f64> = ru
-            .iter()
-            .zip(&rd)
-            .map(|(a, b)| (a - b) / (2.0 * h))
-            .collect();
+        let fd = central_difference(|q| obj.residuals_at(q, &sim.run(q).unwrap()), &at, i, 1e-6);
         let col = &jac.columns[j];
         let diff: Vec<f64> = col[..data]
             .iter()

@@ -1,8 +1,11 @@
 //! Noisy data: the noise model σ, priors, the Laplace posterior's intervals, the design
 //! ranking, and the job checks of σ and prior entries.
 
+mod common;
+
 use std::collections::BTreeMap;
 
+use common::truth_toml;
 use fetalfarm_shared::fit::evaluator::LocalEvaluator;
 use fetalfarm_shared::fit::objective::{Metric, Objective, Targets};
 use fetalfarm_shared::fit::patients::growth_restricted;
@@ -13,14 +16,6 @@ use fetalfarm_shared::methods::study::run_study;
 use fetalfarm_shared::model::params::index_of;
 use fetalfarm_shared::report::study::{Study, results_json};
 use fetalfarm_shared::*;
-
-fn truth_toml(ps: &ParameterSet) -> String {
-    let mut s = String::from("[parameters]\n");
-    for (k, v) in ps.to_map() {
-        s.push_str(&format!("{k} = {v:?}\n"));
-    }
-    s
-}
 
 #[test]
 fn with_the_right_sigma_the_data_residuals_at_the_truth_are_unit_normal() {

@@ -4,8 +4,11 @@
 //! of the best whole-step shift), index
 //! targets, every class of bad input named by file and line, and a fit end to end.
 
+mod common;
+
 use std::path::Path;
 
+use common::{central_difference, truth_toml};
 use fetalfarm_shared::fit::evaluator::LocalEvaluator;
 use fetalfarm_shared::fit::objective::{
     Metric, Objective, Targets, best_shift, cycle_at, refine_shift,
@@ -23,12 +26,12 @@ use fetalfarm_shared::*;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
-fn truth_toml(ps: &ParameterSet) -> String {
-    let mut s = String::from("[parameters]\n");
-    for (k, v) in ps.to_map() {
-        s.push_str(&format!("{k} = {v:?}\n"));
+/// The default settings at 150 bpm.
+fn at_150_bpm() -> SimConfig {
+    SimConfig {
+        heart_rate: Some(150.0),
+        ..SimConfig::default()
     }
-    s
 }
 
 /// A run of `ps` at `hr` bpm over 21 cycles, every cycle recorded: recordings are taken
@@ -44,6 +47,23 @@ fn long_run(ps: &ParameterSet, hr: f64) -> Tracings {
         },
     )
     .unwrap()
+}
+
+/// Targets of the tracings `observed`: each `scale` × `run`'s last cycle, started `shift`
+/// steps into it.
+fn shifted_targets(run: &Tracings, observed: &[usize], shift: usize, scale: f64) -> Targets {
+    let n = run.samples_per_cycle;
+    Targets {
+        observed: observed.to_vec(),
+        samples: n,
+        values: observed
+            .iter()
+            .map(|&i| {
+                let c = run.last_cycle(i);
+                (0..n).map(|k| scale * c[(k + shift) % n]).collect()
+            })
+            .collect(),
+    }
 }
 
 fn times(run: &Tracings) -> Vec<f64> {
@@ -67,6 +87,16 @@ fn cm_per_s(i: usize) -> Unit {
     Unit::CmPerS {
         diameter_cm: recordings::site_diameter_cm(i),
         profile: 0.5,
+    }
+}
+
+/// How a scanner records tracing `i`: the umbilical vein's pressure in mmHg, a flow as its
+/// velocity envelope.
+fn scanner_unit(i: usize) -> Unit {
+    if i == tr::p_UV {
+        Unit::MmHg
+    } else {
+        cm_per_s(i)
     }
 }
 
@@ -199,11 +229,7 @@ fn the_heart_rate_is_estimated_from_the_recordings() {
         .iter()
         .enumerate()
         .map(|(k, &i)| {
-            let unit = if i == tr::p_UV {
-                Unit::MmHg
-            } else {
-                cm_per_s(i)
-            };
+            let unit = scanner_unit(i);
             let take = Take {
                 start: 17.0 * 60.0 / hr + 0.0537 * k as f64,
                 rate_hz: 200.0,
@@ -233,27 +259,11 @@ fn the_heart_rate_is_estimated_from_the_recordings() {
 /// objective finds s and fits exactly.
 #[test]
 fn the_alignment_recovers_a_known_shift() {
-    let ps = scanner_patient(3);
-    let cfg = SimConfig {
-        heart_rate: Some(150.0),
-        ..SimConfig::default()
-    };
-    let run = model::simulate(&ps, &cfg).unwrap();
+    let run = model::simulate(&scanner_patient(3), &at_150_bpm()).unwrap();
     let n = run.samples_per_cycle;
     for s0 in [0usize, 7, 237, 500, 999] {
         let observed = vec![tr::Q_AA, tr::Q_MCA, tr::p_UV, tr::Q_VDUC];
-        let values: Vec<Vec<f64>> = observed
-            .iter()
-            .map(|&i| {
-                let c = run.last_cycle(i);
-                (0..n).map(|k| c[(k + s0) % n]).collect()
-            })
-            .collect();
-        let targets = Targets {
-            observed: observed.clone(),
-            samples: n,
-            values,
-        };
+        let targets = shifted_targets(&run, &observed, s0, 1.0);
         let obj = Objective::bayesian(targets.clone(), Metric::L2, Some(vec![0.02; 4]), None)
             .with_alignment(&observed);
         for f in obj.fits(&run) {
@@ -302,23 +312,11 @@ fn fractional_points(run: &Tracings, i: usize, s_true: f64) -> Vec<(f64, f64, us
 /// 200 Hz starting between the model's steps, from the run's own cycle.
 #[test]
 fn the_alignment_recovers_a_fractional_shift() {
-    let ps = scanner_patient(3);
-    let cfg = SimConfig {
-        heart_rate: Some(150.0),
-        ..SimConfig::default()
-    };
-    let run = model::simulate(&ps, &cfg).unwrap();
+    let run = model::simulate(&scanner_patient(3), &at_150_bpm()).unwrap();
     let n = run.samples_per_cycle;
     let observed = vec![tr::Q_AA, tr::Q_MCA, tr::Q_AOM, tr::Q_VDUC];
     for s_true in [0.5, 7.25, 237.37, 500.81, 999.6] {
-        let targets = Targets {
-            observed: observed.clone(),
-            samples: n,
-            values: observed
-                .iter()
-                .map(|&i| run.last_cycle(i).to_vec())
-                .collect(),
-        };
+        let targets = shifted_targets(&run, &observed, 0, 1.0);
         let mut obj = Objective::bayesian(targets, Metric::L2, Some(vec![0.02; 4]), None)
             .with_alignment(&observed);
         for &i in &observed {
@@ -375,24 +373,19 @@ fn the_alignment_recovers_a_fractional_shift() {
 fn residuals_are_continuous_across_a_change_of_the_whole_step_shift() {
     use fetalfarm_shared::model::params::p;
     let ps = scanner_patient(2);
-    let cfg = SimConfig {
-        heart_rate: Some(150.0),
-        ..SimConfig::default()
-    };
-    let sim = Simulator::new(cfg).unwrap();
+    let sim = Simulator::new(at_150_bpm()).unwrap();
     let run = sim.run(&ps).unwrap();
-    let n = run.samples_per_cycle;
     let i = tr::Q_AA;
     let pts = fractional_points(&run, i, 311.4);
     let peak = run.last_cycle(i).iter().fold(0.0f64, |m, v| m.max(v.abs()));
-    let targets = Targets {
-        observed: vec![i],
-        samples: n,
-        values: vec![run.last_cycle(i).to_vec()],
-    };
-    let obj = Objective::bayesian(targets, Metric::L2, Some(vec![0.02]), None)
-        .with_alignment(&[i])
-        .with_recording_points(i, &pts, 1.0 / (0.02 * peak));
+    let obj = Objective::bayesian(
+        shifted_targets(&run, &[i], 0, 1.0),
+        Metric::L2,
+        Some(vec![0.02]),
+        None,
+    )
+    .with_alignment(&[i])
+    .with_recording_points(i, &pts, 1.0 / (0.02 * peak));
     let whole: Vec<usize> = pts.iter().map(|q| q.0.floor() as usize).collect();
     let y: Vec<f64> = pts.iter().map(|q| q.1).collect();
     // 41 points over ±4% of E_sysL.
@@ -452,26 +445,11 @@ fn residuals_are_continuous_across_a_change_of_the_whole_step_shift() {
 #[test]
 fn aligned_and_index_residuals_have_exact_derivatives() {
     let ps = scanner_patient(4);
-    let cfg = SimConfig {
-        heart_rate: Some(150.0),
-        ..SimConfig::default()
-    };
+    let cfg = at_150_bpm();
     let run = model::simulate(&ps, &cfg).unwrap();
-    let n = run.samples_per_cycle;
     let observed = vec![tr::Q_AA, tr::Q_VDUC];
-    let values = observed
-        .iter()
-        .map(|&i| {
-            let c = run.last_cycle(i);
-            (0..n).map(|k| 1.03 * c[(k + 311) % n]).collect()
-        })
-        .collect();
     let obj = Objective::bayesian(
-        Targets {
-            observed: observed.clone(),
-            samples: n,
-            values,
-        },
+        shifted_targets(&run, &observed, 311, 1.03),
         Metric::L2,
         Some(vec![0.02; 2]),
         None,
@@ -491,17 +469,11 @@ fn aligned_and_index_residuals_have_exact_derivatives() {
     let jac = fetalfarm_shared::fit::jacobian::exact_jacobian(&obj, &cfg, &ps, &free, 1).unwrap();
     let sim = Simulator::new(cfg).unwrap();
     for (c, &i) in free.iter().enumerate() {
-        let h = 1e-5;
-        let at = |f: f64| {
-            let mut q = ps;
-            q.set(i, ps.get(i) * f64::exp(f)).unwrap();
-            obj.residuals(&sim.run(&q).unwrap())
-        };
-        let (rp, rm) = (at(h), at(-h));
+        let column = central_difference(|q| obj.residuals(&sim.run(q).unwrap()), &ps, i, 1e-5);
         let rows = obj.data_residual_count();
         // The index rows (the last five) and the aligned rows.
         for r in (0..rows).rev().take(5).chain([3, 40, 90]) {
-            let fd = (rp[r] - rm[r]) / (2.0 * h);
+            let fd = column[r];
             let ex = jac.columns[c][r];
             assert!(
                 (fd - ex).abs() < 1e-4 * (1.0 + fd.abs()),
@@ -541,11 +513,7 @@ fn scanner_job(
     .iter()
     .enumerate()
     {
-        let unit = if i == tr::p_UV {
-            Unit::MmHg
-        } else {
-            cm_per_s(i)
-        };
+        let unit = scanner_unit(i);
         let take = Take {
             start: (17.0 + 0.17 * k as f64) * 60.0 / hr + 0.0123 * k as f64,
             rate_hz: 200.0,
@@ -711,14 +679,7 @@ fn every_class_of_bad_recording_is_named_by_file_and_line() {
 fn six_recordings_fit_end_to_end() {
     let dir = tempfile::tempdir().unwrap();
     let ps = scanner_patient(5);
-    let run = model::simulate(
-        &ps,
-        &SimConfig {
-            heart_rate: Some(150.0),
-            ..SimConfig::default()
-        },
-    )
-    .unwrap();
+    let run = model::simulate(&ps, &at_150_bpm()).unwrap();
     let pi = pulsatility_index(run.last_cycle(tr::Q_APOL));
     let index = format!(
         "\n[[index]]\ntracing = \"Q_APOL\"\nkind = \"PI\"\nvalue = {pi}\nsd = {}\n",
