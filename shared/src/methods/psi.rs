@@ -146,7 +146,22 @@ impl Psi {
             self.pending = Some(block);
         }
         let p = self.pending.as_ref().expect("set above");
-        Some(p.iter().map(|u| from_log(u, &self.lo, &self.hi)).collect())
+        // The coordinates that are the centre's (every one not free) have the centre's
+        // exponential: taken once, not once per point. The same values as `from_log`'s.
+        let at_centre = from_log(&self.centre, &self.lo, &self.hi);
+        Some(
+            p.iter()
+                .map(|u| {
+                    let mut v = *at_centre.values();
+                    for (i, x) in v.iter_mut().enumerate() {
+                        if u[i].to_bits() != self.centre[i].to_bits() {
+                            *x = u[i].clamp(self.lo[i], self.hi[i]).exp();
+                        }
+                    }
+                    ParameterSet::from_values(v).expect("exp of a finite number is positive")
+                })
+                .collect(),
+        )
     }
 
     /// The objective values of the block last asked (+∞ for diverged runs).
@@ -252,52 +267,72 @@ impl Psi {
 /// of `n` points in [0, 1]^d, built point by point; each point is the one of `candidates`
 /// random Latin candidates whose distance to its nearest chosen point is closest to the
 /// ideal spacing n / n^(1/d).
+///
+/// Points are bins until the end, so distances between them are whole numbers: their
+/// squares are summed in integers (exact, as the sums of squares in floating point were,
+/// so the points are the same bit for bit), a dimension at a time over all chosen points
+/// (a loop the compiler vectorises), and no candidate allocates.
 pub fn ihs(n: usize, d: usize, candidates: usize, rng: &mut impl Rng) -> Vec<Vec<f64>> {
+    if d == 0 {
+        return vec![Vec::new(); n];
+    }
+    let n32 = u32::try_from(n).expect("a block of fewer than 2³² points");
     // Free bins per dimension.
-    let mut free: Vec<Vec<usize>> = (0..d).map(|_| (0..n).collect()).collect();
-    let mut bins: Vec<Vec<usize>> = Vec::with_capacity(n);
+    let mut free: Vec<Vec<u32>> = (0..d).map(|_| (0..n32).collect()).collect();
+    // The chosen points' bins, a column per dimension.
+    let mut columns: Vec<Vec<u32>> = (0..d).map(|_| Vec::with_capacity(n)).collect();
     let ideal = n as f64 / (n as f64).powf(1.0 / d as f64);
+    let mut cand = vec![0usize; d];
+    let mut point = vec![0u32; d];
+    let mut best = vec![0usize; d];
+    let mut squares: Vec<u64> = Vec::with_capacity(n);
     for k in 0..n {
         let remaining = n - k;
-        let mut best: Option<(Vec<usize>, f64)> = None;
+        let mut best_score: Option<f64> = None;
         let tries = if k == 0 || remaining == 1 {
             1
         } else {
             candidates
         };
         for _ in 0..tries {
-            let cand: Vec<usize> = (0..d).map(|_| rng.random_range(0..remaining)).collect();
-            let point: Vec<usize> = cand.iter().enumerate().map(|(j, &c)| free[j][c]).collect();
-            let nearest = bins
-                .iter()
-                .map(|b| {
-                    b.iter()
-                        .zip(&point)
-                        .map(|(&a, &p)| (a as f64 - p as f64).powi(2))
-                        .sum::<f64>()
-                })
-                .fold(f64::INFINITY, f64::min)
-                .sqrt();
+            for (j, c) in cand.iter_mut().enumerate() {
+                *c = rng.random_range(0..remaining);
+                point[j] = free[j][*c];
+            }
+            let nearest = nearest_squared(&columns, &point, &mut squares)
+                .map_or(f64::INFINITY, |s| (s as f64).sqrt());
             let score = (nearest - ideal).abs();
-            if best.as_ref().is_none_or(|(_, s)| score < *s) {
-                best = Some((cand, score));
+            if best_score.is_none_or(|s| score < s) {
+                best_score = Some(score);
+                best.copy_from_slice(&cand);
             }
         }
-        let (cand, _) = best.expect("at least one candidate");
-        let point: Vec<usize> = cand
-            .iter()
-            .enumerate()
-            .map(|(j, &c)| free[j].swap_remove(c))
-            .collect();
-        bins.push(point);
+        for (j, &c) in best.iter().enumerate() {
+            columns[j].push(free[j].swap_remove(c));
+        }
     }
-    bins.into_iter()
-        .map(|b| {
-            b.into_iter()
-                .map(|bin| (bin as f64 + rng.random::<f64>()) / n as f64)
+    (0..n)
+        .map(|k| {
+            columns
+                .iter()
+                .map(|col| (col[k] as f64 + rng.random::<f64>()) / n as f64)
                 .collect()
         })
         .collect()
+}
+
+/// The least squared distance from `point` to the chosen points (`columns[j]`: their bins
+/// in dimension j), or `None` if there are none; `squares` is room for the sums.
+fn nearest_squared(columns: &[Vec<u32>], point: &[u32], squares: &mut Vec<u64>) -> Option<u64> {
+    squares.clear();
+    squares.resize(columns[0].len(), 0);
+    for (col, &p) in columns.iter().zip(point) {
+        for (s, &a) in squares.iter_mut().zip(col) {
+            let d = u64::from(a.abs_diff(p));
+            *s += d * d;
+        }
+    }
+    squares.iter().copied().min()
 }
 
 #[cfg(test)]
@@ -313,6 +348,118 @@ mod tests {
             let mut bins: Vec<usize> = pts.iter().map(|p| (p[j] * 50.0) as usize).collect();
             bins.sort();
             assert_eq!(bins, (0..50).collect::<Vec<_>>(), "dimension {j}");
+        }
+    }
+
+    /// IHS as it was first written, with its distances summed in floating point: the
+    /// reference the integer sums must match bit for bit.
+    fn ihs_in_floating_point(
+        n: usize,
+        d: usize,
+        candidates: usize,
+        rng: &mut impl Rng,
+    ) -> Vec<Vec<f64>> {
+        let mut free: Vec<Vec<usize>> = (0..d).map(|_| (0..n).collect()).collect();
+        let mut bins: Vec<Vec<usize>> = Vec::with_capacity(n);
+        let ideal = n as f64 / (n as f64).powf(1.0 / d as f64);
+        for k in 0..n {
+            let remaining = n - k;
+            let mut best: Option<(Vec<usize>, f64)> = None;
+            let tries = if k == 0 || remaining == 1 {
+                1
+            } else {
+                candidates
+            };
+            for _ in 0..tries {
+                let cand: Vec<usize> = (0..d).map(|_| rng.random_range(0..remaining)).collect();
+                let point: Vec<usize> = cand.iter().enumerate().map(|(j, &c)| free[j][c]).collect();
+                let nearest = bins
+                    .iter()
+                    .map(|b| {
+                        b.iter()
+                            .zip(&point)
+                            .map(|(&a, &p)| (a as f64 - p as f64).powi(2))
+                            .sum::<f64>()
+                    })
+                    .fold(f64::INFINITY, f64::min)
+                    .sqrt();
+                let score = (nearest - ideal).abs();
+                if best.as_ref().is_none_or(|(_, s)| score < *s) {
+                    best = Some((cand, score));
+                }
+            }
+            let (cand, _) = best.expect("at least one candidate");
+            let point: Vec<usize> = cand
+                .iter()
+                .enumerate()
+                .map(|(j, &c)| free[j].swap_remove(c))
+                .collect();
+            bins.push(point);
+        }
+        bins.into_iter()
+            .map(|b| {
+                b.into_iter()
+                    .map(|bin| (bin as f64 + rng.random::<f64>()) / n as f64)
+                    .collect()
+            })
+            .collect()
+    }
+
+    #[test]
+    fn ihs_in_integers_gives_the_floating_point_points_bit_for_bit() {
+        let bits = |pts: &[Vec<f64>]| -> Vec<Vec<u64>> {
+            pts.iter()
+                .map(|p| p.iter().map(|v| v.to_bits()).collect())
+                .collect()
+        };
+        for (seed, n, d, candidates) in [
+            (1, 1, 1, 5),
+            (2, 2, 3, 5),
+            (3, 7, 1, 5),
+            (4, 50, 4, 5),
+            (5, 50, 7, 1),
+            (6, 200, 4, 5),
+            (7, 200, 12, 10),
+            (8, 333, 72, 5),
+            (9, 1000, 4, 5),
+            (10, 2000, 3, 50),
+        ] {
+            let mut a = seeds::rng(seed, 17);
+            let mut b = seeds::rng(seed, 17);
+            let fast = ihs(n, d, candidates, &mut a);
+            let reference = ihs_in_floating_point(n, d, candidates, &mut b);
+            assert_eq!(fast.len(), n);
+            assert!(fast.iter().all(|p| p.len() == d));
+            assert_eq!(bits(&fast), bits(&reference), "seed {seed}, n {n}, d {d}");
+            // Both drew the same numbers: the streams are at the same place after.
+            assert_eq!(a.random::<u64>(), b.random::<u64>(), "seed {seed}");
+        }
+    }
+
+    #[test]
+    fn a_block_asked_is_its_points_exp_bit_for_bit() {
+        let reference = ParameterSet::reference();
+        let mut bounds = Bounds::around(&reference, 10.0);
+        bounds.free = vec![0, 5, 17, 40];
+        let cfg = PsiConfig {
+            block: 30,
+            ..PsiConfig::default()
+        };
+        let mut psi = Psi::new(cfg, &reference, &bounds, 4, 2);
+        for round in 0..3 {
+            let block = psi.ask().unwrap();
+            let pending = psi.pending.clone().unwrap();
+            assert_eq!(block.len(), pending.len());
+            for (ps, u) in block.iter().zip(&pending) {
+                let want = from_log(u, &psi.lo, &psi.hi);
+                let bits = |p: &ParameterSet| p.values().map(f64::to_bits);
+                assert_eq!(bits(ps), bits(&want), "round {round}");
+            }
+            // The second block moves the centre (a lower value), the third does not.
+            let values: Vec<f64> = (0..block.len())
+                .map(|k| 10.0 - (round * k) as f64 * 0.1)
+                .collect();
+            psi.tell(&values);
         }
     }
 
