@@ -727,24 +727,22 @@ impl Farm {
             LmAsk::Residuals(points) => {
                 let pieces = points.len().div_ceil(self.config.piece.max(1));
                 let per = points.len().div_ceil(pieces.max(1)).max(1);
-                let waits: Vec<_> = points
-                    .chunks(per)
-                    .map(|chunk| {
+                // All queued at once, under one lock of the scheduler.
+                let rxs = self.scheduler.submit_many(
+                    id,
+                    points.chunks(per).map(|chunk| {
                         let mut params = Vec::with_capacity(chunk.len() * NUM_PARAMS);
                         for ps in chunk {
                             params.extend_from_slice(ps.values());
                         }
-                        let rx = self.scheduler.submit(
-                            id,
-                            TaskSpec::Residuals {
-                                context: hash.to_string(),
-                                params,
-                                residuals: m,
-                            },
-                        );
-                        (chunk.len(), rx)
-                    })
-                    .collect();
+                        TaskSpec::Residuals {
+                            context: hash.to_string(),
+                            params,
+                            residuals: m,
+                        }
+                    }),
+                );
+                let waits = points.chunks(per).map(<[_]>::len).zip(rxs);
                 let mut out = Vec::with_capacity(points.len());
                 for (n, rx) in waits {
                     let out_of = rx.await.map_err(|_| DriveError::Stopped)?.map_err(err)?;
@@ -762,22 +760,17 @@ impl Farm {
                 // The orbit's columns share a run to the last cycle and the start state's
                 // passes: one task, its passes on the worker's threads.
                 let per = if *orbit { free.len().max(1) } else { CHUNK };
-                let waits: Vec<_> = free
-                    .chunks(per)
-                    .map(|chunk| {
-                        let rx = self.scheduler.submit(
-                            id,
-                            TaskSpec::Jacobian {
-                                context: hash.to_string(),
-                                point: point.values().to_vec(),
-                                free: chunk.iter().map(|&i| i as u32).collect(),
-                                residuals: m,
-                                orbit: *orbit,
-                            },
-                        );
-                        (chunk.len(), rx)
-                    })
-                    .collect();
+                let rxs = self.scheduler.submit_many(
+                    id,
+                    free.chunks(per).map(|chunk| TaskSpec::Jacobian {
+                        context: hash.to_string(),
+                        point: point.values().to_vec(),
+                        free: chunk.iter().map(|&i| i as u32).collect(),
+                        residuals: m,
+                        orbit: *orbit,
+                    }),
+                );
+                let waits = free.chunks(per).map(<[_]>::len).zip(rxs);
                 let mut residuals = Vec::new();
                 let mut columns = Vec::with_capacity(free.len());
                 let mut diverged = false;
@@ -867,23 +860,28 @@ impl Farm {
         }
         .into_iter()
         .collect();
-        let mut waits = Vec::new();
-        for (k, chunk) in block.chunks(piece).enumerate() {
-            let k = k as u32;
-            if done.get(&k).is_some_and(|v| v.len() == chunk.len()) {
-                continue;
-            }
-            let mut params = Vec::with_capacity(chunk.len() * NUM_PARAMS);
-            for ps in chunk {
-                params.extend_from_slice(ps.values());
-            }
-            let rx = self.scheduler.submit(
-                id,
+        let missing: Vec<(u32, &[fetalfarm_shared::ParameterSet])> = block
+            .chunks(piece)
+            .enumerate()
+            .map(|(k, chunk)| (k as u32, chunk))
+            .filter(|(k, chunk)| done.get(k).is_none_or(|v| v.len() != chunk.len()))
+            .collect();
+        // All queued at once, under one lock of the scheduler.
+        let rxs = self.scheduler.submit_many(
+            id,
+            missing.iter().map(|(_, chunk)| {
+                let mut params = Vec::with_capacity(chunk.len() * NUM_PARAMS);
+                for ps in *chunk {
+                    params.extend_from_slice(ps.values());
+                }
                 TaskSpec::Eval {
                     context: hash.to_string(),
                     params,
-                },
-            );
+                }
+            }),
+        );
+        let mut waits = Vec::new();
+        for (&(k, chunk), rx) in missing.iter().zip(rxs) {
             let me = self.clone();
             let id = id.to_string();
             let n = chunk.len();

@@ -10,7 +10,7 @@ use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use prometheus_client::metrics::histogram::{Histogram, exponential_buckets};
-use tokio::sync::{Notify, oneshot};
+use tokio::sync::oneshot;
 
 use fetalfarm_shared::job::Method;
 use fetalfarm_shared::methods::study::RunResult;
@@ -359,9 +359,21 @@ pub struct Counters {
     pub latency_count: u64,
 }
 
+/// A lease waiting for work: tasks queued later are handed to it directly, in the order
+/// the leases came.
+struct Waiter {
+    id: u64,
+    worker: String,
+    max: usize,
+    tx: oneshot::Sender<Vec<Leased>>,
+}
+
 struct Inner {
     tasks: HashMap<String, Entry>,
     queue: VecDeque<String>,
+    /// Leases waiting for work, oldest first; only while the queue holds nothing they may
+    /// take.
+    waiting: VecDeque<Waiter>,
     workers: HashMap<String, WorkerInfo>,
     /// Attempts the workers must stop, per worker.
     cancels: HashMap<String, HashSet<(String, u32)>>,
@@ -381,6 +393,31 @@ struct Inner {
     counters: Counters,
 }
 
+/// A lease in the waiting list until it gets its tasks. Dropped before (timed out, or the
+/// call was dropped), it withdraws, and tasks handed to it at that very moment go back to
+/// the queue.
+struct Waiting<'a> {
+    scheduler: &'a Scheduler,
+    id: u64,
+    worker: String,
+    rx: Option<oneshot::Receiver<Vec<Leased>>>,
+}
+
+impl Drop for Waiting<'_> {
+    fn drop(&mut self) {
+        let Some(mut rx) = self.rx.take() else {
+            return;
+        };
+        let mut g = self.scheduler.lock();
+        g.waiting.retain(|w| w.id != self.id);
+        // Sent under the lock, so whatever was handed over before is there now.
+        if let Ok(tasks) = rx.try_recv() {
+            Scheduler::give_back(&mut g, &self.worker, tasks);
+            self.scheduler.dispatch(&mut g);
+        }
+    }
+}
+
 /// A snapshot for metrics and health.
 #[derive(Debug, Clone)]
 pub struct Snapshot {
@@ -392,7 +429,6 @@ pub struct Snapshot {
 
 pub struct Scheduler {
     inner: Mutex<Inner>,
-    work: Notify,
     pub config: SchedulerConfig,
     /// Run times of completed tasks, s (exported as `fetalfarm_task_latency_seconds`).
     pub latency: Histogram,
@@ -409,6 +445,7 @@ impl Scheduler {
             inner: Mutex::new(Inner {
                 tasks: HashMap::new(),
                 queue: VecDeque::new(),
+                waiting: VecDeque::new(),
                 workers: HashMap::new(),
                 cancels: HashMap::new(),
                 durations: Default::default(),
@@ -419,7 +456,6 @@ impl Scheduler {
                 epoch: new_epoch(),
                 counters: Counters::default(),
             }),
-            work: Notify::new(),
             config,
             latency: Histogram::new(latency_buckets()),
         })
@@ -433,35 +469,52 @@ impl Scheduler {
 
     /// Queues a task; the receiver gets its outcome.
     pub fn submit(&self, job_id: &str, spec: TaskSpec) -> oneshot::Receiver<Outcome> {
-        let (tx, rx) = oneshot::channel();
+        self.submit_many(job_id, [spec])
+            .pop()
+            .expect("one receiver per task")
+    }
+
+    /// Queues tasks together (a PSI block's pieces, an LM ask's runs), under one lock; the
+    /// receivers get their outcomes, in order.
+    pub fn submit_many(
+        &self,
+        job_id: &str,
+        specs: impl IntoIterator<Item = TaskSpec>,
+    ) -> Vec<oneshot::Receiver<Outcome>> {
+        let specs: Vec<TaskSpec> = specs.into_iter().collect(); // built before the lock
         let mut g = self.lock();
-        if g.closed_jobs.contains(job_id) {
-            let _ = tx.send(Err(TaskError::Cancelled));
-            return rx;
+        let closed = g.closed_jobs.contains(job_id);
+        let mut out = Vec::new();
+        for spec in specs {
+            let (tx, rx) = oneshot::channel();
+            out.push(rx);
+            if closed {
+                let _ = tx.send(Err(TaskError::Cancelled));
+                continue;
+            }
+            g.next_id += 1;
+            let id = format!("t{}-{}", g.epoch, g.next_id);
+            g.tasks.insert(
+                id.clone(),
+                Entry {
+                    job_id: job_id.to_string(),
+                    spec: Arc::new(spec),
+                    started: 0,
+                    failures: 0,
+                    last_failure: String::new(),
+                    queued: true,
+                    speculated: false,
+                    running: Vec::new(),
+                    excluded: HashSet::new(),
+                    invalid_from: HashSet::new(),
+                    reply: Some(tx),
+                },
+            );
+            g.queue.push_back(id);
+            g.counters.tasks_submitted += 1;
         }
-        g.next_id += 1;
-        let id = format!("t{}-{}", g.epoch, g.next_id);
-        g.tasks.insert(
-            id.clone(),
-            Entry {
-                job_id: job_id.to_string(),
-                spec: Arc::new(spec),
-                started: 0,
-                failures: 0,
-                last_failure: String::new(),
-                queued: true,
-                speculated: false,
-                running: Vec::new(),
-                excluded: HashSet::new(),
-                invalid_from: HashSet::new(),
-                reply: Some(tx),
-            },
-        );
-        g.queue.push_back(id);
-        g.counters.tasks_submitted += 1;
-        drop(g);
-        self.work.notify_waiters();
-        rx
+        self.dispatch(&mut g);
+        out
     }
 
     pub fn register(&self, name: &str, slots: u32) -> String {
@@ -524,15 +577,64 @@ impl Scheduler {
     /// was refused) keeps its place in the queue.
     pub fn try_lease(&self, worker: &str, max: usize) -> Option<Vec<Leased>> {
         let mut g = self.lock();
+        g.workers.get_mut(worker)?.last_seen = Instant::now();
+        Some(self.take(&mut g, worker, max))
+    }
+
+    /// Like [`try_lease`](Self::try_lease), waiting up to `wait` for work. A lease that
+    /// finds nothing joins the waiting leases, and the tasks queued next are handed to it
+    /// at once by whoever queues them: no lease polls, and none is woken for nothing.
+    pub async fn lease(&self, worker: &str, max: usize, wait: Duration) -> Option<Vec<Leased>> {
+        let mut waiting = {
+            let mut g = self.lock();
+            g.workers.get_mut(worker)?.last_seen = Instant::now();
+            let got = self.take(&mut g, worker, max);
+            if !got.is_empty() || wait.is_zero() {
+                return Some(got);
+            }
+            let (tx, rx) = oneshot::channel();
+            g.next_id += 1;
+            let id = g.next_id;
+            g.waiting.push_back(Waiter {
+                id,
+                worker: worker.to_string(),
+                max,
+                tx,
+            });
+            Waiting {
+                scheduler: self,
+                id,
+                worker: worker.to_string(),
+                rx: Some(rx),
+            }
+        };
+        let rx = waiting.rx.as_mut().expect("not taken yet");
+        match tokio::time::timeout(wait, rx).await {
+            Ok(Ok(tasks)) => {
+                waiting.rx = None;
+                Some(tasks)
+            }
+            // Dropped unanswered: the worker was forgotten meanwhile.
+            Ok(Err(_)) => {
+                waiting.rx = None;
+                None
+            }
+            // Nothing came: withdrawn by `waiting`'s drop (which gives back anything handed
+            // over at the last moment).
+            Err(_) => Some(Vec::new()),
+        }
+    }
+
+    /// Takes up to `max` queued tasks for `worker` (see [`try_lease`](Self::try_lease)).
+    fn take(&self, g: &mut Inner, worker: &str, max: usize) -> Vec<Leased> {
         let now = Instant::now();
         let ttl = self.config.lease_ttl;
-        g.workers.get_mut(worker)?.last_seen = now;
         let Inner {
             tasks,
             queue,
             workers,
             ..
-        } = &mut *g;
+        } = g;
         let mut out = Vec::new();
         let mut skipped = Vec::new();
         let mut left = queue.len();
@@ -563,7 +665,7 @@ impl Scheduler {
                 expires: now + ttl,
             });
             out.push(Leased {
-                task_id: id.clone(),
+                task_id: id,
                 attempt,
                 job_id: e.job_id.clone(),
                 spec: e.spec.clone(),
@@ -572,19 +674,48 @@ impl Scheduler {
         for id in skipped.into_iter().rev() {
             queue.push_front(id);
         }
-        Some(out)
+        out
     }
 
-    /// Like [`try_lease`](Self::try_lease), waiting up to `wait` for work.
-    pub async fn lease(&self, worker: &str, max: usize, wait: Duration) -> Option<Vec<Leased>> {
-        let deadline = Instant::now() + wait;
-        loop {
-            let notified = self.work.notified();
-            let got = self.try_lease(worker, max)?;
-            if !got.is_empty() || Instant::now() >= deadline {
-                return Some(got);
+    /// Hands queued tasks to the waiting leases, oldest first. Called by whatever queues a
+    /// task, under the same lock.
+    fn dispatch(&self, g: &mut Inner) {
+        let mut kept = VecDeque::new();
+        while !g.queue.is_empty()
+            && let Some(w) = g.waiting.pop_front()
+        {
+            if w.tx.is_closed() {
+                continue; // its lease is gone (withdrawn just now)
             }
-            let _ = tokio::time::timeout_at(deadline.into(), notified).await;
+            if !g.workers.contains_key(&w.worker) {
+                continue; // forgotten: dropping `tx` tells its lease to register again
+            }
+            let got = self.take(g, &w.worker, w.max);
+            if got.is_empty() {
+                kept.push_back(w); // nothing it may run: it waits on
+                continue;
+            }
+            if let Err(got) = w.tx.send(got) {
+                Self::give_back(g, &w.worker, got);
+            }
+        }
+        kept.append(&mut g.waiting);
+        g.waiting = kept;
+    }
+
+    /// Undoes the lease of `tasks` to `worker`, which never got them: they were queued
+    /// (duplicates of stragglers too), and go back to the front of the queue, at no cost.
+    fn give_back(g: &mut Inner, worker: &str, tasks: Vec<Leased>) {
+        for t in tasks.into_iter().rev() {
+            let Some(e) = g.tasks.get_mut(&t.task_id) else {
+                continue;
+            };
+            e.running
+                .retain(|r| !(r.attempt == t.attempt && r.worker == worker));
+            if !e.queued {
+                e.queued = true;
+                g.queue.push_front(t.task_id);
+            }
         }
     }
 
@@ -723,7 +854,7 @@ impl Scheduler {
                     if e.running.is_empty() && !e.queued {
                         e.queued = true;
                         g.queue.push_front(task.to_string());
-                        self.work.notify_waiters();
+                        self.dispatch(&mut g);
                     }
                     return (true, None);
                 }
@@ -773,7 +904,7 @@ impl Scheduler {
             e.queued = true;
             g.queue.push_front(task.to_string());
             g.counters.attempts_retried += 1;
-            self.work.notify_waiters();
+            self.dispatch(g);
         }
     }
 
@@ -832,6 +963,8 @@ impl Scheduler {
             g.workers.remove(w);
             g.cancels.remove(w);
         }
+        // Their waiting leases are told to register again.
+        g.waiting.retain(|w| !gone.contains(&w.worker));
         // Expired leases (the worker's or just the task's).
         let mut failed: Vec<String> = Vec::new();
         for (id, e) in g.tasks.iter_mut() {
@@ -880,8 +1013,8 @@ impl Scheduler {
         for id in again {
             g.queue.push_back(id);
             g.counters.attempts_speculative += 1;
-            self.work.notify_waiters();
         }
+        self.dispatch(&mut g);
         // No worker at all while work waits: warn after the grace; the work waits.
         if g.workers.is_empty() && !g.tasks.is_empty() {
             let since = *g.no_workers_since.get_or_insert(now);
@@ -1277,6 +1410,91 @@ mod tests {
         let t2 = two.try_lease(&b, 1).unwrap().pop().unwrap();
         assert_ne!(t1.task_id, t2.task_id);
         assert_ne!(a, b);
+    }
+
+    /// Polls `f` once (with a waker nobody uses): whether it finished.
+    fn poll_once<F: std::future::Future>(f: &mut std::pin::Pin<Box<F>>) -> Option<F::Output> {
+        let mut cx = std::task::Context::from_waker(std::task::Waker::noop());
+        match f.as_mut().poll(&mut cx) {
+            std::task::Poll::Ready(v) => Some(v),
+            std::task::Poll::Pending => None,
+        }
+    }
+
+    fn current_thread() -> tokio::runtime::Runtime {
+        tokio::runtime::Builder::new_current_thread()
+            .enable_time()
+            .build()
+            .unwrap()
+    }
+
+    #[test]
+    fn tasks_queued_later_are_handed_to_the_waiting_leases_in_turn() {
+        current_thread().block_on(async {
+            let s = Scheduler::new(SchedulerConfig::default());
+            let (a, b) = (s.register("a", 8), s.register("b", 8));
+            let wait = Duration::from_secs(30);
+            let mut la = Box::pin(s.lease(&a, 2, wait));
+            let mut lb = Box::pin(s.lease(&b, 2, wait));
+            assert!(poll_once(&mut la).is_none() && poll_once(&mut lb).is_none());
+            // Three tasks: the oldest lease takes two (its most), the next one the third,
+            // handed over by the submission itself, with nothing left in the queue.
+            let _rx = s.submit_many("j", (0..3).map(|_| eval()));
+            let got_a = poll_once(&mut la).expect("handed over").unwrap();
+            let got_b = poll_once(&mut lb).expect("handed over").unwrap();
+            assert_eq!((got_a.len(), got_b.len()), (2, 1));
+            let mut ids: Vec<&str> = got_a
+                .iter()
+                .chain(&got_b)
+                .map(|t| t.task_id.as_str())
+                .collect();
+            ids.sort();
+            ids.dedup();
+            assert_eq!(ids.len(), 3, "no task went to both");
+            assert!(s.try_lease(&b, 8).unwrap().is_empty());
+            assert_eq!(s.snapshot().running, 3);
+        });
+    }
+
+    #[test]
+    fn a_waiting_lease_dropped_gives_back_what_it_was_handed() {
+        current_thread().block_on(async {
+            let s = Scheduler::new(SchedulerConfig::default());
+            let (a, b) = (s.register("a", 8), s.register("b", 8));
+            let mut la = Box::pin(s.lease(&a, 8, Duration::from_secs(30)));
+            assert!(poll_once(&mut la).is_none());
+            let mut rx = s.submit("j", eval());
+            // The task was handed to `a`'s lease, whose call is dropped before it answers
+            // (the worker went away): the task is queued again, at no cost.
+            drop(la);
+            assert_eq!(s.lock().waiting.len(), 0);
+            let t = s.try_lease(&b, 8).unwrap().pop().expect("given back");
+            assert!(s.complete(&b, &t.task_id, t.attempt, done()));
+            assert!(matches!(rx.try_recv(), Ok(Ok(_))));
+            assert_eq!(s.snapshot().counters.attempts_retried, 0);
+            // A lease that waits in vain withdraws: nothing is handed to it afterwards.
+            let none = s.lease(&a, 8, Duration::from_millis(20)).await.unwrap();
+            assert!(none.is_empty());
+            assert_eq!(s.lock().waiting.len(), 0);
+            let _rx = s.submit("j", eval());
+            assert_eq!(s.try_lease(&b, 8).unwrap().len(), 1);
+        });
+    }
+
+    #[test]
+    fn a_waiting_lease_of_a_forgotten_worker_is_told_to_register_again() {
+        current_thread().block_on(async {
+            let s = Scheduler::new(SchedulerConfig {
+                lease_ttl: Duration::from_millis(50),
+                ..SchedulerConfig::default()
+            });
+            let a = s.register("a", 8);
+            let mut la = Box::pin(s.lease(&a, 8, Duration::from_secs(30)));
+            assert!(poll_once(&mut la).is_none());
+            std::thread::sleep(Duration::from_millis(80));
+            s.tick();
+            assert!(poll_once(&mut la).expect("answered").is_none());
+        });
     }
 
     #[test]
