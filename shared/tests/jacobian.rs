@@ -198,6 +198,24 @@ fn orbit_cases(config: &SimConfig) -> Vec<(String, Objective, ParameterSet)> {
     cases
 }
 
+/// The orbit's Jacobian and the run's exact one of each of [`orbit_cases`] with `config`, in
+/// the free parameters `free`; their residuals are the same, bit for bit.
+fn orbit_and_run_jacobians(
+    config: &SimConfig,
+    free: &[usize],
+) -> Vec<(String, Jacobian, Jacobian)> {
+    let sim = Simulator::new(*config).unwrap();
+    orbit_cases(config)
+        .into_iter()
+        .map(|(name, obj, at)| {
+            let orbit = orbit_jacobian_on(&obj, &sim, &at, free, 2).unwrap();
+            let run = jacobian_on(&obj, &sim, &at, free, 2).unwrap();
+            assert_eq!(orbit.residuals, run.residuals, "{name}: the same residuals");
+            (name, orbit, run)
+        })
+        .collect()
+}
+
 /// Relative differences of each column (as [`worst_column`]), sorted, largest first.
 fn column_differences(a: &[Vec<f64>], b: &[Vec<f64>], free: &[usize]) -> Vec<(f64, &'static str)> {
     let mut all: Vec<(f64, &'static str)> = (0..free.len())
@@ -212,13 +230,8 @@ fn column_differences(a: &[Vec<f64>], b: &[Vec<f64>], free: &[usize]) -> Vec<(f6
 /// the sensitivity of what is left of the transient.
 #[test]
 fn the_orbit_jacobian_is_the_settled_runs_derivative() {
-    let config = settled();
-    let sim = Simulator::new(config).unwrap();
     let free: Vec<usize> = (0..NUM_PARAMS).collect();
-    for (name, obj, at) in orbit_cases(&config) {
-        let orbit = orbit_jacobian_on(&obj, &sim, &at, &free, 2).unwrap();
-        let run = jacobian_on(&obj, &sim, &at, &free, 2).unwrap();
-        assert_eq!(orbit.residuals, run.residuals, "{name}: the same residuals");
+    for (name, orbit, run) in orbit_and_run_jacobians(&settled(), &free) {
         let (rel, which) = worst_column(&orbit.columns, &run.columns, &free);
         eprintln!("{name}: largest column difference {rel:.1e} ({which})");
         // What is left after 119 cycles: 0.86¹¹⁹ ≈ 2·10⁻⁸, amplified by the transient's
@@ -233,13 +246,8 @@ fn the_orbit_jacobian_is_the_settled_runs_derivative() {
 /// placental and lower-body compliances). docs/MODEL.md quotes these figures.
 #[test]
 fn after_twenty_cycles_the_orbit_jacobian_differs_by_the_transient() {
-    let config = SimConfig::default();
-    let sim = Simulator::new(config).unwrap();
     let free: Vec<usize> = (0..NUM_PARAMS).collect();
-    for (name, obj, at) in orbit_cases(&config) {
-        let orbit = orbit_jacobian_on(&obj, &sim, &at, &free, 2).unwrap();
-        let run = jacobian_on(&obj, &sim, &at, &free, 2).unwrap();
-        assert_eq!(orbit.residuals, run.residuals, "{name}: the same residuals");
+    for (name, orbit, run) in orbit_and_run_jacobians(&SimConfig::default(), &free) {
         let all = column_differences(&orbit.columns, &run.columns, &free);
         let median = all[all.len() / 2].0;
         eprintln!(
