@@ -315,6 +315,20 @@ struct Ventricle<R> {
 }
 
 impl<R: Real> Ventricle<R> {
+    /// From a getter of parameter `i` and the indices of the ventricle's U_0, E_dia, E_sys,
+    /// R_v and K.
+    #[inline(always)]
+    fn build(v: &impl Fn(usize) -> R, [u0, e_dia, e_sys, rv, k]: [usize; 5]) -> Self {
+        Self {
+            u0: v(u0),
+            e_dia: v(e_dia),
+            e_sys: v(e_sys),
+            rv: v(rv),
+            rv2: v(rv) * v(rv),
+            k: v(k),
+        }
+    }
+
     /// Outflow and pressure: K·Q² + 2·R_v·Q = P* − p_art solved exactly (MODEL.md §3),
     /// Q = 0 when P* ≤ p_art. Written without a branch: with d clamped at 0 the root is
     /// exactly 0 and p_V exactly P*.
@@ -521,22 +535,8 @@ impl<R: Real> Model<R> {
             k_ri: v(p::K_Ri),
             ik_fo: inv(p::K_FO),
             ibeta_fo: inv(p::beta_FO),
-            left: Ventricle {
-                u0: v(p::U_LO),
-                e_dia: v(p::E_diaL),
-                e_sys: v(p::E_sysL),
-                rv: v(p::R_vL),
-                rv2: v(p::R_vL) * v(p::R_vL),
-                k: v(p::K_LO),
-            },
-            right: Ventricle {
-                u0: v(p::U_RO),
-                e_dia: v(p::E_diaR),
-                e_sys: v(p::E_sysR),
-                rv: v(p::R_vR),
-                rv2: v(p::R_vR) * v(p::R_vR),
-                k: v(p::K_RO),
-            },
+            left: Ventricle::build(&v, [p::U_LO, p::E_diaL, p::E_sysL, p::R_vL, p::K_LO]),
+            right: Ventricle::build(&v, [p::U_RO, p::E_diaR, p::E_sysR, p::R_vR, p::K_RO]),
             u_alo: v(p::U_aLO),
             ic_al: inv(p::C_aL),
             u_aro: v(p::U_aRO),
@@ -547,6 +547,11 @@ impl<R: Real> Model<R> {
     /// The algebraic outputs A1–A30 at state `x` (writes `y`) and the increments
     /// `dt·f(x)` of D1–D29 (writes `dx`), with ventricular activation `a` and atrial
     /// activation `aa`.
+    ///
+    /// One function on purpose, though long: split into the outputs and the derivatives
+    /// (an array or a struct of values between them, the statements in their order or not),
+    /// the exact Jacobian's dual passes ran 4–11% slower in `fetalfarm bench`, the plain
+    /// runs alike. Its sections follow the paper's equations instead.
     #[inline(always)]
     pub fn increment(
         &self,
@@ -1224,6 +1229,12 @@ impl Simulator {
         self.dual_generic(params, seeds, x0, cycles, tracings)
     }
 
+    // The per-instruction-set entry points (these two and `run_batch_avx512`/`_avx2`) are
+    // written out rather than made by a macro: each is a one-line call that exists only to
+    // compile the generic body with its `#[target_feature]`, the two pairs differ in shape
+    // (a const generic here, a lane type there), and a macro taking generics and lane types
+    // as tokens would be longer than the four functions and hide the `unsafe` items whose
+    // safety the callers state.
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx512f,avx512dq,avx512vl,avx2")]
     unsafe fn dual_avx512<const K: usize>(
