@@ -126,99 +126,9 @@ impl Targets {
             .split(',')
             .map(str::trim)
             .collect();
-        if header.first() != Some(&"t") {
-            return Err(err("the first column must be `t` (seconds)".into()));
-        }
-        let mut cols = Vec::new();
-        for name in &header[1..] {
-            let i = tracing_index(name)
-                .ok_or_else(|| err(format!("unknown tracing column `{name}`")))?;
-            if cols.contains(&i) {
-                return Err(err(format!("column `{name}` appears twice")));
-            }
-            cols.push(i);
-        }
-        if cols.is_empty() {
-            return Err(err("no tracing columns".into()));
-        }
-        let mut t = Vec::new();
-        let mut data: Vec<Vec<f64>> = vec![Vec::new(); cols.len()];
-        for (n, line) in lines.enumerate() {
-            let fields: Vec<&str> = line.split(',').map(str::trim).collect();
-            if fields.len() != header.len() {
-                return Err(err(format!(
-                    "row {}: {} fields, the header has {}",
-                    n + 2,
-                    fields.len(),
-                    header.len()
-                )));
-            }
-            let parse = |s: &str, col: &str| {
-                s.parse::<f64>()
-                    .ok()
-                    .filter(|v| v.is_finite())
-                    .ok_or_else(|| {
-                        err(format!(
-                            "row {}, column `{col}`: `{s}` is not a number",
-                            n + 2
-                        ))
-                    })
-            };
-            let time = parse(fields[0], "t")?;
-            if let Some(&last) = t.last()
-                && time <= last
-            {
-                return Err(err(format!("row {}: times must increase", n + 2)));
-            }
-            t.push(time);
-            for (j, f) in fields[1..].iter().enumerate() {
-                data[j].push(parse(f, header[j + 1])?);
-            }
-        }
-        let steps = config
-            .steps_per_cycle()
-            .map_err(|e| err(format!("settings: {e}")))?;
-        let tc = config
-            .timing()
-            .map_err(|e| err(format!("settings: {e}")))?
-            .t_c;
-        let dt = config.dt;
-        if t.len() < 4 {
-            return Err(err(format!(
-                "{} samples: too few for a cardiac cycle",
-                t.len()
-            )));
-        }
-        let spacing = (t[t.len() - 1] - t[0]) / (t.len() - 1) as f64;
-        if t[t.len() - 1] - t[0] < tc - 1.5 * spacing {
-            return Err(err(format!(
-                "the samples cover {:.4} s, less than one {tc} s cardiac cycle",
-                t[t.len() - 1] - t[0]
-            )));
-        }
-        // The last cycle: samples with t > t_end − t_c (+ half a spacing for rounding).
-        let t_end = t[t.len() - 1];
-        let start = t.partition_point(|&x| x < t_end - tc + 0.5 * spacing);
-        let on_grid = t.len() - start == steps
-            && t[start..]
-                .iter()
-                .enumerate()
-                .all(|(k, &x)| (x - (t[start] + k as f64 * dt)).abs() < 1e-6 * dt.max(1e-12));
-        let mut observed: Vec<(usize, Vec<f64>)> = Vec::new();
-        for (j, &i) in cols.iter().enumerate() {
-            let cycle = if on_grid {
-                data[j][start..].to_vec()
-            } else {
-                resample_periodic(&t[start..], &data[j][start..], tc, steps, t[start])
-            };
-            observed.push((i, cycle));
-        }
-        observed.sort_by_key(|(i, _)| *i);
-        Ok(Self {
-            observed: observed.iter().map(|(i, _)| *i).collect(),
-            samples: steps,
-            values: observed.into_iter().map(|(_, v)| v).collect(),
-        })
+        let cols = csv_columns(&header).map_err(err)?;
+        let (t, data) = csv_rows(lines, &header).map_err(err)?;
+        last_cycle_targets(&t, &data, &cols, config).map_err(err)
     }
 
     /// Adds white noise to every target sample: level·peak·z, z standard normal from a
@@ -246,6 +156,112 @@ impl Targets {
     pub fn names(&self) -> Vec<&'static str> {
         self.observed.iter().map(|&i| TRACING_NAMES[i]).collect()
     }
+}
+
+/// The tracings of a measured CSV's header `t,NAME,…`, in column order.
+fn csv_columns(header: &[&str]) -> Result<Vec<usize>, String> {
+    if header.first() != Some(&"t") {
+        return Err("the first column must be `t` (seconds)".into());
+    }
+    let mut cols = Vec::new();
+    for name in &header[1..] {
+        let i = tracing_index(name).ok_or_else(|| format!("unknown tracing column `{name}`"))?;
+        if cols.contains(&i) {
+            return Err(format!("column `{name}` appears twice"));
+        }
+        cols.push(i);
+    }
+    if cols.is_empty() {
+        return Err("no tracing columns".into());
+    }
+    Ok(cols)
+}
+
+/// The rows after a measured CSV's header: the times (s, increasing) and each tracing
+/// column's values. Rows are numbered in errors as the file's lines, the header being 1.
+fn csv_rows<'a>(
+    lines: impl Iterator<Item = &'a str>,
+    header: &[&str],
+) -> Result<(Vec<f64>, Vec<Vec<f64>>), String> {
+    let mut t = Vec::new();
+    let mut data: Vec<Vec<f64>> = vec![Vec::new(); header.len() - 1];
+    for (n, line) in lines.enumerate() {
+        let fields: Vec<&str> = line.split(',').map(str::trim).collect();
+        if fields.len() != header.len() {
+            return Err(format!(
+                "row {}: {} fields, the header has {}",
+                n + 2,
+                fields.len(),
+                header.len()
+            ));
+        }
+        let parse = |s: &str, col: &str| {
+            s.parse::<f64>()
+                .ok()
+                .filter(|v| v.is_finite())
+                .ok_or_else(|| format!("row {}, column `{col}`: `{s}` is not a number", n + 2))
+        };
+        let time = parse(fields[0], "t")?;
+        if let Some(&last) = t.last()
+            && time <= last
+        {
+            return Err(format!("row {}: times must increase", n + 2));
+        }
+        t.push(time);
+        for (j, f) in fields[1..].iter().enumerate() {
+            data[j].push(parse(f, header[j + 1])?);
+        }
+    }
+    Ok((t, data))
+}
+
+/// Targets of tracings `cols` sampled at times `t` (`data`, a column each): the last
+/// cycle of the model's period, taken as it is when on the model's step grid and
+/// resampled onto it otherwise.
+fn last_cycle_targets(
+    t: &[f64],
+    data: &[Vec<f64>],
+    cols: &[usize],
+    config: &SimConfig,
+) -> Result<Targets, String> {
+    let steps = config
+        .steps_per_cycle()
+        .map_err(|e| format!("settings: {e}"))?;
+    let tc = config.timing().map_err(|e| format!("settings: {e}"))?.t_c;
+    let dt = config.dt;
+    if t.len() < 4 {
+        return Err(format!("{} samples: too few for a cardiac cycle", t.len()));
+    }
+    let spacing = (t[t.len() - 1] - t[0]) / (t.len() - 1) as f64;
+    if t[t.len() - 1] - t[0] < tc - 1.5 * spacing {
+        return Err(format!(
+            "the samples cover {:.4} s, less than one {tc} s cardiac cycle",
+            t[t.len() - 1] - t[0]
+        ));
+    }
+    // The last cycle: samples with t > t_end − t_c (+ half a spacing for rounding).
+    let t_end = t[t.len() - 1];
+    let start = t.partition_point(|&x| x < t_end - tc + 0.5 * spacing);
+    let on_grid = t.len() - start == steps
+        && t[start..]
+            .iter()
+            .enumerate()
+            .all(|(k, &x)| (x - (t[start] + k as f64 * dt)).abs() < 1e-6 * dt.max(1e-12));
+    let mut observed: Vec<(usize, Vec<f64>)> = Vec::new();
+    for (j, &i) in cols.iter().enumerate() {
+        let cycle = if on_grid {
+            data[j][start..].to_vec()
+        } else {
+            resample_periodic(&t[start..], &data[j][start..], tc, steps, t[start])
+        };
+        observed.push((i, cycle));
+    }
+    observed.sort_by_key(|(i, _)| *i);
+    Ok(Targets {
+        observed: observed.iter().map(|(i, _)| *i).collect(),
+        samples: steps,
+        values: observed.into_iter().map(|(_, v)| v).collect(),
+    })
 }
 
 /// `values` sampled at times `t` (within one cycle from `t0`), resampled at `t0 + k·T/n`

@@ -270,93 +270,119 @@ pub fn load_all(
     let mut out: Vec<Loaded> = Vec::with_capacity(specs.len());
     for (k, spec) in specs.iter().enumerate() {
         let e = |m: String| spec_err(spec, job_file, k, m);
-        let Some(tracing) = resolve_tracing(&spec.tracing) else {
-            return Err(e(format!(
-                "unknown tracing `{}` (the 59 model names of docs/MODEL.md, or {})",
-                spec.tracing,
-                ALIASES
-                    .iter()
-                    .map(|(a, m)| format!("{a} = {m}"))
-                    .collect::<Vec<_>>()
-                    .join(", ")
-            )));
-        };
-        if let Some(prev) = out.iter().find(|l| l.tracing == tracing) {
-            return Err(e(format!(
-                "tracing {} is given twice (also by {})",
-                TRACING_NAMES[tracing], prev.file
-            )));
-        }
-        let model_unit = TRACING_UNITS[tracing];
-        let unit = match spec.unit.as_str() {
-            "ml/s" => Unit::MlPerS,
-            "mmHg" => Unit::MmHg,
-            "cm/s" => {
-                let Some(d) = spec.diameter_cm else {
-                    return Err(e(format!(
-                        "unit cm/s is a velocity: give the vessel's diameter_cm to turn it into \
-                         the flow {} (Q = profile · v · π·d²/4)",
-                        TRACING_NAMES[tracing]
-                    )));
-                };
-                if !(d.is_finite() && d > 0.0 && d <= 5.0) {
-                    return Err(e(format!("diameter_cm must be in (0, 5] cm, got {d}")));
-                }
-                let profile = spec.profile.unwrap_or(DEFAULT_PROFILE);
-                if !(profile.is_finite() && profile > 0.0 && profile <= 1.0) {
-                    return Err(e(format!("profile must be in (0, 1], got {profile}")));
-                }
-                Unit::CmPerS {
-                    diameter_cm: d,
-                    profile,
-                }
-            }
-            other => {
-                return Err(e(format!(
-                    "unknown unit `{other}` (expected ml/s, cm/s or mmHg)"
-                )));
-            }
-        };
-        let wanted = match unit {
-            Unit::MmHg => "mmHg",
-            _ => "ml/s",
-        };
-        if model_unit != wanted {
-            return Err(e(format!(
-                "{} is in {model_unit}; a recording in {} cannot observe it",
-                TRACING_NAMES[tracing],
-                unit.label()
-            )));
-        }
-        if !matches!(unit, Unit::CmPerS { .. })
-            && (spec.diameter_cm.is_some() || spec.profile.is_some())
-        {
-            return Err(e(
-                "diameter_cm and profile go with unit = \"cm/s\" only".to_string()
-            ));
-        }
-        let file = spec.file.display().to_string();
-        let text = match &spec.content {
-            Some(c) => c.clone(),
-            None => read(&spec.file).map_err(|m| RecordingError {
-                file: file.clone(),
-                line: None,
-                message: m,
-            })?,
-        };
-        let (t, raw, lines) = parse_csv(&text, &file, &spec.tracing)?;
-        let f = unit.factor();
-        out.push(Loaded {
-            tracing,
-            file,
-            unit,
-            sigma: spec.sigma,
-            t,
-            v: raw.iter().map(|v| v * f).collect(),
-            lines,
-        });
+        let tracing = spec_tracing(spec, &out).map_err(e)?;
+        let unit = spec_unit(spec, tracing).map_err(e)?;
+        out.push(read_recording(spec, tracing, unit, read)?);
     }
     Ok(out)
+}
+
+/// The tracing a `[[recording]]` names: a model name or an alias, not given by an
+/// `earlier` recording.
+fn spec_tracing(spec: &RecordingSpec, earlier: &[Loaded]) -> Result<usize, String> {
+    let Some(tracing) = resolve_tracing(&spec.tracing) else {
+        return Err(format!(
+            "unknown tracing `{}` (the 59 model names of docs/MODEL.md, or {})",
+            spec.tracing,
+            ALIASES
+                .iter()
+                .map(|(a, m)| format!("{a} = {m}"))
+                .collect::<Vec<_>>()
+                .join(", ")
+        ));
+    };
+    if let Some(prev) = earlier.iter().find(|l| l.tracing == tracing) {
+        return Err(format!(
+            "tracing {} is given twice (also by {})",
+            TRACING_NAMES[tracing], prev.file
+        ));
+    }
+    Ok(tracing)
+}
+
+/// The unit of a `[[recording]]` of `tracing`: one that can observe it (mmHg for a
+/// pressure; ml/s, or cm/s with the vessel's diameter, for a flow).
+fn spec_unit(spec: &RecordingSpec, tracing: usize) -> Result<Unit, String> {
+    let unit = match spec.unit.as_str() {
+        "ml/s" => Unit::MlPerS,
+        "mmHg" => Unit::MmHg,
+        "cm/s" => velocity_unit(spec, tracing)?,
+        other => {
+            return Err(format!(
+                "unknown unit `{other}` (expected ml/s, cm/s or mmHg)"
+            ));
+        }
+    };
+    let model_unit = TRACING_UNITS[tracing];
+    let wanted = match unit {
+        Unit::MmHg => "mmHg",
+        _ => "ml/s",
+    };
+    if model_unit != wanted {
+        return Err(format!(
+            "{} is in {model_unit}; a recording in {} cannot observe it",
+            TRACING_NAMES[tracing],
+            unit.label()
+        ));
+    }
+    if !matches!(unit, Unit::CmPerS { .. })
+        && (spec.diameter_cm.is_some() || spec.profile.is_some())
+    {
+        return Err("diameter_cm and profile go with unit = \"cm/s\" only".to_string());
+    }
+    Ok(unit)
+}
+
+/// A velocity recording's unit: its vessel's diameter (cm) and velocity profile.
+fn velocity_unit(spec: &RecordingSpec, tracing: usize) -> Result<Unit, String> {
+    let Some(d) = spec.diameter_cm else {
+        return Err(format!(
+            "unit cm/s is a velocity: give the vessel's diameter_cm to turn it into \
+             the flow {} (Q = profile · v · π·d²/4)",
+            TRACING_NAMES[tracing]
+        ));
+    };
+    if !(d.is_finite() && d > 0.0 && d <= 5.0) {
+        return Err(format!("diameter_cm must be in (0, 5] cm, got {d}"));
+    }
+    let profile = spec.profile.unwrap_or(DEFAULT_PROFILE);
+    if !(profile.is_finite() && profile > 0.0 && profile <= 1.0) {
+        return Err(format!("profile must be in (0, 1], got {profile}"));
+    }
+    Ok(Unit::CmPerS {
+        diameter_cm: d,
+        profile,
+    })
+}
+
+/// Reads a checked `[[recording]]`'s samples (its own content, or its file through
+/// `read`) and converts them to the model's unit.
+fn read_recording(
+    spec: &RecordingSpec,
+    tracing: usize,
+    unit: Unit,
+    read: &dyn Fn(&std::path::Path) -> Result<String, String>,
+) -> Result<Loaded, RecordingError> {
+    let file = spec.file.display().to_string();
+    let text = match &spec.content {
+        Some(c) => c.clone(),
+        None => read(&spec.file).map_err(|m| RecordingError {
+            file: file.clone(),
+            line: None,
+            message: m,
+        })?,
+    };
+    let (t, raw, lines) = parse_csv(&text, &file, &spec.tracing)?;
+    let f = unit.factor();
+    Ok(Loaded {
+        tracing,
+        file,
+        unit,
+        sigma: spec.sigma,
+        t,
+        v: raw.iter().map(|v| v * f).collect(),
+        lines,
+    })
 }
 
 /// Reads a recording CSV: header `t,value` (the second column may also be named after the
@@ -380,27 +406,8 @@ pub fn parse_csv(
         .from_reader(text.as_bytes());
     let header = rdr
         .headers()
-        .map_err(|e| err(Some(1), format!("the header does not parse: {e}")))?
-        .clone();
-    let names: Vec<String> = header
-        .iter()
-        .map(|h| h.trim_start_matches('\u{feff}').to_string())
-        .collect();
-    let time_ok = names
-        .first()
-        .is_some_and(|h| h.eq_ignore_ascii_case("t") || h.eq_ignore_ascii_case("time"));
-    let value_ok = names
-        .get(1)
-        .is_some_and(|h| h.eq_ignore_ascii_case("value") || h == tracing);
-    if names.len() != 2 || !time_ok || !value_ok {
-        return Err(err(
-            Some(1),
-            format!(
-                "the header must be `t,value` (time in s, then the value), got `{}`",
-                names.join(",")
-            ),
-        ));
-    }
+        .map_err(|e| err(Some(1), format!("the header does not parse: {e}")))?;
+    check_header(header, tracing).map_err(|m| err(Some(1), m))?;
     let (mut t, mut v, mut lines) = (Vec::new(), Vec::new(), Vec::new());
     for rec in rdr.records() {
         let rec = rec.map_err(|e| {
@@ -416,15 +423,7 @@ pub fn parse_csv(
         // The file's own line: 1 + the line ends before the record (the reader's count
         // leaves out blank lines).
         let line = rec.position().map_or(0, |p| line_at(text, p.byte()));
-        let num = |s: &str, col: &str| -> Result<f64, RecordingError> {
-            match s.parse::<f64>() {
-                Ok(x) if x.is_nan() => Err(err(Some(line), format!("{col} is NaN"))),
-                Ok(x) if !x.is_finite() => Err(err(Some(line), format!("{col} is `{s}`"))),
-                Ok(x) => Ok(x),
-                Err(_) if s.is_empty() => Err(err(Some(line), format!("{col} is empty"))),
-                Err(_) => Err(err(Some(line), format!("{col} `{s}` is not a number"))),
-            }
-        };
+        let num = |s: &str, col: &str| sample_value(s, col).map_err(|m| err(Some(line), m));
         let time = num(&rec[0], "the time")?;
         let value = num(&rec[1], "the value")?;
         if let Some(&last) = t.last()
@@ -446,6 +445,38 @@ pub fn parse_csv(
         ));
     }
     Ok((t, v, lines))
+}
+
+/// Checks a recording's header: `t` (or `time`), then `value` or the tracing's name.
+fn check_header(header: &csv::StringRecord, tracing: &str) -> Result<(), String> {
+    let names: Vec<String> = header
+        .iter()
+        .map(|h| h.trim_start_matches('\u{feff}').to_string())
+        .collect();
+    let time_ok = names
+        .first()
+        .is_some_and(|h| h.eq_ignore_ascii_case("t") || h.eq_ignore_ascii_case("time"));
+    let value_ok = names
+        .get(1)
+        .is_some_and(|h| h.eq_ignore_ascii_case("value") || h == tracing);
+    if names.len() != 2 || !time_ok || !value_ok {
+        return Err(format!(
+            "the header must be `t,value` (time in s, then the value), got `{}`",
+            names.join(",")
+        ));
+    }
+    Ok(())
+}
+
+/// A sample's field `s` of column `col` (named in errors): a finite number.
+fn sample_value(s: &str, col: &str) -> Result<f64, String> {
+    match s.parse::<f64>() {
+        Ok(x) if x.is_nan() => Err(format!("{col} is NaN")),
+        Ok(x) if !x.is_finite() => Err(format!("{col} is `{s}`")),
+        Ok(x) => Ok(x),
+        Err(_) if s.is_empty() => Err(format!("{col} is empty")),
+        Err(_) => Err(format!("{col} `{s}` is not a number")),
+    }
 }
 
 /// The file line of the record the reader places at byte `byte`: the line of the first
