@@ -1,10 +1,11 @@
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::time::Duration;
 
 use fetalfarm_coordinator::client;
 use fetalfarm_coordinator::farm::FarmConfig;
 use fetalfarm_coordinator::farm::store::Store;
-use fetalfarm_coordinator::server::{ServeConfig, start};
+use fetalfarm_coordinator::server::{Running, ServeConfig, start};
+use fetalfarm_proto::v1 as pb;
 use fetalfarm_shared::fit::evaluator::LocalEvaluator;
 use fetalfarm_shared::job::JobSpec;
 use fetalfarm_worker::WorkerConfig;
@@ -162,12 +163,39 @@ fn random_token() -> String {
 /// `fetalfarm run`: the coordinator and a worker with the local threads, in this process
 /// (over loopback gRPC, exactly the farm's code), the job kept in `DIR/fetalfarm.db`.
 pub fn run(a: Args) -> anyhow::Result<()> {
+    let local = prepare(&a)?;
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()?;
+    rt.block_on(async move {
+        let farm = LocalFarm::start(&a, local.db, local.http_token, local.threads).await?;
+        let outcome = farm.follow(local.resume, local.request, &a.out).await;
+        farm.stop().await;
+        outcome
+    })
+}
+
+/// A `fetalfarm run` checked before anything starts.
+struct Prepared {
+    threads: usize,
+    /// The token the web page asks for (off loopback).
+    http_token: Option<String>,
+    db: PathBuf,
+    request: pb::SubmitRequest,
+    /// The id of a job of the same spec left unfinished in the directory: resumed, not
+    /// repeated.
+    resume: Option<String>,
+}
+
+/// Resolves the job (refusing a bad one, naming the field), creates the output directory
+/// and looks there for the same job left unfinished.
+fn prepare(a: &Args) -> anyhow::Result<Prepared> {
     let mut spec = a.job.spec()?;
     if let Some(t) = a.threads {
         anyhow::ensure!(t >= 1, "--threads must be at least 1");
         spec.threads = Some(t);
     }
-    // Refuse a bad job before anything starts, naming the field.
     let job = spec.resolve()?;
     let threads = spec.threads.unwrap_or_else(LocalEvaluator::default_threads);
     let http_token = match a.http {
@@ -178,7 +206,6 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     std::fs::create_dir_all(&a.out)?;
     let db = a.out.join("fetalfarm.db");
     let request = client::submit_request(&spec)?;
-    // A job of the same spec left unfinished in this directory is resumed, not repeated.
     let resume = Store::open(&db)?
         .unfinished_jobs()?
         .into_iter()
@@ -192,13 +219,33 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         threads,
         if resume.is_some() { " (resuming)" } else { "" }
     );
-    let rt = tokio::runtime::Builder::new_multi_thread()
-        .worker_threads(2)
-        .enable_all()
-        .build()?;
-    rt.block_on(async move {
+    Ok(Prepared {
+        threads,
+        http_token,
+        db,
+        request,
+        resume,
+    })
+}
+
+/// The coordinator and its one worker, in this process, with fresh random tokens.
+struct LocalFarm {
+    server: Running,
+    worker: tokio::task::JoinHandle<anyhow::Result<()>>,
+    stop: tokio::sync::watch::Sender<bool>,
+    url: String,
+    client_token: String,
+}
+
+impl LocalFarm {
+    async fn start(
+        a: &Args,
+        db: PathBuf,
+        http_token: Option<String>,
+        threads: usize,
+    ) -> anyhow::Result<Self> {
         let (token, client_token) = (random_token(), random_token());
-        let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
+        let (stop, _) = tokio::sync::watch::channel(false);
         let mut farm_cfg = FarmConfig::default();
         farm_cfg.scheduler.heartbeat_interval = Duration::from_millis(500);
         let server = start(
@@ -215,12 +262,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
                 http_token,
                 farm: farm_cfg,
             },
-            {
-                let mut rx = stop_rx.clone();
-                async move {
-                    let _ = rx.wait_for(|v| *v).await;
-                }
-            },
+            stopped(&stop),
         )
         .await?;
         if let Some(h) = server.http_addr {
@@ -230,15 +272,27 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         let mut wcfg = WorkerConfig::new(&url, threads);
         wcfg.threads = threads;
         wcfg.name = "local".into();
-        wcfg.token = Some(token.clone());
+        wcfg.token = Some(token);
         wcfg.drain_timeout = Duration::from_secs(1);
-        let worker = tokio::spawn(fetalfarm_worker::run(wcfg, {
-            let mut rx = stop_rx.clone();
-            async move {
-                let _ = rx.wait_for(|v| *v).await;
-            }
-        }));
-        let mut c = client::connect(&url, Some(&client_token), None).await?;
+        let worker = tokio::spawn(fetalfarm_worker::run(wcfg, stopped(&stop)));
+        Ok(Self {
+            server,
+            worker,
+            stop,
+            url,
+            client_token,
+        })
+    }
+
+    /// Submits the job (or takes up the unfinished one), follows it to its end and writes
+    /// its report into `out`.
+    async fn follow(
+        &self,
+        resume: Option<String>,
+        request: pb::SubmitRequest,
+        out: &Path,
+    ) -> anyhow::Result<()> {
+        let mut c = client::connect(&self.url, Some(&self.client_token), None).await?;
         let id = match resume {
             Some(id) => id,
             None => {
@@ -250,26 +304,33 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             }
         };
         let status = client::watch(&mut c, &id, false).await?;
-        let outcome = if status.state == fetalfarm_proto::v1::JobState::Done as i32 {
-            let study = client::results(&mut c, &id, &a.out).await?;
-            for line in client::summary(&study) {
-                eprintln!("{line}");
-            }
-            println!(
-                "wrote {} (wall time {:.1} s)",
-                a.out.join("report.md").display(),
-                study.wall_seconds
-            );
-            Ok(())
-        } else {
-            Err(anyhow::anyhow!(
-                "the job ended {}",
-                client::status_line(&status)
-            ))
-        };
-        let _ = stop_tx.send(true);
-        let _ = worker.await;
-        let _ = server.server.await;
-        outcome
-    })
+        if status.state != pb::JobState::Done as i32 {
+            anyhow::bail!("the job ended {}", client::status_line(&status));
+        }
+        let study = client::results(&mut c, &id, out).await?;
+        for line in client::summary(&study) {
+            eprintln!("{line}");
+        }
+        println!(
+            "wrote {} (wall time {:.1} s)",
+            out.join("report.md").display(),
+            study.wall_seconds
+        );
+        Ok(())
+    }
+
+    /// Stops the worker and the coordinator and waits for both.
+    async fn stop(self) {
+        self.stop.send_replace(true);
+        let _ = self.worker.await;
+        let _ = self.server.server.await;
+    }
+}
+
+/// A future that ends when `stop` turns true (or is dropped).
+fn stopped(stop: &tokio::sync::watch::Sender<bool>) -> impl Future<Output = ()> + use<> {
+    let mut rx = stop.subscribe();
+    async move {
+        let _ = rx.wait_for(|v| *v).await;
+    }
 }
