@@ -1,11 +1,14 @@
 //! A default forward run (20 cycles, 21 500 Euler steps, the 59 tracings of the last cycle)
-//! on every SIMD kernel this machine has, and the exact 72-column Jacobian of case B.
+//! on every SIMD kernel this machine has, the exact 72-column Jacobian of case B, and LM's
+//! factorisation of that Jacobian.
 
 use criterion::{Criterion, Throughput, criterion_group, criterion_main};
 use fetalfarm_shared::bench::{case_b_problem, sample_sets};
 use fetalfarm_shared::fit::jacobian::{jacobian_on, orbit_jacobian_on};
+use fetalfarm_shared::methods::lm::minpack::Lls;
 use fetalfarm_shared::model::simd::Kernel;
 use fetalfarm_shared::{Integrator, NUM_PARAMS, SimConfig, Simulator};
+use nalgebra::{DMatrix, DVector};
 use std::hint::black_box;
 
 // As in the binaries (see docs/MODEL.md, "Making it fast").
@@ -59,5 +62,23 @@ fn jacobian(c: &mut Criterion) {
     g.finish();
 }
 
-criterion_group!(benches, forward, jacobian);
+/// LM's factorisation of one Jacobian (the pivoted QR and Qᵀ·r of `Lls::new`): what the
+/// coordinator does between two fanned-out Jacobians, on case B's 72 exact columns.
+fn lm(c: &mut Criterion) {
+    let (objective, point) = case_b_problem();
+    let free: Vec<usize> = (0..NUM_PARAMS).collect();
+    let sim = Simulator::new(SimConfig::default()).unwrap();
+    let jac = jacobian_on(&objective, &sim, &point, &free, 1).unwrap();
+    let m = jac.residuals.len();
+    let a = DMatrix::from_fn(m, free.len(), |row, col| jac.columns[col][row]);
+    let b = DVector::from_vec(jac.residuals.clone());
+    let mut g = c.benchmark_group("lm");
+    g.sample_size(20);
+    g.bench_function(format!("factorise_{m}x{}", free.len()), |bench| {
+        bench.iter(|| Lls::new(black_box(a.clone()), black_box(b.clone())))
+    });
+    g.finish();
+}
+
+criterion_group!(benches, forward, jacobian, lm);
 criterion_main!(benches);

@@ -31,6 +31,8 @@ pub enum TaskFailure {
     Parameters(#[from] ParamError),
     #[error("free: parameter index {0} is not below {NUM_PARAMS}")]
     FreeIndex(u32),
+    #[error("stencil: {0}")]
+    Stencil(String),
     #[error("task context: {0}")]
     Context(serde_json::Error),
     #[error("guess task: {0}")]
@@ -50,6 +52,7 @@ impl TaskFailure {
             Self::ParameterCount(_)
             | Self::Parameters(_)
             | Self::FreeIndex(_)
+            | Self::Stencil(_)
             | Self::Context(_)
             | Self::GuessTask(_)
             | Self::UnknownKind(_) => pb::FailureKind::InvalidInput,
@@ -105,6 +108,56 @@ pub fn execute_residuals(
             Some(r) => out.extend_from_slice(&r),
             None => out.extend(std::iter::repeat_n(f64::NAN, m)),
         }
+    }
+    Ok(out)
+}
+
+/// Columns of a difference Jacobian (`methods::lm::difference_column`): the runs of each
+/// column (`params`, column after column), the residuals at the centre, per column the
+/// steps taken up and down (`steps`, 2 values each) and the step `h`. The scheme is told by
+/// the runs per column (8: the smoothed 9-point stencil, 2: central differences).
+pub fn execute_stencil(
+    ctx: &TaskContext,
+    params: &[f64],
+    centre: &[f64],
+    steps: &[f64],
+    h: f64,
+    threads: usize,
+) -> Result<Vec<f64>, TaskFailure> {
+    use fetalfarm_shared::methods::lm::{JacobianScheme, difference_column};
+    let sets = parameter_sets(params)?;
+    let m = ctx.objective.residual_count();
+    let bad = |why: String| Err(TaskFailure::Stencil(why));
+    if centre.len() != m {
+        return bad(format!(
+            "centre: {} residuals, the objective has {m}",
+            centre.len()
+        ));
+    }
+    if steps.is_empty() || !steps.len().is_multiple_of(2) {
+        return bad(format!("steps: {} values, not 2 per column", steps.len()));
+    }
+    let columns = steps.len() / 2;
+    if !sets.len().is_multiple_of(columns) {
+        return bad(format!("{} runs for {columns} columns", sets.len()));
+    }
+    let Some(scheme) = JacobianScheme::with_runs(sets.len() / columns) else {
+        return bad(format!(
+            "{} runs per column: no such scheme",
+            sets.len() / columns
+        ));
+    };
+    if !(h.is_finite() && h > 0.0) {
+        return bad(format!("step: {h} is not a positive number"));
+    }
+    let ev = LocalEvaluator::new(Arc::new(ctx.objective.clone()), ctx.sim, threads);
+    let residuals = ev.residuals(&sets);
+    let per = sets.len() / columns;
+    let mut out = Vec::with_capacity(columns * m);
+    for (c, runs) in residuals.chunks(per).enumerate() {
+        let at: Vec<Option<&[f64]>> = runs.iter().map(Option::as_deref).collect();
+        let (up, down) = (steps[2 * c], steps[2 * c + 1]);
+        out.extend(difference_column(scheme, h, up, down, centre, &at));
     }
     Ok(out)
 }
@@ -717,6 +770,15 @@ fn execute(
     match pb::TaskKind::try_from(task.kind) {
         Ok(pb::TaskKind::Eval) => execute_eval(ctx, &task.params, threads).map(values),
         Ok(pb::TaskKind::Residuals) => execute_residuals(ctx, &task.params, threads).map(values),
+        Ok(pb::TaskKind::Stencil) => execute_stencil(
+            ctx,
+            &task.params,
+            &task.centre,
+            &task.steps,
+            task.step,
+            threads,
+        )
+        .map(values),
         Ok(pb::TaskKind::Jacobian) => {
             execute_jacobian(ctx, &task.params, &task.free, task.orbit, threads).map(values)
         }
@@ -764,4 +826,101 @@ async fn report(
         }
     }
     tracing::warn!(task = %task.task_id, "could not report; the lease will expire and the task run again");
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use fetalfarm_shared::job::JobSpec;
+    use fetalfarm_shared::methods::lm::{JacobianScheme, Lm, LmAsk, StencilAsk, answer};
+
+    /// A case-B job with three free parameters and LM's first stencil at its first guess.
+    fn stencil(scheme: JacobianScheme) -> (TaskContext, StencilAsk) {
+        let mut s = JobSpec {
+            case: Some("B".into()),
+            method: "psi+lm".into(),
+            guesses: 1,
+            seed: 3,
+            free: Some(vec!["R_PLAC".into(), "C_PLAC".into(), "E_sysL".into()]),
+            ..JobSpec::default()
+        };
+        s.lm.jacobian = scheme;
+        let job = s.resolve().unwrap();
+        let ev = LocalEvaluator::new(job.objective.clone(), job.sim, 1);
+        let mut lm = Lm::new(
+            &job.starts[0],
+            &job.bounds,
+            &job.lm,
+            ev.objective().residual_count(),
+        );
+        lm.tell(answer(&ev, &lm.ask().unwrap()));
+        let Some(LmAsk::Stencil(ask)) = lm.ask() else {
+            panic!("a stencil after the start");
+        };
+        let ctx = TaskContext {
+            objective: (*job.objective).clone(),
+            sim: job.sim,
+        };
+        (ctx, ask)
+    }
+
+    fn wire(ask: &StencilAsk, columns: std::ops::Range<usize>) -> (Vec<f64>, Vec<f64>) {
+        let mut params = vec![];
+        let mut steps = vec![];
+        for c in &ask.columns[columns] {
+            for p in &c.points {
+                params.extend_from_slice(p.values());
+            }
+            steps.extend([c.up, c.down]);
+        }
+        (params, steps)
+    }
+
+    #[test]
+    fn a_stencil_task_gives_the_librarys_columns_bit_for_bit() {
+        for scheme in [JacobianScheme::Stencil9, JacobianScheme::Central] {
+            let (ctx, ask) = stencil(scheme);
+            let ev = LocalEvaluator::new(Arc::new(ctx.objective.clone()), ctx.sim, 2);
+            let local = ask.jacobian(&ev.residuals(&ask.points()));
+            let m = ask.centre.len();
+            // The columns cut into tasks of 2 and 1.
+            let mut farm = vec![];
+            for range in [0..2, 2..3] {
+                let (params, steps) = wire(&ask, range);
+                farm.extend(
+                    execute_stencil(&ctx, &params, &ask.centre, &steps, ask.step, 1).unwrap(),
+                );
+            }
+            assert_eq!(farm.len(), 3 * m);
+            for (col, local) in local.columns.iter().enumerate() {
+                let bits = |v: &[f64]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+                assert_eq!(
+                    bits(&farm[col * m..(col + 1) * m]),
+                    bits(local),
+                    "{scheme:?}"
+                );
+                assert!(local.iter().any(|&x| x != 0.0), "{scheme:?}: column {col}");
+            }
+        }
+    }
+
+    #[test]
+    fn a_malformed_stencil_task_is_refused_naming_what_is_wrong() {
+        let (ctx, ask) = stencil(JacobianScheme::Stencil9);
+        let (params, steps) = wire(&ask, 0..2);
+        let c = &ask.centre;
+        let refused = |params: &[f64], centre: &[f64], steps: &[f64], h: f64| {
+            let e = execute_stencil(&ctx, params, centre, steps, h, 1).unwrap_err();
+            assert_eq!(e.kind(), pb::FailureKind::InvalidInput);
+            e.to_string()
+        };
+        assert!(refused(&params, &c[1..], &steps, ask.step).contains("centre"));
+        assert!(refused(&params, c, &steps[1..], ask.step).contains("steps"));
+        assert!(refused(&params, c, &[], ask.step).contains("steps"));
+        // 16 runs over 3 columns, and 16 runs as 4 columns of 4.
+        assert!(refused(&params, c, &[0.1; 6], ask.step).contains("16 runs for 3 columns"));
+        assert!(refused(&params, c, &[0.1; 8], ask.step).contains("4 runs per column"));
+        assert!(refused(&params, c, &steps, 0.0).contains("step"));
+        assert!(refused(&params, c, &steps, f64::NAN).contains("step"));
+    }
 }

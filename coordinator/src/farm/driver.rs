@@ -625,7 +625,15 @@ impl Farm {
                 .map_err(|e| DriveError::Panicked(e.to_string()))?
             };
             driver = d;
+            let t_next = t0.elapsed().as_secs_f64();
             let stage = driver.stage().unwrap_or(final_stage);
+            let kind = match &step {
+                Step::Done => "done",
+                Step::Evaluate(Request::Objectives(_)) => "psi",
+                Step::Evaluate(Request::Lm(LmAsk::Residuals(_))) => "lm-run",
+                Step::Evaluate(Request::Lm(_)) => "lm-jacobian",
+                Step::RunStage(_) => "stage",
+            };
             let reply = match step {
                 Step::Done => return Ok(()),
                 Step::Evaluate(Request::Objectives(block)) => {
@@ -653,6 +661,7 @@ impl Farm {
                 .map_err(|e| DriveError::Panicked(e.to_string()))?
             };
             driver = d;
+            let t_tell = t0.elapsed().as_secs_f64();
             if let Some(r) = &finished {
                 // A stage's result is stored before anything after it is asked.
                 self.finish_stage(id, r).await;
@@ -664,6 +673,15 @@ impl Farm {
                 move |s| s.save_driver(&id, g, &d)
             })
             .await;
+            tracing::debug!(
+                target: "fetalfarm_coordinator::timing",
+                kind,
+                next = t_next,
+                eval = seconds - t_next,
+                tell = t_tell - seconds,
+                write = t0.elapsed().as_secs_f64() - t_tell,
+                "step"
+            );
             if let Some(ack) = stage_ack {
                 ack.stored();
             }
@@ -755,6 +773,55 @@ impl Farm {
                     }
                 }
                 Ok(LmAnswer::Residuals(out))
+            }
+            LmAsk::Stencil(stencil) => {
+                // Whole columns per task, reduced to their columns on the worker: a column
+                // travels back instead of its runs' residual vectors.
+                let per = stencil.scheme.offsets().len().max(1);
+                let columns = stencil.columns.len();
+                let tasks = (columns * per).div_ceil(self.config.piece.max(1)).max(1);
+                let per_task = columns.div_ceil(tasks).max(1);
+                let waits: Vec<_> = stencil
+                    .columns
+                    .chunks(per_task)
+                    .map(|chunk| {
+                        let mut params = Vec::with_capacity(chunk.len() * per * NUM_PARAMS);
+                        let mut steps = Vec::with_capacity(chunk.len() * 2);
+                        for c in chunk {
+                            for ps in &c.points {
+                                params.extend_from_slice(ps.values());
+                            }
+                            steps.extend([c.up, c.down]);
+                        }
+                        let rx = self.scheduler.submit(
+                            id,
+                            TaskSpec::Stencil {
+                                context: hash.to_string(),
+                                params,
+                                centre: stencil.centre.clone(),
+                                steps,
+                                h: stencil.step,
+                                residuals: m,
+                            },
+                        );
+                        (chunk.len(), rx)
+                    })
+                    .collect();
+                let mut columns = Vec::with_capacity(stencil.columns.len());
+                for (n, rx) in waits {
+                    let out_of = rx.await.map_err(|_| DriveError::Stopped)?.map_err(err)?;
+                    match out_of {
+                        (TaskOutput::Eval(v), _ack) if v.len() == n * m => {
+                            columns.extend(v.chunks(m.max(1)).map(<[f64]>::to_vec))
+                        }
+                        _ => return Err(wrong("a stencil of the wrong size")),
+                    }
+                }
+                Ok(LmAnswer::Jacobian(Some(Jacobian {
+                    residuals: stencil.centre.clone(),
+                    free: stencil.free.clone(),
+                    columns,
+                })))
             }
             LmAsk::Jacobian { point, free, orbit } => {
                 // The orbit's columns share a run to the last cycle and the start state's

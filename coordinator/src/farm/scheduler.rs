@@ -66,6 +66,17 @@ pub enum TaskSpec {
         params: Vec<f64>,
         residuals: usize,
     },
+    /// Columns of a difference Jacobian (`residuals` rows each): the runs of each column
+    /// (72 values each, `params.len() / 72 / columns` per column), the residuals at the
+    /// centre, per column the steps taken up and down, and the step `h`.
+    Stencil {
+        context: String,
+        params: Vec<f64>,
+        centre: Vec<f64>,
+        steps: Vec<f64>,
+        h: f64,
+        residuals: usize,
+    },
     /// Columns `free` of the exact Jacobian at `point` (one dual pass), or with `orbit` of
     /// the periodic orbit's Jacobian, of `residuals` rows.
     Jacobian {
@@ -85,10 +96,17 @@ pub enum TaskKind {
     Guess,
     Residuals,
     Jacobian,
+    Stencil,
 }
 
 impl TaskKind {
-    pub const ALL: [Self; 4] = [Self::Eval, Self::Guess, Self::Residuals, Self::Jacobian];
+    pub const ALL: [Self; 5] = [
+        Self::Eval,
+        Self::Guess,
+        Self::Residuals,
+        Self::Jacobian,
+        Self::Stencil,
+    ];
 
     /// Its index in [`Self::ALL`].
     pub fn index(self) -> usize {
@@ -106,6 +124,7 @@ impl TaskSpec {
             Self::Guess { .. } => TaskKind::Guess,
             Self::Residuals { .. } => TaskKind::Residuals,
             Self::Jacobian { .. } => TaskKind::Jacobian,
+            Self::Stencil { .. } => TaskKind::Stencil,
         }
     }
 
@@ -171,6 +190,25 @@ impl TaskSpec {
                 // NaN marks a diverged run; an infinite residual is no answer.
                 if let Some(&v) = values.iter().find(|v| v.is_infinite()) {
                     return Err(R::Residual(v));
+                }
+                Ok(())
+            }
+            (
+                Self::Stencil {
+                    steps, residuals, ..
+                },
+                TaskOutput::Eval(values),
+            ) => {
+                let want = steps.len() / 2 * residuals;
+                if values.len() != want {
+                    return Err(R::ResidualCount {
+                        got: values.len(),
+                        want,
+                    });
+                }
+                // A diverged run's residuals are a finite penalty: every value is finite.
+                if let Some(&v) = values.iter().find(|v| !v.is_finite()) {
+                    return Err(R::JacobianValue(v));
                 }
                 Ok(())
             }
@@ -805,7 +843,8 @@ impl Scheduler {
                 let kind = e.spec.kind();
                 let evaluations = match (&*e.spec, &output) {
                     (TaskSpec::Eval { params, .. }, _)
-                    | (TaskSpec::Residuals { params, .. }, _) => (params.len() / NUM_PARAMS) as u64,
+                    | (TaskSpec::Residuals { params, .. }, _)
+                    | (TaskSpec::Stencil { params, .. }, _) => (params.len() / NUM_PARAMS) as u64,
                     (TaskSpec::Jacobian { .. }, _) => 1,
                     (_, TaskOutput::Guess(r)) => r.evaluations,
                     _ => 0,

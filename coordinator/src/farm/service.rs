@@ -155,6 +155,20 @@ impl WorkerService for Workers {
                         out.objective_hash = context.clone();
                         out.guess_json = task_json.clone();
                     }
+                    TaskSpec::Stencil {
+                        context,
+                        params,
+                        centre,
+                        steps,
+                        h,
+                        ..
+                    } => {
+                        out.objective_hash = context.clone();
+                        out.params = params.clone();
+                        out.centre = centre.clone();
+                        out.steps = steps.clone();
+                        out.step = *h;
+                    }
                     TaskSpec::Jacobian {
                         context,
                         point,
@@ -266,6 +280,7 @@ fn kind_pb(k: TaskKind) -> pb::TaskKind {
         TaskKind::Guess => pb::TaskKind::Guess,
         TaskKind::Residuals => pb::TaskKind::Residuals,
         TaskKind::Jacobian => pb::TaskKind::Jacobian,
+        TaskKind::Stencil => pb::TaskKind::Stencil,
     }
 }
 

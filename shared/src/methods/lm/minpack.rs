@@ -9,7 +9,7 @@
 //! shape: the factorised problem is plain serialisable data, so that a search can be
 //! stopped between a Jacobian and its trial steps and resumed elsewhere.
 
-use nalgebra::{DMatrix, DVector, Dim, Matrix, U1, storage::Storage};
+use nalgebra::{DMatrix, DVector, Dim, Dyn, Matrix, U1, storage::Storage};
 use serde::{Deserialize, Serialize};
 
 /// Machine precision.
@@ -78,6 +78,51 @@ fn dot<R: Dim, A: Storage<f64, R, U1>, B: Storage<f64, R, U1>>(
     dot
 }
 
+/// `dot(c, w)` for every column `c` of `cols`, each summed in row order exactly as `dot`
+/// sums it (so the same bits), eight columns at a time: eight independent chains of
+/// additions instead of one keep the FPU busy, where one chain waits on each addition's
+/// latency. This is most of the factorisation's time on a tall Jacobian (case B's L2
+/// residuals: 16 125 rows).
+fn dots_with<S: Storage<f64, Dyn, U1>, T: Storage<f64, Dyn, Dyn, RStride = U1>>(
+    w: &Matrix<f64, Dyn, U1, S>,
+    cols: &Matrix<f64, Dyn, Dyn, T>,
+) -> Vec<f64> {
+    const GROUP: usize = 8;
+    let rows = w.nrows();
+    let w: Vec<f64> = w.iter().copied().collect();
+    assert_eq!(
+        cols.nrows(),
+        rows,
+        "dots_with: a column and the reflection differ in length"
+    );
+    let mut out = Vec::with_capacity(cols.ncols());
+    let mut start = 0;
+    while start < cols.ncols() {
+        let count = GROUP.min(cols.ncols() - start);
+        let mut acc = [0.0; GROUP];
+        if count == GROUP {
+            let views: [_; GROUP] = std::array::from_fn(|g| cols.column(start + g));
+            let c: [&[f64]; GROUP] = std::array::from_fn(|g| &views[g].as_slice()[..rows]);
+            for (i, wi) in w.iter().enumerate() {
+                for g in 0..GROUP {
+                    acc[g] += c[g][i] * *wi;
+                }
+            }
+        } else {
+            for (g, a) in acc.iter_mut().enumerate().take(count) {
+                *a = dot(&cols.column(start + g), &w_view(&w));
+            }
+        }
+        out.extend_from_slice(&acc[..count]);
+        start += count;
+    }
+    out
+}
+
+fn w_view(w: &[f64]) -> nalgebra::DVectorView<'_, f64> {
+    nalgebra::DVectorView::from_slice(w, w.len())
+}
+
 /// The Jacobian factorised with column pivoting, J·P = Q·R, and Qᵀ·r: the linear
 /// least-squares problem of one LM iteration, solved for any diagonal damping.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -130,9 +175,10 @@ impl Lls {
                 axis
             };
             // applied to the remaining columns
-            for (k, mut col) in right.column_iter_mut().enumerate() {
+            let dots = dots_with(&w_j, &right);
+            for ((k, mut col), dot) in right.column_iter_mut().enumerate().zip(dots) {
                 let k = k + j + 1;
-                col.axpy(-(dot(&col, &w_j) / w_j[0]), &w_j, 1.0);
+                col.axpy(-(dot / w_j[0]), &w_j, 1.0);
                 // partial column norms, "LAPACK Working Note 176"
                 if r_diag[k] == 0.0 {
                     continue;
@@ -504,5 +550,25 @@ pub fn lmpar(lls: &mut Lls, diag: &DVector<f64>, delta: f64, initial_lambda: f64
         step: p,
         lambda,
         dp_norm: diag_p_norm,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::{Rng, SeedableRng};
+
+    #[test]
+    fn grouped_dots_are_the_sequential_dots_bit_for_bit() {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
+        // 19 columns: two groups of eight and a remainder; magnitudes over 12 decades.
+        let a = DMatrix::from_fn(1001, 19, |_, _| {
+            rng.random_range(-1.0..1.0) * 10f64.powi(rng.random_range(-6..6))
+        });
+        let w = DVector::from_fn(1001, |i, _| a[(i, 3)] * 0.5 + 1e-3);
+        let dots = dots_with(&w, &a);
+        for (k, d) in dots.iter().enumerate() {
+            assert_eq!(d.to_bits(), dot(&a.column(k), &w).to_bits(), "column {k}");
+        }
     }
 }

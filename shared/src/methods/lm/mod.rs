@@ -56,6 +56,134 @@ impl JacobianScheme {
     pub fn is_dual(self) -> bool {
         matches!(self, Self::Exact | Self::Orbit)
     }
+
+    /// The offsets, in steps of ln p, of a difference scheme's runs for one column (the
+    /// centre, offset 0, is the current point's run); none for the dual schemes.
+    pub fn offsets(self) -> &'static [i32] {
+        match self {
+            Self::Stencil9 => &[-4, -3, -2, -1, 1, 2, 3, 4],
+            Self::Central => &[-1, 1],
+            Self::Exact | Self::Orbit => &[],
+        }
+    }
+
+    /// The difference scheme with `runs` runs per column, if there is one.
+    pub fn with_runs(runs: usize) -> Option<Self> {
+        [Self::Stencil9, Self::Central]
+            .into_iter()
+            .find(|s| s.offsets().len() == runs)
+    }
+}
+
+/// The runs of one difference Jacobian (`stencil9` or `central`) and what turns them into
+/// its columns: the evaluator runs the points and reduces each column's runs to its column
+/// ([`difference_column`]) where they ran, so that a column, not its runs' residual
+/// vectors, is what travels back (8 times less for the stencil).
+#[derive(Debug, Clone, PartialEq)]
+pub struct StencilAsk {
+    pub scheme: JacobianScheme,
+    /// The step h in ln p.
+    pub step: f64,
+    /// The residuals at the centre (the current point, whose run LM already has).
+    pub centre: Vec<f64>,
+    /// The free parameter of each column.
+    pub free: Vec<usize>,
+    pub columns: Vec<StencilColumn>,
+}
+
+/// One column's runs.
+#[derive(Debug, Clone, PartialEq)]
+pub struct StencilColumn {
+    /// The points at the scheme's offsets, in their order.
+    pub points: Vec<ParameterSet>,
+    /// The steps actually taken up and down in ln p (the bounds can cut them).
+    pub up: f64,
+    pub down: f64,
+}
+
+impl StencilAsk {
+    /// Every column's points, column after column.
+    pub fn points(&self) -> Vec<ParameterSet> {
+        self.columns
+            .iter()
+            .flat_map(|c| c.points.iter().cloned())
+            .collect()
+    }
+
+    /// The Jacobian from the residuals at [`Self::points`], in their order.
+    pub fn jacobian(&self, residuals: &[Option<Vec<f64>>]) -> Jacobian {
+        let per = self.scheme.offsets().len();
+        assert_eq!(residuals.len(), self.columns.len() * per, "LM stencil");
+        let columns = self
+            .columns
+            .iter()
+            .zip(residuals.chunks(per.max(1)))
+            .map(|(c, r)| {
+                let at: Vec<Option<&[f64]>> = r.iter().map(Option::as_deref).collect();
+                difference_column(self.scheme, self.step, c.up, c.down, &self.centre, &at)
+            })
+            .collect();
+        Jacobian {
+            residuals: self.centre.clone(),
+            free: self.free.clone(),
+            columns,
+        }
+    }
+}
+
+/// One column of a difference Jacobian, ∂r/∂ln p: from the residuals `at` the scheme's
+/// offsets (in order), the centre's, the step `h` and the steps actually taken up and
+/// down. A run that diverged (`None`, or NaN anywhere in it) counts as residuals of
+/// [`DIVERGED_RESIDUAL`]; a residual vector of the wrong length panics (a caller's bug).
+pub fn difference_column(
+    scheme: JacobianScheme,
+    h: f64,
+    up: f64,
+    down: f64,
+    centre: &[f64],
+    at: &[Option<&[f64]>],
+) -> Vec<f64> {
+    let m = centre.len();
+    let offsets = scheme.offsets();
+    assert_eq!(at.len(), offsets.len(), "{scheme:?}: runs per column");
+    let diverged = vec![DIVERGED_RESIDUAL; m];
+    let at: Vec<&[f64]> = at
+        .iter()
+        .map(|r| match r {
+            Some(r) if !r.iter().any(|x| x.is_nan()) => *r,
+            _ => &diverged,
+        })
+        .collect();
+    assert!(
+        at.iter().all(|r| r.len() == m),
+        "{scheme:?}: residual count"
+    );
+    match scheme {
+        JacobianScheme::Central => {
+            let span = up + down;
+            (0..m)
+                .map(|row| {
+                    if span > 0.0 {
+                        (at[1][row] - at[0][row]) / span
+                    } else {
+                        0.0
+                    }
+                })
+                .collect()
+        }
+        JacobianScheme::Stencil9 => (0..m)
+            .map(|row| {
+                // Values at offsets −4…4 (index 4 is the centre).
+                let mut f = [0.0; 9];
+                for (j, k) in offsets.iter().enumerate() {
+                    f[(k + 4) as usize] = at[j][row];
+                }
+                f[4] = centre[row];
+                smoothed_slope(&f, h)
+            })
+            .collect(),
+        JacobianScheme::Exact | JacobianScheme::Orbit => unreachable!("no stencil"),
+    }
 }
 
 /// Settings of an LM search.
@@ -148,9 +276,10 @@ const PATIENCE: usize = 100;
 /// What an LM search needs evaluated next.
 #[derive(Debug, Clone, PartialEq)]
 pub enum LmAsk {
-    /// The residual vectors at these points, in order (the start point, a trial step, or
-    /// the stencil of one Jacobian).
+    /// The residual vectors at these points, in order (the start point or a trial step).
     Residuals(Vec<ParameterSet>),
+    /// A difference Jacobian's runs, answered by its columns ([`StencilAsk::jacobian`]).
+    Stencil(StencilAsk),
     /// The exact Jacobian (or, with `orbit`, the periodic orbit's) at `point` with respect
     /// to the logarithms of `free`.
     Jacobian {
@@ -165,6 +294,7 @@ impl LmAsk {
     pub fn runs(&self) -> usize {
         match self {
             Self::Residuals(p) => p.len(),
+            Self::Stencil(s) => s.columns.iter().map(|c| c.points.len()).sum(),
             Self::Jacobian { free, orbit, .. } => jacobian_runs(free.len(), *orbit),
         }
     }
@@ -182,7 +312,8 @@ pub fn jacobian_runs(free: usize, orbit: bool) -> usize {
 pub enum LmAnswer {
     /// A residual vector per point asked; `None` for a run that diverged.
     Residuals(Vec<Option<Vec<f64>>>),
-    /// The exact Jacobian; `None` when the run at the point diverged.
+    /// The Jacobian (exact, the orbit's, or a stencil's); `None` when the run at the point
+    /// of an exact one diverged.
     Jacobian(Option<Jacobian>),
 }
 
@@ -305,10 +436,40 @@ impl Lm {
 
     /// The stencil offsets of the difference schemes.
     fn offsets(&self) -> &'static [i32] {
-        match self.config.jacobian {
-            JacobianScheme::Stencil9 => &[-4, -3, -2, -1, 1, 2, 3, 4],
-            JacobianScheme::Central => &[-1, 1],
-            JacobianScheme::Exact | JacobianScheme::Orbit => &[],
+        self.config.jacobian.offsets()
+    }
+
+    /// The runs of a difference Jacobian at the current point.
+    fn stencil(&self) -> StencilAsk {
+        let h = self.config.step;
+        let u = &self.u;
+        let columns = self
+            .free
+            .iter()
+            .map(|&i| {
+                let points = self
+                    .offsets()
+                    .iter()
+                    .map(|&k| {
+                        let mut v = u.clone();
+                        v[i] += k as f64 * h;
+                        self.point(&v)
+                    })
+                    .collect();
+                StencilColumn {
+                    points,
+                    // The clamped step actually taken on each side (bounds can cut it).
+                    up: (u[i] + h).min(self.hi[i]) - u[i],
+                    down: u[i] - (u[i] - h).max(self.lo[i]),
+                }
+            })
+            .collect();
+        StencilAsk {
+            scheme: self.config.jacobian,
+            step: h,
+            centre: self.r.as_slice().to_vec(),
+            free: self.free.clone(),
+            columns,
         }
     }
 
@@ -322,19 +483,7 @@ impl Lm {
                 free: self.free.clone(),
                 orbit: self.config.jacobian == JacobianScheme::Orbit,
             }),
-            Phase::Jacobian => {
-                let h = self.config.step;
-                let offsets = self.offsets();
-                let mut points = Vec::with_capacity(self.free.len() * offsets.len());
-                for &i in &self.free {
-                    for &k in offsets {
-                        let mut v = self.u.clone();
-                        v[i] += k as f64 * h;
-                        points.push(self.point(&v));
-                    }
-                }
-                Some(LmAsk::Residuals(points))
-            }
+            Phase::Jacobian => Some(LmAsk::Stencil(self.stencil())),
             Phase::Trial { trial, .. } => {
                 Some(LmAsk::Residuals(vec![self.point(&self.full(&trial.x))]))
             }
@@ -421,82 +570,32 @@ impl Lm {
     }
 
     fn tell_jacobian(&mut self, answer: LmAnswer) {
-        let jac = match answer {
-            LmAnswer::Jacobian(j) => {
-                assert!(self.config.jacobian.is_dual(), "LM: {j:?}");
-                let Some(j) = j else {
-                    return self.finish(reason("iteration budget"));
-                };
-                self.evaluations += jacobian_runs(
-                    self.free.len(),
-                    self.config.jacobian == JacobianScheme::Orbit,
-                );
-                if j.columns.len() != self.free.len() || j.columns.iter().any(|c| c.len() != self.m)
-                {
-                    return self.finish(reason("WrongDimensions(\"jacobian\")"));
-                }
-                DMatrix::from_fn(self.m, self.free.len(), |row, col| j.columns[col][row])
-            }
-            LmAnswer::Residuals(r) => {
-                assert!(!self.config.jacobian.is_dual(), "LM: {r:?}");
-                assert_eq!(
-                    r.len(),
-                    self.free.len() * self.offsets().len(),
-                    "LM stencil"
-                );
-                self.evaluations += r.len();
-                let r: Vec<DVector<f64>> = r.into_iter().map(|r| self.residual_vector(r)).collect();
-                if r.iter().any(|r| r.nrows() != self.m) || self.r.nrows() != self.m {
-                    return self.finish(reason("WrongDimensions(\"jacobian\")"));
-                }
-                self.difference_jacobian(&r)
+        let LmAnswer::Jacobian(j) = answer else {
+            panic!("LM: {answer:?} does not answer a Jacobian");
+        };
+        let Some(j) = j else {
+            // The exact Jacobian's run diverged at a point whose plain run did not.
+            return self.finish(reason("iteration budget"));
+        };
+        self.evaluations += match self.config.jacobian {
+            JacobianScheme::Exact => jacobian_runs(self.free.len(), false),
+            JacobianScheme::Orbit => jacobian_runs(self.free.len(), true),
+            JacobianScheme::Stencil9 | JacobianScheme::Central => {
+                self.free.len() * self.offsets().len()
             }
         };
+        if j.columns.len() != self.free.len()
+            || j.columns.iter().any(|c| c.len() != self.m)
+            || self.r.nrows() != self.m
+        {
+            return self.finish(reason("WrongDimensions(\"jacobian\")"));
+        }
+        let jac = DMatrix::from_fn(self.m, self.free.len(), |row, col| j.columns[col][row]);
         let mut lls = Box::new(Lls::new(jac, self.r.clone()));
         if let Err(t) = self.update_diag(&mut lls) {
             return self.finish(t);
         }
         self.trial(lls);
-    }
-
-    /// The Jacobian from the stencil's residuals `r` (per free parameter, per offset).
-    fn difference_jacobian(&self, r: &[DVector<f64>]) -> DMatrix<f64> {
-        let h = self.config.step;
-        let n = self.free.len();
-        let offsets = self.offsets();
-        let per = offsets.len();
-        let u = &self.u;
-        let r0 = &self.r;
-        let mut jac = DMatrix::zeros(self.m, n);
-        for (col, &i) in self.free.iter().enumerate() {
-            let block = &r[col * per..(col + 1) * per];
-            // The clamped step actually taken on each side (bounds can cut it).
-            let up = (u[i] + h).min(self.hi[i]) - u[i];
-            let down = u[i] - (u[i] - h).max(self.lo[i]);
-            for row in 0..self.m {
-                jac[(row, col)] = match self.config.jacobian {
-                    JacobianScheme::Central => {
-                        let span = up + down;
-                        if span > 0.0 {
-                            (block[1][row] - block[0][row]) / span
-                        } else {
-                            0.0
-                        }
-                    }
-                    JacobianScheme::Exact | JacobianScheme::Orbit => unreachable!("no stencil"),
-                    JacobianScheme::Stencil9 => {
-                        // Values at offsets −4…4 (index 4 is the centre).
-                        let mut f = [0.0; 9];
-                        for (j, k) in offsets.iter().enumerate() {
-                            f[(k + 4) as usize] = block[j][row];
-                        }
-                        f[4] = r0[row];
-                        smoothed_slope(&f, h)
-                    }
-                };
-            }
-        }
-        jac
     }
 
     /// MINPACK's scaled gradient test and diagonal; the first trust region.
@@ -728,6 +827,9 @@ pub fn smoothed_slope(f: &[f64; 9], h: f64) -> f64 {
 pub fn answer(evaluator: &dyn Evaluator, ask: &LmAsk) -> LmAnswer {
     match ask {
         LmAsk::Residuals(points) => LmAnswer::Residuals(evaluator.residuals(points)),
+        LmAsk::Stencil(s) => {
+            LmAnswer::Jacobian(Some(s.jacobian(&evaluator.residuals(&s.points()))))
+        }
         LmAsk::Jacobian { point, free, orbit } => LmAnswer::Jacobian(if *orbit {
             evaluator.orbit_jacobian(point, free)
         } else {
