@@ -15,7 +15,10 @@
 //! residuals at offsets −4h…+4h (8 extra runs), smoothed across the offsets by a Gaussian
 //! kernel (¼, ½, ¼), the extreme points dropped, and the slope taken by least squares from
 //! the remaining seven; or plain central differences (2 runs per parameter). All the runs of
-//! one Jacobian (576 for the stencil) go to the evaluator as one batch. A trial point whose
+//! one Jacobian (576 for the stencil) go to the evaluator as one batch ([`StencilAsk`]),
+//! which reduces each parameter's runs to its column ([`difference_column`]) where they
+//! ran: through the farm, on the workers, so that columns travel back rather than 576
+//! residual vectors. A trial point whose
 //! run diverges gets a residual vector far above any real one, so LM rejects the step and
 //! shrinks its trust region: a diverged run is never a crash.
 
