@@ -781,10 +781,10 @@ impl Farm {
                 let columns = stencil.columns.len();
                 let tasks = (columns * per).div_ceil(self.config.piece.max(1)).max(1);
                 let per_task = columns.div_ceil(tasks).max(1);
-                let waits: Vec<_> = stencil
-                    .columns
-                    .chunks(per_task)
-                    .map(|chunk| {
+                // All queued at once, under one lock of the scheduler.
+                let rxs = self.scheduler.submit_many(
+                    id,
+                    stencil.columns.chunks(per_task).map(|chunk| {
                         let mut params = Vec::with_capacity(chunk.len() * per * NUM_PARAMS);
                         let mut steps = Vec::with_capacity(chunk.len() * 2);
                         for c in chunk {
@@ -793,20 +793,17 @@ impl Farm {
                             }
                             steps.extend([c.up, c.down]);
                         }
-                        let rx = self.scheduler.submit(
-                            id,
-                            TaskSpec::Stencil {
-                                context: hash.to_string(),
-                                params,
-                                centre: stencil.centre.clone(),
-                                steps,
-                                h: stencil.step,
-                                residuals: m,
-                            },
-                        );
-                        (chunk.len(), rx)
-                    })
-                    .collect();
+                        TaskSpec::Stencil {
+                            context: hash.to_string(),
+                            params,
+                            centre: stencil.centre.clone(),
+                            steps,
+                            h: stencil.step,
+                            residuals: m,
+                        }
+                    }),
+                );
+                let waits = stencil.columns.chunks(per_task).map(<[_]>::len).zip(rxs);
                 let mut columns = Vec::with_capacity(stencil.columns.len());
                 for (n, rx) in waits {
                     let out_of = rx.await.map_err(|_| DriveError::Stopped)?.map_err(err)?;
