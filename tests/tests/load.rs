@@ -6,9 +6,9 @@
 //! model run anywhere: tasks/s, the round trips of leases that returned work and of reports
 //! (p50, p99), and the coordinator's CPU seconds per task (from /proc).
 //!
-//! Three phases on one coordinator and one job:
+//! Four phases on one coordinator and one job:
 //! - saturated: the workers answer at once, so the rate is the most the coordinator does;
-//! - offered loads of 5 000 and 10 000 tasks/s: each worker runs one lease's tasks per
+//! - offered loads of 5 000, 7 500 and 10 000 tasks/s: each worker runs one lease's tasks per
 //!   period of workers × slots / rate (its tasks "take" what is left of the period after
 //!   the lease and its previous reports), as a cluster whose tasks take that long would.
 //!
@@ -44,7 +44,7 @@ struct Phase {
     window: Duration,
 }
 
-const PHASES: [Phase; 3] = [
+const PHASES: [Phase; 4] = [
     Phase {
         name: "saturated",
         rate: None,
@@ -54,6 +54,12 @@ const PHASES: [Phase; 3] = [
     Phase {
         name: "offered 5 000 tasks/s",
         rate: Some(5_000.0),
+        warmup: Duration::from_secs(3),
+        window: Duration::from_secs(10),
+    },
+    Phase {
+        name: "offered 7 500 tasks/s",
+        rate: Some(7_500.0),
         warmup: Duration::from_secs(3),
         window: Duration::from_secs(10),
     },
