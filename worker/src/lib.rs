@@ -124,7 +124,7 @@ pub fn execute_stencil(
     h: f64,
     threads: usize,
 ) -> Result<Vec<f64>, TaskFailure> {
-    use fetalfarm_shared::methods::lm::{JacobianScheme, difference_column};
+    use fetalfarm_shared::methods::lm::{JacobianScheme, difference_columns};
     let sets = parameter_sets(params)?;
     let m = ctx.objective.residual_count();
     let bad = |why: String| Err(TaskFailure::Stencil(why));
@@ -141,25 +141,17 @@ pub fn execute_stencil(
     if !sets.len().is_multiple_of(columns) {
         return bad(format!("{} runs for {columns} columns", sets.len()));
     }
-    let Some(scheme) = JacobianScheme::with_runs(sets.len() / columns) else {
-        return bad(format!(
-            "{} runs per column: no such scheme",
-            sets.len() / columns
-        ));
+    let per = sets.len() / columns;
+    let Some(scheme) = JacobianScheme::with_runs(per) else {
+        return bad(format!("{per} runs per column: no such scheme"));
     };
     if !(h.is_finite() && h > 0.0) {
         return bad(format!("step: {h} is not a positive number"));
     }
     let ev = LocalEvaluator::new(Arc::new(ctx.objective.clone()), ctx.sim, threads);
-    let residuals = ev.residuals(&sets);
-    let per = sets.len() / columns;
-    let mut out = Vec::with_capacity(columns * m);
-    for (c, runs) in residuals.chunks(per).enumerate() {
-        let at: Vec<Option<&[f64]>> = runs.iter().map(Option::as_deref).collect();
-        let (up, down) = (steps[2 * c], steps[2 * c + 1]);
-        out.extend(difference_column(scheme, h, up, down, centre, &at));
-    }
-    Ok(out)
+    let steps: Vec<(f64, f64)> = steps.chunks(2).map(|s| (s[0], s[1])).collect();
+    let columns = difference_columns(scheme, h, centre, &steps, &ev.residuals(&sets));
+    Ok(columns.concat())
 }
 
 /// The residuals at `point`, then the exact Jacobian's columns of the parameters `free` (with

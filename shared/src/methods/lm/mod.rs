@@ -115,23 +115,35 @@ impl StencilAsk {
 
     /// The Jacobian from the residuals at [`Self::points`], in their order.
     pub fn jacobian(&self, residuals: &[Option<Vec<f64>>]) -> Jacobian {
-        let per = self.scheme.offsets().len();
-        assert_eq!(residuals.len(), self.columns.len() * per, "LM stencil");
-        let columns = self
-            .columns
-            .iter()
-            .zip(residuals.chunks(per.max(1)))
-            .map(|(c, r)| {
-                let at: Vec<Option<&[f64]>> = r.iter().map(Option::as_deref).collect();
-                difference_column(self.scheme, self.step, c.up, c.down, &self.centre, &at)
-            })
-            .collect();
+        let steps: Vec<(f64, f64)> = self.columns.iter().map(|c| (c.up, c.down)).collect();
         Jacobian {
             residuals: self.centre.clone(),
             free: self.free.clone(),
-            columns,
+            columns: difference_columns(self.scheme, self.step, &self.centre, &steps, residuals),
         }
     }
+}
+
+/// The columns of a difference Jacobian from its runs' residuals, column after column
+/// (`None` for a diverged run), given per column the steps actually taken up and down: one
+/// [`difference_column`] each, wherever the runs ran (the library, or a farm's worker).
+pub fn difference_columns(
+    scheme: JacobianScheme,
+    h: f64,
+    centre: &[f64],
+    steps: &[(f64, f64)],
+    residuals: &[Option<Vec<f64>>],
+) -> Vec<Vec<f64>> {
+    let per = scheme.offsets().len();
+    assert_eq!(residuals.len(), steps.len() * per, "{scheme:?}: runs");
+    steps
+        .iter()
+        .zip(residuals.chunks(per.max(1)))
+        .map(|(&(up, down), r)| {
+            let at: Vec<Option<&[f64]>> = r.iter().map(Option::as_deref).collect();
+            difference_column(scheme, h, up, down, centre, &at)
+        })
+        .collect()
 }
 
 /// One column of a difference Jacobian, ∂r/∂ln p: from the residuals `at` the scheme's
