@@ -4,7 +4,7 @@ mod common;
 
 use common::central_difference;
 use fetalfarm_shared::fit::jacobian::{
-    CHUNK, Jacobian, exact_jacobian, jacobian_on, orbit_jacobian_on,
+    CHUNK, Jacobian, dual_jacobian_on, exact_jacobian, jacobian_on, orbit_jacobian_on,
 };
 use fetalfarm_shared::fit::objective::{Metric, Objective, Targets};
 use fetalfarm_shared::fit::patients::growth_restricted;
@@ -266,7 +266,8 @@ fn after_twenty_cycles_the_orbit_jacobian_differs_by_the_transient() {
 }
 
 /// A run of one cycle has no transient: its start is the fixed initial state, and the
-/// shooting Jacobian is the whole run's, bit for bit.
+/// shooting Jacobian is the whole run's, bit for bit with the dual passes (the same
+/// arithmetic; the tangent-linear pass agrees to rounding, tested above).
 #[test]
 fn one_cycle_runs_take_the_whole_runs_derivative() {
     let config = SimConfig {
@@ -279,7 +280,7 @@ fn one_cycle_runs_take_the_whole_runs_derivative() {
     let at = trial_point();
     assert_eq!(
         orbit_jacobian_on(&obj, &sim, &at, &free, 1).unwrap(),
-        jacobian_on(&obj, &sim, &at, &free, 1).unwrap()
+        dual_jacobian_on(&obj, &sim, &at, &free, 1).unwrap()
     );
 }
 
@@ -369,6 +370,70 @@ fn exact_jacobian_carries_the_noise_weights_and_the_prior_rows() {
             assert!(
                 (b - expect).abs() < 1e-6,
                 "finite difference {b} on prior row {k}"
+            );
+        }
+    }
+}
+
+/// The tangent-linear pass ([`jacobian_on`]) against the dual numbers' passes
+/// ([`dual_jacobian_on`]): the same derivative by other arithmetic, so equal to rounding, on
+/// every column, for the growth-restricted fetus at a trial point and for a second patient
+/// of other proportions, with every parameter free and with a few (a partial vector).
+#[test]
+fn the_tangent_linear_pass_is_the_dual_numbers_derivative() {
+    // A second patient: a hyperdynamic fetus (low resistances, stiffer compliances), not the
+    // reference and not a case's truth.
+    let mut hyper = ParameterSet::reference();
+    for i in 0..NUM_PARAMS {
+        let f = match PARAM_NAMES[i].chars().next() {
+            Some('R') => 0.8,
+            Some('C') => 0.85,
+            _ => 1.0 + 0.05 * (((i * 11) % 7) as f64 / 3.0 - 1.0),
+        };
+        hyper.set(i, hyper.get(i) * f).unwrap();
+    }
+    let config = SimConfig::default();
+    let sim = Simulator::new(config).unwrap();
+    let set = ObservationSet::from_case("C").unwrap();
+    let hyper_objective = Objective::new(
+        Targets::synthetic(&hyper, &set, &config).unwrap(),
+        Metric::Fft,
+    );
+    let all: Vec<usize> = (0..NUM_PARAMS).collect();
+    let some = indices(&[
+        "K_FO", "beta_FO", "R_DV", "E_sysR", "L_Ri", "C_aL", "U_aRO", "R_LA", "K_DA", "C_IVC",
+        "R_vR",
+    ]);
+    for (what, obj, at) in [
+        ("restricted", objective(Metric::L2), trial_point()),
+        ("hyperdynamic", hyper_objective, hyper),
+    ] {
+        for free in [&all, &some] {
+            let a = jacobian_on(&obj, &sim, &at, free, 1).unwrap();
+            let b = dual_jacobian_on(&obj, &sim, &at, free, 1).unwrap();
+            assert_eq!(
+                a.residuals, b.residuals,
+                "{what}: the plain run's residuals"
+            );
+            let mut total = 0.0;
+            for (j, &i) in free.iter().enumerate() {
+                let diff: Vec<f64> = a.columns[j]
+                    .iter()
+                    .zip(&b.columns[j])
+                    .map(|(x, y)| x - y)
+                    .collect();
+                let size = norm(&b.columns[j]);
+                total += size;
+                let rel = norm(&diff) / size.max(1e-9);
+                assert!(
+                    rel < 1e-11,
+                    "{what}: column {} off by {rel:.2e}",
+                    PARAM_NAMES[i]
+                );
+            }
+            assert!(
+                total > 0.1,
+                "{what}: a Jacobian of substance, Σ|column| = {total}"
             );
         }
     }

@@ -7,7 +7,7 @@ use std::collections::HashMap;
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
-use fetalfarm_shared::fit::jacobian::{CHUNK, Jacobian};
+use fetalfarm_shared::fit::jacobian::Jacobian;
 use fetalfarm_shared::job::{Job, JobError, JobLimits, JobSpec, Method};
 use fetalfarm_shared::methods::driver::{GuessDriver, Reply, Request, Step};
 use fetalfarm_shared::methods::lm::{LmAnswer, LmAsk};
@@ -726,8 +726,8 @@ impl Farm {
     }
 
     /// The answer to an LM ask: its runs cut into tasks of at most `piece` runs, of equal
-    /// size, so that every worker gets an equal share (the exact Jacobian: a dual pass of
-    /// [`CHUNK`] columns per task), all out at once. The answers are not stored piece by
+    /// size, so that every worker gets an equal share (the exact Jacobian: a tangent-linear
+    /// pass of [`EXACT_TASK_COLUMNS`] columns per task), all out at once. The answers are not stored piece by
     /// piece (a restart redoes the ask), so each is acknowledged at once.
     async fn evaluate_lm(
         &self,
@@ -823,7 +823,11 @@ impl Farm {
             LmAsk::Jacobian { point, free, orbit } => {
                 // The orbit's columns share a run to the last cycle and the start state's
                 // passes: one task, its passes on the worker's threads.
-                let per = if *orbit { free.len().max(1) } else { CHUNK };
+                let per = if *orbit {
+                    free.len().max(1)
+                } else {
+                    EXACT_TASK_COLUMNS
+                };
                 let rxs = self.scheduler.submit_many(
                     id,
                     free.chunks(per).map(|chunk| TaskSpec::Jacobian {
@@ -1033,6 +1037,13 @@ type PieceWrite = (
 
 /// Most pieces committed in one transaction.
 const PIECE_BATCH: usize = 4096;
+
+/// Columns per task of an exact Jacobian. A task's tangent-linear pass steps the run's values
+/// once and then its columns (about 2.5 ms of values and 0.4 ms per column on one AVX2
+/// core, docs/FARM.md): 24 columns, three tasks for 72, spreads a Jacobian over three workers
+/// while the values are stepped three times instead of once. The columns do not depend on
+/// the cut.
+const EXACT_TASK_COLUMNS: usize = 24;
 
 /// The piece writer: a thread that stores block pieces as they come, every piece that waits
 /// in one transaction (group commit), and acknowledges each worker's report once its

@@ -284,28 +284,39 @@ fn orbit_sensitivities(
         .collect()
 }
 
-/// The columns of the parameters `chunk` (at most [`CHUNK`]) at `point` by one dual pass of
-/// the whole run (every cycle from the fixed initial state). Returns the residuals too.
+/// The columns of the parameters `chunk` (any number, at most the 72) at `point` by one
+/// tangent-linear pass of the whole run (every cycle from the fixed initial state,
+/// [`Simulator::run_tangents`]). Returns the residuals too.
 pub fn jacobian_columns(
     objective: &Objective,
     sim: &Simulator,
     point: &ParameterSet,
     chunk: &[usize],
 ) -> Result<Columns, Diverged> {
-    assert!(chunk.len() <= CHUNK, "at most {CHUNK} columns per pass");
     // d p / d ln p = p.
     let seeds: Vec<(usize, f64)> = chunk.iter().map(|&i| (i, point.get(i))).collect();
-    let trace: DualTrace<CHUNK> = sim.run_dual(point, &seeds, &objective.tracings())?;
-    let (mut r, dr) = objective.residuals_with_tangents(&trace);
+    let trace = sim.run_tangents(point, &seeds, &objective.tracings())?;
+    Ok(columns_of(objective, point, chunk, &trace))
+}
+
+/// The residuals and the columns of `chunk` from a pass's recorded cycle.
+fn columns_of<const K: usize>(
+    objective: &Objective,
+    point: &ParameterSet,
+    chunk: &[usize],
+    trace: &DualTrace<K>,
+) -> Columns {
+    let (mut r, dr) = objective.residuals_with_tangents(trace);
     let mut columns: Vec<Vec<f64>> = (0..chunk.len())
         .map(|s| dr.iter().map(|d| d[s]).collect())
         .collect();
     append_prior(objective, point, chunk, &mut r, &mut columns);
-    Ok((r, columns))
+    (r, columns)
 }
 
-/// The exact derivative of the whole run's residuals (every cycle from the fixed initial
-/// state in dual numbers, ⌈free/[`CHUNK`]⌉ passes on `threads` threads).
+/// The exact derivative of the whole run's residuals: the free parameters cut into one
+/// tangent-linear pass per thread ([`jacobian_columns`]). The columns do not depend on the
+/// cut, so the result does not depend on `threads`.
 pub fn jacobian_on(
     objective: &Objective,
     sim: &Simulator,
@@ -316,10 +327,44 @@ pub fn jacobian_on(
     if free.is_empty() {
         return no_columns(objective, sim, point);
     }
+    let per = free.len().div_ceil(threads.clamp(1, free.len()));
+    let chunks: Vec<&[usize]> = free.chunks(per).collect();
+    collect_columns(
+        free,
+        map_threads(&chunks, threads, &|c: &&[usize]| {
+            jacobian_columns(objective, sim, point, c)
+        }),
+    )
+}
+
+/// [`jacobian_on`] by dual passes of [`CHUNK`] tangents (each pass recomputing the run's
+/// values): the same derivative by other arithmetic, the reference the tangent-linear step
+/// is tested against.
+pub fn dual_jacobian_on(
+    objective: &Objective,
+    sim: &Simulator,
+    point: &ParameterSet,
+    free: &[usize],
+    threads: usize,
+) -> Result<Jacobian, Diverged> {
+    if free.is_empty() {
+        return no_columns(objective, sim, point);
+    }
     let chunks: Vec<&[usize]> = free.chunks(CHUNK).collect();
-    let results = map_threads(&chunks, threads, &|c: &&[usize]| {
-        jacobian_columns(objective, sim, point, c)
-    });
+    collect_columns(
+        free,
+        map_threads(&chunks, threads, &|c: &&[usize]| {
+            let seeds: Vec<(usize, f64)> = c.iter().map(|&i| (i, point.get(i))).collect();
+            let trace: DualTrace<CHUNK> = sim.run_dual(point, &seeds, &objective.tracings())?;
+            Ok(columns_of(objective, point, c, &trace))
+        }),
+    )
+}
+
+fn collect_columns(
+    free: &[usize],
+    results: Vec<Result<Columns, Diverged>>,
+) -> Result<Jacobian, Diverged> {
     let mut residuals = Vec::new();
     let mut columns = Vec::with_capacity(free.len());
     for r in results {

@@ -9,10 +9,12 @@
 use crate::error::ConfigError;
 use crate::model::dual::Dual;
 use crate::model::lanes::{LANES, Lanes, Real};
-use crate::model::params::{ParameterSet, p};
+use crate::model::params::{NUM_PARAMS, ParameterSet, p};
 use crate::model::simd::Kernel;
 use crate::model::tracings::{NUM_OUTPUTS, NUM_STATES, NUM_TRACINGS, TRACING_NAMES, Tracings, tr};
 use crate::model::wide::LaneVec;
+
+mod tangent;
 
 /// Cardiac cycle, s.
 pub const T_C: f64 = 0.43;
@@ -959,6 +961,9 @@ impl<W: LaneVec> Sink<W> for LaneSink<'_, W> {
     }
 }
 
+/// Tangents per dual pass where a run has no tangent-linear step ([`Simulator::run_tangents`]).
+pub const CHUNK_DUAL: usize = 8;
+
 /// The widest batch of any kernel.
 const MAX_WIDTH: usize = 8;
 
@@ -1333,6 +1338,191 @@ impl Simulator {
             self.locate_divergence(params, saved, first_step, phases)
         })?;
         Ok((trace, x))
+    }
+
+    /// The exact derivatives of a whole run from the fixed initial state along `seeds`
+    /// (parameter, its tangent; at most [`NUM_PARAMS`]), in one pass: the run is stepped
+    /// once in `f64` and each step's linearisation is applied to the tangents, a vector of
+    /// the kernel's width at a time (`tangent.rs`). Records the last cycle of `tracings` as
+    /// [`Self::run_dual`] does, slot `s` following `seeds[s]`: the values bit for bit the
+    /// plain run's, the tangents independent of the kernel and of the other seeds. Heun's
+    /// scheme has no tangent-linear step here; it takes dual passes of [`CHUNK_DUAL`]
+    /// tangents instead, with the same result.
+    pub fn run_tangents(
+        &self,
+        params: &ParameterSet,
+        seeds: &[(usize, f64)],
+        tracings: &[usize],
+    ) -> Result<DualTrace<NUM_PARAMS>, Diverged> {
+        assert!(seeds.len() <= NUM_PARAMS, "at most {NUM_PARAMS} tangents");
+        if self.config.integrator == Integrator::Heun {
+            return self.tangents_by_dual_passes(params, seeds, tracings);
+        }
+        match self.kernel {
+            #[cfg(target_arch = "x86_64")]
+            // SAFETY: a simulator holds a kernel only once `is_supported` has detected it.
+            Kernel::Avx512 => unsafe { self.tangents_avx512(params, seeds, tracings) },
+            #[cfg(target_arch = "x86_64")]
+            // SAFETY: as above.
+            Kernel::Avx2 => unsafe { self.tangents_avx2(params, seeds, tracings) },
+            _ => self.tangents_with::<Lanes>(params, seeds, tracings),
+        }
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx512f,avx512dq,avx512vl,avx2")]
+    unsafe fn tangents_avx512(
+        &self,
+        params: &ParameterSet,
+        seeds: &[(usize, f64)],
+        tracings: &[usize],
+    ) -> Result<DualTrace<NUM_PARAMS>, Diverged> {
+        self.tangents_with::<crate::model::wide::Avx512x8>(params, seeds, tracings)
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    unsafe fn tangents_avx2(
+        &self,
+        params: &ParameterSet,
+        seeds: &[(usize, f64)],
+        tracings: &[usize],
+    ) -> Result<DualTrace<NUM_PARAMS>, Diverged> {
+        self.tangents_with::<crate::model::wide::Avx2x8>(params, seeds, tracings)
+    }
+
+    /// [`Self::run_tangents`] by dual passes (any integrator).
+    fn tangents_by_dual_passes(
+        &self,
+        params: &ParameterSet,
+        seeds: &[(usize, f64)],
+        tracings: &[usize],
+    ) -> Result<DualTrace<NUM_PARAMS>, Diverged> {
+        let n = self.act.steps_per_cycle();
+        let mut out = DualTrace {
+            tracings: tracings.to_vec(),
+            samples: n,
+            values: vec![vec![0.0; n]; tracings.len()],
+            tangents: vec![vec![[0.0; NUM_PARAMS]; n]; tracings.len()],
+        };
+        let passes: Vec<&[(usize, f64)]> = if seeds.is_empty() {
+            vec![&[]]
+        } else {
+            seeds.chunks(CHUNK_DUAL).collect()
+        };
+        for (c, chunk) in passes.into_iter().enumerate() {
+            let pass: DualTrace<CHUNK_DUAL> = self.run_dual(params, chunk, tracings)?;
+            out.values = pass.values;
+            let at = c * CHUNK_DUAL;
+            for (row, samples) in pass.tangents.iter().enumerate() {
+                for (k, t) in samples.iter().enumerate() {
+                    out.tangents[row][k][at..at + chunk.len()].copy_from_slice(&t[..chunk.len()]);
+                }
+            }
+        }
+        Ok(out)
+    }
+
+    #[inline(always)]
+    fn tangents_with<W: LaneVec>(
+        &self,
+        params: &ParameterSet,
+        seeds: &[(usize, f64)],
+        tracings: &[usize],
+    ) -> Result<DualTrace<NUM_PARAMS>, Diverged> {
+        let model = Model::new(params, self.config.dt);
+        let w = W::WIDTH;
+        // Each chunk's (parameter, seed over its value), a lane each.
+        let chunks: Vec<Vec<(usize, f64)>> = seeds
+            .chunks(w)
+            .map(|c| c.iter().map(|&(i, d)| (i, d / params.get(i))).collect())
+            .collect();
+        let per = NUM_STATES * w;
+        // The state tangents, chunk-major, then state-major, `w` lanes per state.
+        let mut tan = vec![0.0; chunks.len() * per];
+        // The tangents after the step (the two swap places after each step).
+        let mut next = vec![0.0; chunks.len() * per];
+        let mut out = vec![0.0; NUM_OUTPUTS * w];
+        let n = self.act.steps_per_cycle();
+        let cycles = self.config.cycles as usize;
+        let mut trace = DualTrace {
+            tracings: tracings.to_vec(),
+            samples: n,
+            values: vec![vec![0.0; n]; tracings.len()],
+            tangents: vec![vec![[0.0; NUM_PARAMS]; n]; tracings.len()],
+        };
+        let (mut states, mut outputs) = (Vec::new(), Vec::new());
+        for (row, &i) in tracings.iter().enumerate() {
+            if i < NUM_STATES {
+                states.push((i, row));
+            } else {
+                outputs.push((i - NUM_STATES, row));
+            }
+        }
+        let act = &self.act.table[..];
+        let mut x = initial_state();
+        for c in 0..cycles {
+            let record = c + 1 == cycles;
+            let mut j0 = 0;
+            while j0 < n {
+                let j1 = (j0 + CHECK_EVERY).min(n);
+                let saved = x;
+                for (j, &(a, aa)) in act.iter().enumerate().take(j1).skip(j0) {
+                    let mut dx = [0.0; NUM_STATES];
+                    let mut y = [0.0; NUM_OUTPUTS];
+                    model.increment(&x, a, aa, &mut dx, &mut y);
+                    let mut x1 = x;
+                    for i in 0..NUM_STATES {
+                        x1[i] = x[i] + dx[i];
+                    }
+                    clamp_valves(&mut x1);
+                    let lin = model.partials(&x, a, &y, &x1);
+                    if record {
+                        for &(i, row) in &states {
+                            trace.values[row][j] = x[i];
+                        }
+                        for &(i, row) in &outputs {
+                            trace.values[row][j] = y[i];
+                        }
+                    }
+                    let pairs = tan.chunks(per).zip(next.chunks_mut(per));
+                    for (k, (chunk, (t, t1))) in chunks.iter().zip(pairs).enumerate() {
+                        let at = k * w;
+                        let used = chunk.len();
+                        if record {
+                            for &(i, row) in &states {
+                                trace.tangents[row][j][at..at + used]
+                                    .copy_from_slice(&t[i * w..i * w + used]);
+                            }
+                        }
+                        if record {
+                            model.tangent_step::<W>(&lin, t, t1, Some(&mut out));
+                        } else {
+                            model.tangent_step::<W>(&lin, t, t1, None);
+                        }
+                        let values = (&x, &dx, &y, a, aa);
+                        for (l, &(p, scale)) in chunk.iter().enumerate() {
+                            let ty = record.then_some(&mut out[..]);
+                            model.add_param_part(p, scale, l, w, values, &lin, t1, ty);
+                        }
+                        Model::clamp_tangents(&lin, t1, w);
+                        if record {
+                            for &(i, row) in &outputs {
+                                trace.tangents[row][j][at..at + used]
+                                    .copy_from_slice(&out[i * w..i * w + used]);
+                            }
+                        }
+                    }
+                    std::mem::swap(&mut tan, &mut next);
+                    x = x1;
+                }
+                if !in_bounds(&x) {
+                    return Err(self.locate_divergence(params, saved, c * n + j0, j0..j1));
+                }
+                j0 = j1;
+            }
+        }
+        Ok(trace)
     }
 
     /// Runs many parameter sets from the fixed initial state, a batch at a time in SIMD

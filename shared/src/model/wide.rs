@@ -14,6 +14,8 @@ pub(crate) trait LaneVec: Real {
     fn from_fn(f: impl Fn(usize) -> f64) -> Self;
     /// Writes the `WIDTH` lanes to `out[..WIDTH]`.
     fn store(self, out: &mut [f64]);
+    /// Reads the `WIDTH` lanes from `a[..WIDTH]`.
+    fn load(a: &[f64]) -> Self;
 }
 
 impl LaneVec for Lanes {
@@ -25,6 +27,10 @@ impl LaneVec for Lanes {
     #[inline(always)]
     fn store(self, out: &mut [f64]) {
         out[..LANES].copy_from_slice(&self.to_array());
+    }
+    #[inline(always)]
+    fn load(a: &[f64]) -> Self {
+        Lanes::from_array(a[..LANES].try_into().expect("LANES values"))
     }
 }
 
@@ -123,6 +129,11 @@ mod x86 {
             assert!(out.len() >= 8);
             unsafe { _mm512_storeu_pd(out.as_mut_ptr(), self.0) }
         }
+        #[inline(always)]
+        fn load(a: &[f64]) -> Self {
+            assert!(a.len() >= 8);
+            unsafe { Self(_mm512_loadu_pd(a.as_ptr())) }
+        }
     }
 
     impl Real for Avx2x8 {
@@ -190,6 +201,16 @@ mod x86 {
             unsafe {
                 _mm256_storeu_pd(out.as_mut_ptr(), self.0);
                 _mm256_storeu_pd(out.as_mut_ptr().add(4), self.1);
+            }
+        }
+        #[inline(always)]
+        fn load(a: &[f64]) -> Self {
+            assert!(a.len() >= 8);
+            unsafe {
+                Self(
+                    _mm256_loadu_pd(a.as_ptr()),
+                    _mm256_loadu_pd(a.as_ptr().add(4)),
+                )
             }
         }
     }

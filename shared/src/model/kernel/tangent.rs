@@ -1,0 +1,797 @@
+//! The tangent-linear Euler step: the exact derivative of a whole run along up to 72
+//! parameters in one pass.
+//!
+//! A dual pass ([`crate::model::dual`]) recomputes the run's values with every chunk of
+//! tangents and carries each parameter-dependent coefficient as a full dual number, so most
+//! of its arithmetic multiplies zeros. Here each step is evaluated once in `f64` (the plain
+//! run's own [`Model::increment`], so the values are bit for bit the forward run's) and its
+//! linearisation is applied to the tangents in two parts:
+//!
+//! - the state part ([`Model::tangent_step`]): the derivative of every operation of the step
+//!   along the state's tangents, the step's values as coefficients, for a SIMD vector of
+//!   [`LaneVec::WIDTH`] tangents at a time, branch-free, with the same rules at the kinks as
+//!   the dual numbers (docs/MODEL.md, "Exact Jacobians");
+//! - each parameter's own part ([`Model::add_param_part`]): a parameter enters the step
+//!   through the one or two coefficients it makes (`1/R`, `dt/C`, …), each multiplying one
+//!   quantity, so its derivative there is a multiple of that product's value; carried
+//!   through the rest of the step, it adds to a few increments (and outputs) in the
+//!   parameter's lane only.
+//!
+//! Every lane does the same IEEE operations on its own tangent and on values shared by all
+//! lanes, so a column does not depend on the kernel, the width of its vector, or which other
+//! columns share its pass (tested against the dual numbers and across kernels).
+
+use super::{Model, Outputs, State, Ventricle};
+use crate::model::params::{NUM_PARAMS, p};
+use crate::model::tracings::{NUM_OUTPUTS, NUM_STATES, tr};
+use crate::model::wide::LaneVec;
+
+/// The step's values that its linearisation needs beyond the state, the increments and
+/// the outputs: the branch each kink takes (as a factor of 0 or of the open branch's
+/// derivative) and the derivatives of the nonlinear pieces.
+#[derive(Debug, Clone, Copy)]
+pub(super) struct Partials {
+    left: VentriclePartials,
+    right: VentriclePartials,
+    /// Ductus venosus: sign of d (±1, +1 at 0), 0.5/√(R² + 4K|d|), 1/(R + √·), |d|, q.
+    dv_sign: f64,
+    dv_hs: f64,
+    dv_inv: f64,
+    dv_abs: f64,
+    dv_q: f64,
+    /// Foramen ovale: base max(p_IVC − p_LA, 0)/K; the power law's partials in its base
+    /// and exponent (0 where the flow is 0); ∂q/∂(p_IVC − p_LA).
+    fo_base: f64,
+    fo_a: f64,
+    fo_b: f64,
+    fo_dp: f64,
+    /// Valves: dt/L, or 0 while closed; the coefficient of the flow's tangent in K·Q·|Q|
+    /// and Q·|Q|.
+    mitr_il: f64,
+    mitr_c: f64,
+    mitr_qq: f64,
+    tric_il: f64,
+    tric_c: f64,
+    tric_qq: f64,
+    da_c: f64,
+    da_qq: f64,
+    /// Whether the valve flow after the step is positive (the clamp passes its tangent).
+    mitr_pass: bool,
+    tric_pass: bool,
+}
+
+#[derive(Debug, Clone, Copy, Default)]
+struct VentriclePartials {
+    /// E_dia + E_sys·a, the coefficient of the volume.
+    e: f64,
+    open: bool,
+    /// 1 where open (P* > p_art), else 0.
+    open_f: f64,
+    d: f64,
+    hs: f64,
+    inv: f64,
+    q: f64,
+}
+
+/// `(q·sgn q + |q|·k, q·|q|)` for `k·q·|q|` as the kernel evaluates it, `(k·q)·|q|`: the
+/// coefficient of q's tangent and (times k) the derivative along ln k.
+#[inline(always)]
+fn q_abs_q(k: f64, q: f64) -> (f64, f64) {
+    let sgn = if q < 0.0 { -1.0 } else { 1.0 };
+    (k * q * sgn + q.abs() * k, q * q.abs())
+}
+
+impl Model<f64> {
+    /// The linearisation's values at state `x` (before the step), ventricular activation `a`,
+    /// outputs `y` and the state after the step `x1` (for the valve clamps).
+    #[inline(always)]
+    pub(super) fn partials(&self, x: &State, a: f64, y: &Outputs, x1: &State) -> Partials {
+        let p_la = y[o::P_LA];
+        let d_dv = x[tr::p_UV] - x[tr::p_IVC];
+        let dv_abs = d_dv.abs();
+        let dv_s = (self.r_dv2 + self.k4_dv * dv_abs).sqrt();
+        let fo_diff = x[tr::p_IVC] - p_la;
+        let fo_base = (if fo_diff > 0.0 { fo_diff } else { 0.0 }) * self.ik_fo;
+        let fo = y[o::Q_FO];
+        let (mitr_c, mitr_qq) = q_abs_q(self.k_li, x[tr::Q_MITR]);
+        let (tric_c, tric_qq) = q_abs_q(self.k_ri, x[tr::Q_TRIC]);
+        let (da_c, da_qq) = q_abs_q(self.k_da, x[tr::Q_ADUC]);
+        let flows = fo != 0.0;
+        let fo_a = if flows {
+            fo * (self.ibeta_fo / fo_base)
+        } else {
+            0.0
+        };
+        Partials {
+            left: ventricle_partials(&self.left, a, x[tr::V_LV], x[tr::p_AA]),
+            right: ventricle_partials(&self.right, a, x[tr::V_RV], x[tr::p_PA1]),
+            dv_sign: if d_dv < 0.0 { -1.0 } else { 1.0 },
+            dv_hs: if dv_s > 0.0 { 0.5 / dv_s } else { 0.0 },
+            dv_inv: 1.0 / (self.r_dv + dv_s),
+            dv_abs,
+            dv_q: y[o::Q_VDUC],
+            fo_base,
+            fo_a,
+            fo_b: if flows {
+                fo * crate::model::fastmath::ln_pos(fo_base)
+            } else {
+                0.0
+            },
+            fo_dp: if flows && fo_diff > 0.0 {
+                fo_a * self.ik_fo
+            } else {
+                0.0
+            },
+            mitr_il: if x[tr::Q_MITR] <= 0.0 && p_la < y[o::P_LV] {
+                0.0
+            } else {
+                self.il_li
+            },
+            mitr_c,
+            mitr_qq,
+            tric_il: if x[tr::Q_TRIC] <= 0.0 && y[o::P_RA] < y[o::P_RV] {
+                0.0
+            } else {
+                self.il_ri
+            },
+            tric_c,
+            tric_qq,
+            da_c,
+            da_qq,
+            mitr_pass: x1[tr::Q_MITR] > 0.0,
+            tric_pass: x1[tr::Q_TRIC] > 0.0,
+        }
+    }
+
+    /// dt/C of the compartment whose pressure is state `s`.
+    #[inline(always)]
+    fn ic_of(&self, s: usize) -> f64 {
+        match s {
+            tr::p_AO1 => self.ic_ao1,
+            tr::p_AO2 => self.ic_ao2,
+            tr::p_AO3 => self.ic_ao3,
+            tr::p_AO4 => self.ic_ao4,
+            tr::p_PA2 => self.ic_pa2,
+            tr::p_LUNG => self.ic_lung,
+            tr::p_BR => self.ic_br,
+            tr::p_SVC => self.ic_svc,
+            tr::p_UB => self.ic_ub,
+            tr::p_IVC => self.ic_ivc,
+            tr::p_HE => self.ic_he,
+            tr::p_INTE => self.ic_inte,
+            tr::p_VRE => self.ic_vre,
+            tr::p_PLAC => self.ic_plac,
+            tr::p_LEG => self.ic_leg,
+            tr::p_UV => self.ic_uv,
+            tr::p_CA => self.ic_ca,
+            tr::p_AA => self.ic_aa,
+            tr::p_PA1 => self.ic_pa1,
+            _ => unreachable!("state {s} is not a compartment's pressure"),
+        }
+    }
+
+    /// The state part of one Euler step for one vector of tangents: from the state's
+    /// tangents before the step `t` (state-major, [`LaneVec::WIDTH`] lanes per state),
+    /// `next` gets `t + ∂(dt·f)/∂x · t`, before the parameters' parts
+    /// ([`Self::add_param_part`]) and the valve clamps ([`Self::clamp_tangents`]); `ty`,
+    /// when asked for, gets the outputs' tangents at the old state. `lin` is the step's
+    /// [`Partials`].
+    #[inline(always)]
+    pub(super) fn tangent_step<W: LaneVec>(
+        &self,
+        lin: &Partials,
+        t: &[f64],
+        next: &mut [f64],
+        ty: Option<&mut [f64]>,
+    ) {
+        let w = W::WIDTH;
+        assert_eq!(t.len(), NUM_STATES * w, "the tangents of the 29 states");
+        assert_eq!(next.len(), NUM_STATES * w, "the tangents of the 29 states");
+        // Each state's tangent is loaded where it is used (mostly as a memory operand) and
+        // each new one stored as soon as it is known: an array of all 29 between the two
+        // would not fit the registers and be copied through the stack.
+        macro_rules! s {
+            ($name:ident) => {
+                lanes::<W>(t, tr::$name)
+            };
+        }
+        // Heart (A25–A30).
+        let p_la = W::splat(self.ic_al) * s!(V_LA);
+        let p_ra = W::splat(self.ic_ar) * s!(V_RA);
+        let (q_lv, p_lv) = ventricle_tangent(&self.left, &lin.left, s!(V_LV), s!(p_AA));
+        let (q_rv, p_rv) = ventricle_tangent(&self.right, &lin.right, s!(V_RV), s!(p_PA1));
+
+        // Vascular links (A1–A22).
+        let q_arco = W::splat(self.g_isthm) * (s!(p_AO1) - s!(p_AO2));
+        let q_aodt = W::splat(self.g_dtao) * (s!(p_AO2) - s!(p_AO3));
+        let q_ao34 = W::splat(self.g_daao) * (s!(p_AO3) - s!(p_AO4));
+        let q_pa21 = W::splat(self.g_lung) * (s!(p_PA2) - s!(p_LUNG));
+        let q_lung = W::splat(self.g_la) * (s!(p_LUNG) - p_la);
+        let q_mca = W::splat(self.g_mca) * (s!(p_CA) - s!(p_BR));
+        let q_br = W::splat(self.g_br) * (s!(p_BR) - s!(p_SVC));
+        let q_svc = W::splat(self.g_svc) * (s!(p_SVC) - p_ra);
+        let q_ao13 = W::splat(self.g_uba) * (s!(p_AO1) - s!(p_UB));
+        let q_ub = W::splat(self.g_ubv) * (s!(p_UB) - s!(p_SVC));
+        let q_he = W::splat(self.g_hv) * (s!(p_HE) - s!(p_IVC));
+        let q_ivc = W::splat(self.g_ivc) * (s!(p_IVC) - p_ra);
+        let q_uv1 = W::splat(self.g_ha) * (s!(p_UV) - s!(p_HE));
+        let q_ao32 = W::splat(self.g_elg) * (s!(p_AO3) - s!(p_HE));
+        let q_ao33 = W::splat(self.g_mea) * (s!(p_AO3) - s!(p_INTE));
+        let q_inte = W::splat(self.g_porv) * (s!(p_INTE) - s!(p_HE));
+        let q_kid = W::splat(self.g_rea) * (s!(p_AO3) - s!(p_VRE));
+        let q_vre = W::splat(self.g_rev) * (s!(p_VRE) - s!(p_IVC));
+        let q_aom = W::splat(self.g_ua) * (s!(p_AO4) - s!(p_PLAC));
+        let q_plac = W::splat(self.g_plac) * (s!(p_PLAC) - s!(p_UV));
+        let q_ao41 = W::splat(self.g_fa) * (s!(p_AO4) - s!(p_LEG));
+        let q_leg = W::splat(self.g_fv) * (s!(p_LEG) - s!(p_IVC));
+
+        // A23: q = 2d/(R + √(R² + 4K|d|)).
+        let d_dv = s!(p_UV) - s!(p_IVC);
+        let den = W::splat(lin.dv_hs) * (W::splat(self.k4_dv) * (W::splat(lin.dv_sign) * d_dv));
+        let q_vduc = (W::splat(2.0) * d_dv - W::splat(lin.dv_q) * den) * W::splat(lin.dv_inv);
+        // A24: q = (max(p_IVC − p_LA, 0)/K)^(1/β); its tangent is 0 where the flow is.
+        let q_fo = W::splat(lin.fo_dp) * (s!(p_IVC) - p_la);
+
+        if let Some(ty) = ty {
+            assert_eq!(ty.len(), NUM_OUTPUTS * w, "the tangents of the 30 outputs");
+            let outs = [
+                q_arco, q_aodt, q_ao34, q_pa21, q_lung, q_mca, q_br, q_svc, q_ao13, q_ub, q_he,
+                q_ivc, q_uv1, q_ao32, q_ao33, q_inte, q_kid, q_vre, q_aom, q_plac, q_ao41, q_leg,
+                q_vduc, q_fo, p_lv, q_lv, p_la, p_rv, q_rv, p_ra,
+            ];
+            for (i, v) in outs.into_iter().enumerate() {
+                v.store(&mut ty[i * w..(i + 1) * w]);
+            }
+        }
+
+        // One-way atrioventricular valves (D26, D29): `il` is 0 while a valve is closed.
+        let dq_mitr = W::splat(lin.mitr_il) * (p_la - p_lv - W::splat(lin.mitr_c) * s!(Q_MITR));
+        let dq_tric = W::splat(lin.tric_il) * (p_ra - p_rv - W::splat(lin.tric_c) * s!(Q_TRIC));
+
+        let q_aa = s!(Q_AA);
+        let q_ao12 = s!(Q_AO12);
+        let q_apol = s!(Q_APOL);
+        let q_aduc = s!(Q_ADUC);
+        let q_mitr = s!(Q_MITR);
+        let q_tric = s!(Q_TRIC);
+        let dt = W::splat(self.dt);
+        put(
+            next,
+            tr::p_AO1,
+            s!(p_AO1) + W::splat(self.ic_ao1) * (q_aa - q_arco - q_ao12 - q_ao13),
+        ); // D1
+        put(
+            next,
+            tr::Q_AA,
+            s!(Q_AA) + W::splat(self.il_aa) * (s!(p_AA) - s!(p_AO1) - W::splat(self.r_aa) * q_aa),
+        ); // D2
+        put(
+            next,
+            tr::p_AO2,
+            s!(p_AO2) + W::splat(self.ic_ao2) * (q_arco + q_aduc - q_aodt),
+        ); // D3
+        put(
+            next,
+            tr::Q_AO12,
+            s!(Q_AO12)
+                + W::splat(self.il_caro) * (s!(p_AO1) - s!(p_CA) - W::splat(self.r_caro) * q_ao12),
+        ); // D4
+        put(
+            next,
+            tr::p_AO3,
+            s!(p_AO3) + W::splat(self.ic_ao3) * (q_aodt - q_kid - q_ao32 - q_ao33 - q_ao34),
+        ); // D5
+        put(
+            next,
+            tr::p_AO4,
+            s!(p_AO4) + W::splat(self.ic_ao4) * (q_ao34 - q_ao41 - q_aom),
+        ); // D6
+        put(
+            next,
+            tr::p_PA2,
+            s!(p_PA2) + W::splat(self.ic_pa2) * (q_apol - q_pa21 - q_aduc),
+        ); // D7
+        put(
+            next,
+            tr::Q_APOL,
+            s!(Q_APOL)
+                + W::splat(self.il_pa) * (s!(p_PA1) - s!(p_PA2) - W::splat(self.r_pa) * q_apol),
+        ); // D8
+        put(
+            next,
+            tr::p_LUNG,
+            s!(p_LUNG) + W::splat(self.ic_lung) * (q_pa21 - q_lung),
+        ); // D9
+        put(
+            next,
+            tr::Q_ADUC,
+            s!(Q_ADUC)
+                + W::splat(self.il_da)
+                    * (s!(p_PA2)
+                        - s!(p_AO2)
+                        - W::splat(self.r_da) * q_aduc
+                        - W::splat(lin.da_c) * q_aduc),
+        ); // D10
+        put(
+            next,
+            tr::p_BR,
+            s!(p_BR) + W::splat(self.ic_br) * (q_mca - q_br),
+        ); // D11
+        put(
+            next,
+            tr::p_SVC,
+            s!(p_SVC) + W::splat(self.ic_svc) * (q_br + q_ub - q_svc),
+        ); // D12
+        put(
+            next,
+            tr::p_UB,
+            s!(p_UB) + W::splat(self.ic_ub) * (q_ao13 - q_ub),
+        ); // D13
+        put(
+            next,
+            tr::p_IVC,
+            s!(p_IVC) + W::splat(self.ic_ivc) * (q_he + q_vre + q_leg + q_vduc - q_ivc - q_fo),
+        ); // D14
+        put(
+            next,
+            tr::p_HE,
+            s!(p_HE) + W::splat(self.ic_he) * (q_uv1 + q_ao32 + q_inte - q_he),
+        ); // D15
+        put(
+            next,
+            tr::p_INTE,
+            s!(p_INTE) + W::splat(self.ic_inte) * (q_ao33 - q_inte),
+        ); // D16
+        put(
+            next,
+            tr::p_VRE,
+            s!(p_VRE) + W::splat(self.ic_vre) * (q_kid - q_vre),
+        ); // D17
+        put(
+            next,
+            tr::p_PLAC,
+            s!(p_PLAC) + W::splat(self.ic_plac) * (q_aom - q_plac),
+        ); // D18
+        put(
+            next,
+            tr::p_LEG,
+            s!(p_LEG) + W::splat(self.ic_leg) * (q_ao41 - q_leg),
+        ); // D19
+        put(
+            next,
+            tr::p_UV,
+            s!(p_UV) + W::splat(self.ic_uv) * (q_plac - q_uv1 - q_vduc),
+        ); // D20
+        put(
+            next,
+            tr::p_CA,
+            s!(p_CA) + W::splat(self.ic_ca) * (q_ao12 - q_mca),
+        ); // D21
+        put(
+            next,
+            tr::p_AA,
+            s!(p_AA) + W::splat(self.ic_aa) * (q_lv - q_aa),
+        ); // D22
+        put(
+            next,
+            tr::p_PA1,
+            s!(p_PA1) + W::splat(self.ic_pa1) * (q_rv - q_apol),
+        ); // D23
+        put(next, tr::V_LV, s!(V_LV) + dt * (q_mitr - q_lv)); // D24
+        put(next, tr::V_LA, s!(V_LA) + dt * (q_lung + q_fo - q_mitr)); // D25
+        put(next, tr::Q_MITR, s!(Q_MITR) + dq_mitr); // D26
+        put(next, tr::V_RV, s!(V_RV) + dt * (q_tric - q_rv)); // D27
+        put(next, tr::V_RA, s!(V_RA) + dt * (q_svc + q_ivc - q_tric)); // D28
+        put(next, tr::Q_TRIC, s!(Q_TRIC) + dq_tric); // D29
+    }
+
+    /// The valve clamps after a step, on the tangents of lanes `t` (state-major, `w` lanes
+    /// per state): a flow clamped at 0 has derivative 0.
+    #[inline(always)]
+    pub(super) fn clamp_tangents(lin: &Partials, t: &mut [f64], w: usize) {
+        if !lin.mitr_pass {
+            t[tr::Q_MITR * w..(tr::Q_MITR + 1) * w].fill(0.0);
+        }
+        if !lin.tric_pass {
+            t[tr::Q_TRIC * w..(tr::Q_TRIC + 1) * w].fill(0.0);
+        }
+    }
+
+    /// Parameter `j`'s own part of one step, times `scale` (its seed over its value: 1 for
+    /// the derivative along ln p_j), added to lane `l` of the state tangents `t` (before the
+    /// clamps) and, when recording, of the output tangents `ty` (both state-major, `w` lanes
+    /// per row). `x`, `dx` and `y` are the step's values: state, increments and outputs.
+    #[allow(clippy::too_many_arguments)]
+    #[inline(always)]
+    pub(super) fn add_param_part(
+        &self,
+        j: usize,
+        scale: f64,
+        l: usize,
+        w: usize,
+        (x, dx, y, a, aa): (&State, &State, &Outputs, f64, f64),
+        lin: &Partials,
+        t: &mut [f64],
+        ty: Option<&mut [f64]>,
+    ) {
+        let mut part = Part {
+            m: self,
+            lin,
+            l,
+            w,
+            t,
+            ty,
+        };
+        // Compartments: d = (dt/C)·Σ, ∂d/∂ln C = −d.
+        if let Some(s) = COMPARTMENT_OF[j] {
+            part.state(s, -scale * dx[s]);
+            return;
+        }
+        match j {
+            // Inertances: d = (dt/L)·(Δp − R·Q), ∂/∂ln L = −d, ∂/∂ln R = −(dt/L)·R·Q.
+            p::L_AA | p::L_CARO | p::L_PA | p::L_DA => {
+                let s = match j {
+                    p::L_AA => tr::Q_AA,
+                    p::L_CARO => tr::Q_AO12,
+                    p::L_PA => tr::Q_APOL,
+                    _ => tr::Q_ADUC,
+                };
+                part.state(s, -scale * dx[s]);
+            }
+            p::R_AA => part.state(tr::Q_AA, -scale * (self.il_aa * (self.r_aa * x[tr::Q_AA]))),
+            p::R_CARO => part.state(
+                tr::Q_AO12,
+                -scale * (self.il_caro * (self.r_caro * x[tr::Q_AO12])),
+            ),
+            p::R_PA => part.state(
+                tr::Q_APOL,
+                -scale * (self.il_pa * (self.r_pa * x[tr::Q_APOL])),
+            ),
+            p::R_DA => part.state(
+                tr::Q_ADUC,
+                -scale * (self.il_da * (self.r_da * x[tr::Q_ADUC])),
+            ),
+            p::K_DA => part.state(tr::Q_ADUC, -scale * (self.il_da * (self.k_da * lin.da_qq))),
+            // The valves, open: d = (dt/L)·(Δp − K·Q·|Q|).
+            p::L_Li => part.state(tr::Q_MITR, -scale * dx[tr::Q_MITR]),
+            p::L_Ri => part.state(tr::Q_TRIC, -scale * dx[tr::Q_TRIC]),
+            p::K_Li => part.state(
+                tr::Q_MITR,
+                -scale * (lin.mitr_il * (self.k_li * lin.mitr_qq)),
+            ),
+            p::K_Ri => part.state(
+                tr::Q_TRIC,
+                -scale * (lin.tric_il * (self.k_ri * lin.tric_qq)),
+            ),
+            // Atria: p = U·aa + V/C.
+            p::U_aLO => part.left_atrium(scale * (self.u_alo * aa)),
+            p::C_aL => part.left_atrium(-scale * (self.ic_al * x[tr::V_LA])),
+            p::U_aRO => part.right_atrium(scale * (self.u_aro * aa)),
+            p::C_aR => part.right_atrium(-scale * (self.ic_ar * x[tr::V_RA])),
+            // Ductus venosus: R in R and R², K in 4K|d|.
+            p::R_DV => part.ductus_venosus(scale * (2.0 * self.r_dv2), scale * self.r_dv),
+            p::K_DV => part.ductus_venosus(scale * (self.k4_dv * lin.dv_abs), 0.0),
+            // Foramen ovale, flowing: q = (m/K)^(1/β).
+            p::K_FO => part.flow(Flow::Fo, lin.fo_a * (-scale * lin.fo_base)),
+            p::beta_FO => part.flow(Flow::Fo, -scale * (lin.fo_b * self.ibeta_fo)),
+            _ => {
+                if let Some(k) = LINK_OF[j] {
+                    // q = (p_a − p_b)/R: ∂q/∂ln R = −q.
+                    part.flow(Flow::Link(k), -scale * y[LINKS[k].out]);
+                } else {
+                    part.ventricle(j, scale, x, a);
+                }
+            }
+        }
+    }
+}
+
+/// A flow whose tangent feeds the increments: one of the 22 links, the ductus venosus, the
+/// foramen ovale, or a ventricle's outflow.
+#[derive(Clone, Copy)]
+enum Flow {
+    Link(usize),
+    Dv,
+    Fo,
+    Lv,
+    Rv,
+}
+
+/// A vascular link: its resistance, its output, the increments it enters with their signs.
+struct Link {
+    param: usize,
+    out: usize,
+    /// (state whose increment takes +q, state whose increment takes −q).
+    into: usize,
+    from: usize,
+}
+
+const fn link(param: usize, out: usize, from: usize, into: usize) -> Link {
+    Link {
+        param,
+        out,
+        into,
+        from,
+    }
+}
+
+/// The links A1–A22 in the kernel's order: a flow from the compartment `from` into `into`
+/// (the heart's volumes take the flows into the atria and out of the ventricles).
+const LINKS: [Link; 22] = [
+    link(p::R_ISTHM, o::Q_ARCO, tr::p_AO1, tr::p_AO2),
+    link(p::R_DTAO, o::Q_AODT, tr::p_AO2, tr::p_AO3),
+    link(p::R_DAAO, o::Q_AO34, tr::p_AO3, tr::p_AO4),
+    link(p::R_LUNG, o::Q_PA21, tr::p_PA2, tr::p_LUNG),
+    link(p::R_LA, o::Q_LUNG, tr::p_LUNG, tr::V_LA),
+    link(p::R_MCA, o::Q_MCA, tr::p_CA, tr::p_BR),
+    link(p::R_BR, o::Q_BR, tr::p_BR, tr::p_SVC),
+    link(p::R_SVC, o::Q_SVC, tr::p_SVC, tr::V_RA),
+    link(p::R_UBA, o::Q_AO13, tr::p_AO1, tr::p_UB),
+    link(p::R_UBV, o::Q_UB, tr::p_UB, tr::p_SVC),
+    link(p::R_HV, o::Q_HE, tr::p_HE, tr::p_IVC),
+    link(p::R_IVC, o::Q_IVC, tr::p_IVC, tr::V_RA),
+    link(p::R_HA, o::Q_UV1, tr::p_UV, tr::p_HE),
+    link(p::R_ELG, o::Q_AO32, tr::p_AO3, tr::p_HE),
+    link(p::R_MEA, o::Q_AO33, tr::p_AO3, tr::p_INTE),
+    link(p::R_PORV, o::Q_INTE, tr::p_INTE, tr::p_HE),
+    link(p::R_REA, o::Q_KID, tr::p_AO3, tr::p_VRE),
+    link(p::R_REV, o::Q_VRE, tr::p_VRE, tr::p_IVC),
+    link(p::R_UA, o::Q_AOM, tr::p_AO4, tr::p_PLAC),
+    link(p::R_PLAC, o::Q_PLAC, tr::p_PLAC, tr::p_UV),
+    link(p::R_FA, o::Q_AO41, tr::p_AO4, tr::p_LEG),
+    link(p::R_FV, o::Q_LEG, tr::p_LEG, tr::p_IVC),
+];
+
+/// The state of each parameter that is a compartment's compliance.
+const COMPARTMENT_OF: [Option<usize>; NUM_PARAMS] = {
+    let mut of = [None; NUM_PARAMS];
+    let mut k = 0;
+    while k < super::COMPARTMENTS.len() {
+        let (s, c) = super::COMPARTMENTS[k];
+        of[c] = Some(s);
+        k += 1;
+    }
+    of
+};
+
+/// The link of each parameter that is a link's resistance.
+const LINK_OF: [Option<usize>; NUM_PARAMS] = {
+    let mut of = [None; NUM_PARAMS];
+    let mut k = 0;
+    while k < LINKS.len() {
+        of[LINKS[k].param] = Some(k);
+        k += 1;
+    }
+    of
+};
+
+/// One parameter's part of a step, being added to its lane.
+struct Part<'a> {
+    m: &'a Model<f64>,
+    lin: &'a Partials,
+    l: usize,
+    w: usize,
+    t: &'a mut [f64],
+    ty: Option<&'a mut [f64]>,
+}
+
+impl Part<'_> {
+    #[inline(always)]
+    fn state(&mut self, s: usize, v: f64) {
+        let i = s * self.w + self.l;
+        self.t[i] += v;
+    }
+
+    #[inline(always)]
+    fn output(&mut self, o: usize, v: f64) {
+        if let Some(ty) = self.ty.as_deref_mut() {
+            let i = o * self.w + self.l;
+            ty[i] += v;
+        }
+    }
+
+    /// The factor of a flow into the increment of state `s`: dt/C of a compartment, dt for
+    /// the heart's volumes.
+    #[inline(always)]
+    fn factor(&self, s: usize) -> f64 {
+        let m = self.m;
+        match s {
+            tr::V_LV | tr::V_LA | tr::V_RV | tr::V_RA => m.dt,
+            _ => m.ic_of(s),
+        }
+    }
+
+    /// A flow's tangent `v`, into the increments it enters and its output.
+    #[inline(always)]
+    fn flow(&mut self, f: Flow, v: f64) {
+        let (out, into, from) = match f {
+            Flow::Link(k) => (LINKS[k].out, LINKS[k].into, LINKS[k].from),
+            Flow::Dv => (o::Q_VDUC, tr::p_IVC, tr::p_UV),
+            Flow::Fo => (o::Q_FO, tr::V_LA, tr::p_IVC),
+            Flow::Lv => (o::Q_LV, tr::p_AA, tr::V_LV),
+            Flow::Rv => (o::Q_RV, tr::p_PA1, tr::V_RV),
+        };
+        let (fi, ff) = (self.factor(into), self.factor(from));
+        self.state(into, fi * v);
+        self.state(from, -(ff * v));
+        self.output(out, v);
+    }
+
+    /// The left atrium's pressure tangent `v`: into the lung's outflow, the foramen ovale
+    /// and the mitral valve.
+    #[inline(always)]
+    fn left_atrium(&mut self, v: f64) {
+        let (m, lin) = (self.m, self.lin);
+        self.output(o::P_LA, v);
+        self.flow(Flow::Link(4), -(m.g_la * v));
+        self.flow(Flow::Fo, -(lin.fo_dp * v));
+        self.state(tr::Q_MITR, lin.mitr_il * v);
+    }
+
+    /// The right atrium's pressure tangent `v`: into the caval flows and the tricuspid valve.
+    #[inline(always)]
+    fn right_atrium(&mut self, v: f64) {
+        let m = self.m;
+        self.output(o::P_RA, v);
+        self.flow(Flow::Link(7), -(m.g_svc * v));
+        self.flow(Flow::Link(11), -(m.g_ivc * v));
+        self.state(tr::Q_TRIC, self.lin.tric_il * v);
+    }
+
+    /// The ductus venosus's flow for tangents `arg` of R² + 4K|d| and `r` of R.
+    #[inline(always)]
+    fn ductus_venosus(&mut self, arg: f64, r: f64) {
+        let lin = self.lin;
+        let den = lin.dv_hs * arg + r;
+        self.flow(Flow::Dv, -(lin.dv_q * den) * lin.dv_inv);
+    }
+
+    /// A ventricle's parameter (U_0, E_dia, E_sys, R_v or K of either side).
+    #[inline(always)]
+    fn ventricle(&mut self, j: usize, scale: f64, x: &State, a: f64) {
+        let m = self.m;
+        let (left, v, lp, vol, flow, p_out, valve_il, valve_row) =
+            if [p::U_LO, p::E_diaL, p::E_sysL, p::R_vL, p::K_LO].contains(&j) {
+                (
+                    true,
+                    &m.left,
+                    &self.lin.left,
+                    x[tr::V_LV],
+                    Flow::Lv,
+                    o::P_LV,
+                    self.lin.mitr_il,
+                    tr::Q_MITR,
+                )
+            } else {
+                (
+                    false,
+                    &m.right,
+                    &self.lin.right,
+                    x[tr::V_RV],
+                    Flow::Rv,
+                    o::P_RV,
+                    self.lin.tric_il,
+                    tr::Q_TRIC,
+                )
+            };
+        let [u0, e_dia, e_sys, rv, k] = if left {
+            [p::U_LO, p::E_diaL, p::E_sysL, p::R_vL, p::K_LO]
+        } else {
+            [p::U_RO, p::E_diaR, p::E_sysR, p::R_vR, p::K_RO]
+        };
+        // Tangents of P* = U_0·a + (E_dia + E_sys·a)·V, of R_v² + K·d, of R_v, and of the
+        // pressure's −R_v·Q.
+        let (ps, arg, r, pv) = match j {
+            _ if j == u0 => (scale * (v.u0 * a), 0.0, 0.0, 0.0),
+            _ if j == e_dia => (scale * (v.e_dia * vol), 0.0, 0.0, 0.0),
+            _ if j == e_sys => (scale * (v.e_sys * a * vol), 0.0, 0.0, 0.0),
+            _ if j == rv => (
+                0.0,
+                scale * (2.0 * v.rv2),
+                scale * v.rv,
+                -(scale * (lp.q * v.rv)),
+            ),
+            _ => {
+                debug_assert_eq!(j, k);
+                (0.0, scale * (v.k * lp.d), 0.0, 0.0)
+            }
+        };
+        let d = if lp.open { ps } else { 0.0 };
+        let den = lp.hs * (v.k * d + arg) + r;
+        let q = (d - lp.q * den) * lp.inv;
+        let p = ps - v.rv * q + pv;
+        self.flow(flow, q);
+        self.output(p_out, p);
+        self.state(valve_row, -(valve_il * p));
+    }
+}
+
+/// The `W::WIDTH` lanes of row `i` of `t` (state-major).
+#[inline(always)]
+fn lanes<W: LaneVec>(t: &[f64], i: usize) -> W {
+    W::load(&t[i * W::WIDTH..(i + 1) * W::WIDTH])
+}
+
+/// Stores `v` as row `i` of `t` (state-major).
+#[inline(always)]
+fn put<W: LaneVec>(t: &mut [f64], i: usize, v: W) {
+    v.store(&mut t[i * W::WIDTH..(i + 1) * W::WIDTH]);
+}
+
+/// A ventricle's outflow and pressure tangents (A25–A26 or A28–A29) along the state.
+#[inline(always)]
+fn ventricle_tangent<W: LaneVec>(
+    v: &Ventricle<f64>,
+    l: &VentriclePartials,
+    t_vol: W,
+    t_art: W,
+) -> (W, W) {
+    let ps = W::splat(l.e) * t_vol;
+    let d = W::splat(l.open_f) * (ps - t_art);
+    let den = W::splat(l.hs) * (W::splat(v.k) * d);
+    let q = (d - W::splat(l.q) * den) * W::splat(l.inv);
+    let pv = ps - W::splat(v.rv) * q;
+    (q, pv)
+}
+
+/// A ventricle's [`VentriclePartials`] at activation `a`, volume `vol` and arterial
+/// pressure `p_art`.
+#[inline(always)]
+fn ventricle_partials(
+    v: &super::Ventricle<f64>,
+    a: f64,
+    vol: f64,
+    p_art: f64,
+) -> VentriclePartials {
+    let e = v.e_dia + v.e_sys * a;
+    let p_star = v.u0 * a + e * vol;
+    let diff = p_star - p_art;
+    let open = diff > 0.0;
+    let d = if open { diff } else { 0.0 };
+    let s = (v.rv2 + v.k * d).sqrt();
+    let den = v.rv + s;
+    VentriclePartials {
+        e,
+        open,
+        open_f: if open { 1.0 } else { 0.0 },
+        d,
+        hs: if s > 0.0 { 0.5 / s } else { 0.0 },
+        inv: 1.0 / den,
+        q: d / den,
+    }
+}
+
+/// Indices of the outputs A1–A30 in `y` (their tracing index minus the 29 states).
+mod o {
+    use crate::model::tracings::{NUM_STATES, tr};
+    pub const Q_ARCO: usize = tr::Q_ARCO - NUM_STATES;
+    pub const Q_AODT: usize = tr::Q_AODT - NUM_STATES;
+    pub const Q_AO34: usize = tr::Q_AO34 - NUM_STATES;
+    pub const Q_PA21: usize = tr::Q_PA21 - NUM_STATES;
+    pub const Q_LUNG: usize = tr::Q_LUNG - NUM_STATES;
+    pub const Q_MCA: usize = tr::Q_MCA - NUM_STATES;
+    pub const Q_BR: usize = tr::Q_BR - NUM_STATES;
+    pub const Q_SVC: usize = tr::Q_SVC - NUM_STATES;
+    pub const Q_AO13: usize = tr::Q_AO13 - NUM_STATES;
+    pub const Q_UB: usize = tr::Q_UB - NUM_STATES;
+    pub const Q_HE: usize = tr::Q_HE - NUM_STATES;
+    pub const Q_IVC: usize = tr::Q_IVC - NUM_STATES;
+    pub const Q_UV1: usize = tr::Q_UV1 - NUM_STATES;
+    pub const Q_AO32: usize = tr::Q_AO32 - NUM_STATES;
+    pub const Q_AO33: usize = tr::Q_AO33 - NUM_STATES;
+    pub const Q_INTE: usize = tr::Q_INTE - NUM_STATES;
+    pub const Q_KID: usize = tr::Q_KID - NUM_STATES;
+    pub const Q_VRE: usize = tr::Q_VRE - NUM_STATES;
+    pub const Q_AOM: usize = tr::Q_AOM - NUM_STATES;
+    pub const Q_PLAC: usize = tr::Q_PLAC - NUM_STATES;
+    pub const Q_AO41: usize = tr::Q_AO41 - NUM_STATES;
+    pub const Q_LEG: usize = tr::Q_LEG - NUM_STATES;
+    pub const Q_VDUC: usize = tr::Q_VDUC - NUM_STATES;
+    pub const Q_FO: usize = tr::Q_FO - NUM_STATES;
+    pub const P_LV: usize = tr::p_LV - NUM_STATES;
+    pub const Q_LV: usize = tr::Q_LV - NUM_STATES;
+    pub const P_LA: usize = tr::p_LA - NUM_STATES;
+    pub const P_RV: usize = tr::p_RV - NUM_STATES;
+    pub const Q_RV: usize = tr::Q_RV - NUM_STATES;
+    pub const P_RA: usize = tr::p_RA - NUM_STATES;
+}
