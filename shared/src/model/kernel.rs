@@ -1432,10 +1432,14 @@ impl Simulator {
     ) -> Result<DualTrace<NUM_PARAMS>, Diverged> {
         let model = Model::new(params, self.config.dt);
         let w = W::WIDTH;
-        // Each chunk's (parameter, seed over its value), a lane each.
-        let chunks: Vec<Vec<(usize, f64)>> = seeds
+        // Each chunk's (parameter's kind, seed over its value), a lane each.
+        let chunks: Vec<Vec<(tangent::ParamKind, f64)>> = seeds
             .chunks(w)
-            .map(|c| c.iter().map(|&(i, d)| (i, d / params.get(i))).collect())
+            .map(|c| {
+                c.iter()
+                    .map(|&(i, d)| (model.param_kind(i), d / params.get(i)))
+                    .collect()
+            })
             .collect();
         let per = NUM_STATES * w;
         // The state tangents, chunk-major, then state-major, `w` lanes per state.
@@ -1443,6 +1447,7 @@ impl Simulator {
         // The tangents after the step (the two swap places after each step).
         let mut next = vec![0.0; chunks.len() * per];
         let mut out = vec![0.0; NUM_OUTPUTS * w];
+        let mut matrix = tangent::StepMatrix::new(&model);
         let n = self.act.steps_per_cycle();
         let cycles = self.config.cycles as usize;
         let mut trace = DualTrace {
@@ -1477,6 +1482,7 @@ impl Simulator {
                     }
                     clamp_valves(&mut x1);
                     let lin = model.partials(&x, a, &y, &x1);
+                    model.varying_rows(&lin, &mut matrix);
                     if record {
                         for &(i, row) in &states {
                             trace.values[row][j] = x[i];
@@ -1485,32 +1491,50 @@ impl Simulator {
                             trace.values[row][j] = y[i];
                         }
                     }
+                    let values = (&x, &dx, &y, a, aa);
+                    if !record {
+                        // The state parts of every chunk first, then the parameters' parts:
+                        // a lane's scalar update right after its vector's store would wait
+                        // for the store to complete.
+                        for (t, t1) in tan.chunks(per).zip(next.chunks_mut(per)) {
+                            Model::matrix_step::<W>(&matrix, t, t1);
+                        }
+                        for (chunk, t1) in chunks.iter().zip(next.chunks_mut(per)) {
+                            for (l, &(p, scale)) in chunk.iter().enumerate() {
+                                model.add_param_part_of(p, scale, l, w, values, &lin, t1, None);
+                            }
+                            Model::clamp_tangents(&lin, t1, w);
+                        }
+                        std::mem::swap(&mut tan, &mut next);
+                        x = x1;
+                        continue;
+                    }
                     let pairs = tan.chunks(per).zip(next.chunks_mut(per));
                     for (k, (chunk, (t, t1))) in chunks.iter().zip(pairs).enumerate() {
                         let at = k * w;
                         let used = chunk.len();
-                        if record {
-                            for &(i, row) in &states {
-                                trace.tangents[row][j][at..at + used]
-                                    .copy_from_slice(&t[i * w..i * w + used]);
-                            }
+                        for &(i, row) in &states {
+                            trace.tangents[row][j][at..at + used]
+                                .copy_from_slice(&t[i * w..i * w + used]);
                         }
-                        if record {
-                            model.tangent_step::<W>(&lin, t, t1, Some(&mut out));
-                        } else {
-                            model.tangent_step::<W>(&lin, t, t1, None);
-                        }
-                        let values = (&x, &dx, &y, a, aa);
+                        // The recorded cycle needs the outputs' tangents too.
+                        model.tangent_step::<W>(&lin, t, t1, Some(&mut out));
                         for (l, &(p, scale)) in chunk.iter().enumerate() {
-                            let ty = record.then_some(&mut out[..]);
-                            model.add_param_part(p, scale, l, w, values, &lin, t1, ty);
+                            model.add_param_part_of(
+                                p,
+                                scale,
+                                l,
+                                w,
+                                values,
+                                &lin,
+                                t1,
+                                Some(&mut out),
+                            );
                         }
                         Model::clamp_tangents(&lin, t1, w);
-                        if record {
-                            for &(i, row) in &outputs {
-                                trace.tangents[row][j][at..at + used]
-                                    .copy_from_slice(&out[i * w..i * w + used]);
-                            }
+                        for &(i, row) in &outputs {
+                            trace.tangents[row][j][at..at + used]
+                                .copy_from_slice(&out[i * w..i * w + used]);
                         }
                     }
                     std::mem::swap(&mut tan, &mut next);

@@ -7,10 +7,11 @@
 //! run's own [`Model::increment`], so the values are bit for bit the forward run's) and its
 //! linearisation is applied to the tangents in two parts:
 //!
-//! - the state part ([`Model::tangent_step`]): the derivative of every operation of the step
-//!   along the state's tangents, the step's values as coefficients, for a SIMD vector of
-//!   [`LaneVec::WIDTH`] tangents at a time, branch-free, with the same rules at the kinks as
-//!   the dual numbers (docs/MODEL.md, "Exact Jacobians");
+//! - the state part, `I + ∂(dt·f)/∂x` applied to a SIMD vector of [`LaneVec::WIDTH`]
+//!   tangents at a time, branch-free, with the same rules at the kinks as the dual numbers
+//!   (docs/MODEL.md, "Exact Jacobians"): as a sparse matrix of 107 entries
+//!   ([`StepMatrix`], [`Model::matrix_step`]) on the steps that record nothing, and operation
+//!   by operation with the outputs' tangents ([`Model::tangent_step`]) on the recorded cycle;
 //! - each parameter's own part ([`Model::add_param_part`]): a parameter enters the step
 //!   through the one or two coefficients it makes (`1/R`, `dt/C`, …), each multiplying one
 //!   quantity, so its derivative there is a multiple of that product's value; carried
@@ -486,6 +487,94 @@ impl Model<f64> {
     }
 }
 
+/// How a parameter's part of a step is added ([`Model::param_kind`]): the two commonest
+/// shapes resolved once per pass, the rest by [`Model::add_param_part`].
+#[derive(Debug, Clone, Copy)]
+pub(super) enum ParamKind {
+    /// A compartment's compliance or an inertance (L_Li, L_Ri included): −(its increment) on
+    /// its own state.
+    Increment(usize),
+    /// A link's resistance: −q into the increments of the states it joins, with their
+    /// factors.
+    Link {
+        out: usize,
+        into: usize,
+        fi: f64,
+        from: usize,
+        ff: f64,
+    },
+    Other(usize),
+}
+
+impl Model<f64> {
+    /// Parameter `j`'s [`ParamKind`].
+    pub(super) fn param_kind(&self, j: usize) -> ParamKind {
+        if let Some(s) = COMPARTMENT_OF[j] {
+            return ParamKind::Increment(s);
+        }
+        match j {
+            p::L_AA => ParamKind::Increment(tr::Q_AA),
+            p::L_CARO => ParamKind::Increment(tr::Q_AO12),
+            p::L_PA => ParamKind::Increment(tr::Q_APOL),
+            p::L_DA => ParamKind::Increment(tr::Q_ADUC),
+            p::L_Li => ParamKind::Increment(tr::Q_MITR),
+            p::L_Ri => ParamKind::Increment(tr::Q_TRIC),
+            _ => match LINK_OF[j] {
+                Some(k) => {
+                    let link = &LINKS[k];
+                    let factor = |s: usize| match s {
+                        tr::V_LV | tr::V_LA | tr::V_RV | tr::V_RA => self.dt,
+                        _ => self.ic_of(s),
+                    };
+                    ParamKind::Link {
+                        out: link.out,
+                        into: link.into,
+                        fi: factor(link.into),
+                        from: link.from,
+                        ff: factor(link.from),
+                    }
+                }
+                None => ParamKind::Other(j),
+            },
+        }
+    }
+
+    /// [`Self::add_param_part`] by the parameter's [`ParamKind`]: the same operations.
+    #[allow(clippy::too_many_arguments)]
+    #[inline(always)]
+    pub(super) fn add_param_part_of(
+        &self,
+        kind: ParamKind,
+        scale: f64,
+        l: usize,
+        w: usize,
+        values: (&State, &State, &Outputs, f64, f64),
+        lin: &Partials,
+        t: &mut [f64],
+        ty: Option<&mut [f64]>,
+    ) {
+        let (_, dx, y, _, _) = values;
+        match kind {
+            ParamKind::Increment(s) => t[s * w + l] += -scale * dx[s],
+            ParamKind::Link {
+                out,
+                into,
+                fi,
+                from,
+                ff,
+            } => {
+                let v = -scale * y[out];
+                t[into * w + l] += fi * v;
+                t[from * w + l] += -(ff * v);
+                if let Some(ty) = ty {
+                    ty[out * w + l] += v;
+                }
+            }
+            ParamKind::Other(j) => self.add_param_part(j, scale, l, w, values, lin, t, ty),
+        }
+    }
+}
+
 /// A flow whose tangent feeds the increments: one of the 22 links, the ductus venosus, the
 /// foramen ovale, or a ventricle's outflow.
 #[derive(Clone, Copy)]
@@ -758,6 +847,288 @@ fn ventricle_partials(
         hs: if s > 0.0 { 0.5 / s } else { 0.0 },
         inv: 1.0 / den,
         q: d / den,
+    }
+}
+
+/// Most entries per row of the step's matrix ([`StepMatrix`]).
+const ROW: usize = 7;
+
+/// The state part of a step as a matrix, `I + ∂(dt·f)/∂x`, on the fixed sparsity of the
+/// circulation (107 entries): row `i` holds the coefficients of the states its increment
+/// reads, in the order [`Model::matrix_step`] reads them. Most rows are constant (the
+/// vascular links' and compartments' coefficients), written once ([`Model::constant_rows`]);
+/// the heart's, the valves', the ductus venosus's and the foramen ovale's follow the step's
+/// values ([`Model::varying_rows`]).
+#[derive(Debug, Clone)]
+pub(super) struct StepMatrix {
+    a: [[f64; ROW]; NUM_STATES],
+}
+
+impl StepMatrix {
+    pub(super) fn new(m: &Model<f64>) -> Self {
+        let mut s = Self {
+            a: [[0.0; ROW]; NUM_STATES],
+        };
+        m.constant_rows(&mut s);
+        s
+    }
+}
+
+/// A ventricle's outflow and pressure along its volume's and arterial pressure's tangents:
+/// `(∂q/∂V, ∂q/∂p_art, ∂p/∂V, ∂p/∂p_art)`, the step's [`ventricle_tangent`] as numbers.
+#[inline(always)]
+fn ventricle_rows(v: &Ventricle<f64>, l: &VentriclePartials) -> (f64, f64, f64, f64) {
+    let c = l.inv * (1.0 - l.q * (l.hs * v.k)) * l.open_f;
+    let (qv, qa) = (c * l.e, -c);
+    (qv, qa, l.e - v.rv * qv, -(v.rv * qa))
+}
+
+impl Model<f64> {
+    /// The rows of [`StepMatrix`] that do not change from step to step.
+    fn constant_rows(&self, m: &mut StepMatrix) {
+        let a = &mut m.a;
+        let dt = self.dt;
+        // D1: (dt/C)·(Q_AA − q_arco − Q_AO12 − q_ao13).
+        let c = self.ic_ao1;
+        a[tr::p_AO1][..5].copy_from_slice(&[
+            c,
+            1.0 - c * (self.g_isthm + self.g_uba),
+            c * self.g_isthm,
+            -c,
+            c * self.g_uba,
+        ]);
+        // D2: (dt/L)·(p_AA − p_AO1 − R·Q_AA).
+        let l = self.il_aa;
+        a[tr::Q_AA][..3].copy_from_slice(&[l, -l, 1.0 - l * self.r_aa]);
+        // D3: (dt/C)·(q_arco + Q_ADUC − q_aodt).
+        let c = self.ic_ao2;
+        a[tr::p_AO2][..4].copy_from_slice(&[
+            c * self.g_isthm,
+            1.0 - c * (self.g_isthm + self.g_dtao),
+            c * self.g_dtao,
+            c,
+        ]);
+        // D4.
+        let l = self.il_caro;
+        a[tr::Q_AO12][..3].copy_from_slice(&[l, -l, 1.0 - l * self.r_caro]);
+        // D5: (dt/C)·(q_aodt − q_kid − q_ao32 − q_ao33 − q_ao34).
+        let c = self.ic_ao3;
+        a[tr::p_AO3][..6].copy_from_slice(&[
+            c * self.g_dtao,
+            1.0 - c * (self.g_dtao + self.g_rea + self.g_elg + self.g_mea + self.g_daao),
+            c * self.g_rea,
+            c * self.g_elg,
+            c * self.g_mea,
+            c * self.g_daao,
+        ]);
+        // D6: (dt/C)·(q_ao34 − q_ao41 − q_aom).
+        let c = self.ic_ao4;
+        a[tr::p_AO4][..4].copy_from_slice(&[
+            c * self.g_daao,
+            1.0 - c * (self.g_daao + self.g_fa + self.g_ua),
+            c * self.g_fa,
+            c * self.g_ua,
+        ]);
+        // D7: (dt/C)·(Q_APOL − q_pa21 − Q_ADUC).
+        let c = self.ic_pa2;
+        a[tr::p_PA2][..4].copy_from_slice(&[c, 1.0 - c * self.g_lung, c * self.g_lung, -c]);
+        // D8.
+        let l = self.il_pa;
+        a[tr::Q_APOL][..3].copy_from_slice(&[l, -l, 1.0 - l * self.r_pa]);
+        // D9: (dt/C)·(q_pa21 − q_lung), q_lung = g·(p_LUNG − V_LA/C_aL − U·aa).
+        let c = self.ic_lung;
+        a[tr::p_LUNG][..3].copy_from_slice(&[
+            c * self.g_lung,
+            1.0 - c * (self.g_lung + self.g_la),
+            c * (self.g_la * self.ic_al),
+        ]);
+        // D11: (dt/C)·(q_mca − q_br).
+        let c = self.ic_br;
+        a[tr::p_BR][..3].copy_from_slice(&[
+            c * self.g_mca,
+            1.0 - c * (self.g_mca + self.g_br),
+            c * self.g_br,
+        ]);
+        // D12: (dt/C)·(q_br + q_ub − q_svc).
+        let c = self.ic_svc;
+        a[tr::p_SVC][..4].copy_from_slice(&[
+            c * self.g_br,
+            c * self.g_ubv,
+            1.0 - c * (self.g_br + self.g_ubv + self.g_svc),
+            c * (self.g_svc * self.ic_ar),
+        ]);
+        // D13: (dt/C)·(q_ao13 − q_ub).
+        let c = self.ic_ub;
+        a[tr::p_UB][..3].copy_from_slice(&[
+            c * self.g_uba,
+            1.0 - c * (self.g_uba + self.g_ubv),
+            c * self.g_ubv,
+        ]);
+        // D15: (dt/C)·(q_uv1 + q_ao32 + q_inte − q_he).
+        let c = self.ic_he;
+        a[tr::p_HE][..5].copy_from_slice(&[
+            c * self.g_ha,
+            c * self.g_elg,
+            c * self.g_porv,
+            1.0 - c * (self.g_ha + self.g_elg + self.g_porv + self.g_hv),
+            c * self.g_hv,
+        ]);
+        // D16: (dt/C)·(q_ao33 − q_inte).
+        let c = self.ic_inte;
+        a[tr::p_INTE][..3].copy_from_slice(&[
+            c * self.g_mea,
+            1.0 - c * (self.g_mea + self.g_porv),
+            c * self.g_porv,
+        ]);
+        // D17: (dt/C)·(q_kid − q_vre).
+        let c = self.ic_vre;
+        a[tr::p_VRE][..3].copy_from_slice(&[
+            c * self.g_rea,
+            1.0 - c * (self.g_rea + self.g_rev),
+            c * self.g_rev,
+        ]);
+        // D18: (dt/C)·(q_aom − q_plac).
+        let c = self.ic_plac;
+        a[tr::p_PLAC][..3].copy_from_slice(&[
+            c * self.g_ua,
+            1.0 - c * (self.g_ua + self.g_plac),
+            c * self.g_plac,
+        ]);
+        // D19: (dt/C)·(q_ao41 − q_leg).
+        let c = self.ic_leg;
+        a[tr::p_LEG][..3].copy_from_slice(&[
+            c * self.g_fa,
+            1.0 - c * (self.g_fa + self.g_fv),
+            c * self.g_fv,
+        ]);
+        // D21: (dt/C)·(Q_AO12 − q_mca).
+        let c = self.ic_ca;
+        a[tr::p_CA][..3].copy_from_slice(&[c, 1.0 - c * self.g_mca, c * self.g_mca]);
+        // D28: dt·(q_svc + q_ivc − Q_TRIC).
+        a[tr::V_RA][..4].copy_from_slice(&[
+            dt * self.g_svc,
+            dt * self.g_ivc,
+            1.0 - dt * ((self.g_svc + self.g_ivc) * self.ic_ar),
+            -dt,
+        ]);
+    }
+
+    /// The rows of [`StepMatrix`] that follow the step's values `lin`.
+    #[inline(always)]
+    pub(super) fn varying_rows(&self, lin: &Partials, m: &mut StepMatrix) {
+        let a = &mut m.a;
+        let dt = self.dt;
+        let (lqv, lqa, lpv, lpa) = ventricle_rows(&self.left, &lin.left);
+        let (rqv, rqa, rpv, rpa) = ventricle_rows(&self.right, &lin.right);
+        // The ductus venosus: q = γ·(p_UV − p_IVC).
+        let g = (2.0 - lin.dv_q * (lin.dv_hs * (self.k4_dv * lin.dv_sign))) * lin.dv_inv;
+        let fo = lin.fo_dp;
+        // D10: (dt/L)·(p_PA2 − p_AO2 − R·Q − K·Q·|Q|).
+        let l = self.il_da;
+        a[tr::Q_ADUC][..3].copy_from_slice(&[l, -l, 1.0 - l * (self.r_da + lin.da_c)]);
+        // D14: (dt/C)·(q_he + q_vre + q_leg + q_vduc − q_ivc − q_fo).
+        let c = self.ic_ivc;
+        a[tr::p_IVC] = [
+            c * self.g_hv,
+            c * self.g_rev,
+            c * self.g_fv,
+            c * g,
+            1.0 - c * (self.g_hv + self.g_rev + self.g_fv + g + self.g_ivc + fo),
+            c * (self.g_ivc * self.ic_ar),
+            c * (fo * self.ic_al),
+        ];
+        // D20: (dt/C)·(q_plac − q_uv1 − q_vduc).
+        let c = self.ic_uv;
+        a[tr::p_UV][..4].copy_from_slice(&[
+            c * self.g_plac,
+            1.0 - c * (self.g_plac + self.g_ha + g),
+            c * self.g_ha,
+            c * g,
+        ]);
+        // D22, D23: (dt/C)·(q_V − Q_out).
+        let c = self.ic_aa;
+        a[tr::p_AA][..3].copy_from_slice(&[c * lqv, 1.0 + c * lqa, -c]);
+        let c = self.ic_pa1;
+        a[tr::p_PA1][..3].copy_from_slice(&[c * rqv, 1.0 + c * rqa, -c]);
+        // D24, D27: dt·(Q_valve − q_V).
+        a[tr::V_LV][..3].copy_from_slice(&[dt, 1.0 - dt * lqv, -(dt * lqa)]);
+        a[tr::V_RV][..3].copy_from_slice(&[dt, 1.0 - dt * rqv, -(dt * rqa)]);
+        // D25: dt·(q_lung + q_fo − Q_MITR).
+        a[tr::V_LA][..4].copy_from_slice(&[
+            dt * self.g_la,
+            1.0 - dt * ((self.g_la + fo) * self.ic_al),
+            dt * fo,
+            -dt,
+        ]);
+        // D26, D29: (dt/L)·(p_atrium − p_V − K·Q·|Q|), 0 while closed.
+        let l = lin.mitr_il;
+        a[tr::Q_MITR][..4].copy_from_slice(&[
+            l * self.ic_al,
+            -(l * lpv),
+            -(l * lpa),
+            1.0 - l * lin.mitr_c,
+        ]);
+        let l = lin.tric_il;
+        a[tr::Q_TRIC][..4].copy_from_slice(&[
+            l * self.ic_ar,
+            -(l * rpv),
+            -(l * rpa),
+            1.0 - l * lin.tric_c,
+        ]);
+    }
+
+    /// The state part of one Euler step as [`StepMatrix`] `m` times the tangents: from `t`
+    /// (state-major, [`LaneVec::WIDTH`] lanes per state), `next` gets `m·t`, before the
+    /// parameters' parts and the clamps. The same derivative as [`Self::tangent_step`]
+    /// without its outputs, in fewer operations and no intermediate values: each row reads
+    /// its states straight from memory.
+    #[inline(always)]
+    pub(super) fn matrix_step<W: LaneVec>(m: &StepMatrix, t: &[f64], next: &mut [f64]) {
+        let w = W::WIDTH;
+        assert_eq!(t.len(), NUM_STATES * w, "the tangents of the 29 states");
+        assert_eq!(next.len(), NUM_STATES * w, "the tangents of the 29 states");
+        // Row `r` of `m` times the states listed, in its order (see the rows' builders).
+        macro_rules! row {
+            ($r:ident: $c0:ident $(, $c:ident)*) => {{
+                let a = &m.a[tr::$r];
+                let mut acc = W::splat(a[0]) * lanes::<W>(t, tr::$c0);
+                let mut _k = 1;
+                $(
+                    acc = acc + W::splat(a[_k]) * lanes::<W>(t, tr::$c);
+                    _k += 1;
+                )*
+                put(next, tr::$r, acc);
+            }};
+        }
+        row!(p_AO1: Q_AA, p_AO1, p_AO2, Q_AO12, p_UB);
+        row!(Q_AA: p_AA, p_AO1, Q_AA);
+        row!(p_AO2: p_AO1, p_AO2, p_AO3, Q_ADUC);
+        row!(Q_AO12: p_AO1, p_CA, Q_AO12);
+        row!(p_AO3: p_AO2, p_AO3, p_VRE, p_HE, p_INTE, p_AO4);
+        row!(p_AO4: p_AO3, p_AO4, p_LEG, p_PLAC);
+        row!(p_PA2: Q_APOL, p_PA2, p_LUNG, Q_ADUC);
+        row!(Q_APOL: p_PA1, p_PA2, Q_APOL);
+        row!(p_LUNG: p_PA2, p_LUNG, V_LA);
+        row!(Q_ADUC: p_PA2, p_AO2, Q_ADUC);
+        row!(p_BR: p_CA, p_BR, p_SVC);
+        row!(p_SVC: p_BR, p_UB, p_SVC, V_RA);
+        row!(p_UB: p_AO1, p_UB, p_SVC);
+        row!(p_IVC: p_HE, p_VRE, p_LEG, p_UV, p_IVC, V_RA, V_LA);
+        row!(p_HE: p_UV, p_AO3, p_INTE, p_HE, p_IVC);
+        row!(p_INTE: p_AO3, p_INTE, p_HE);
+        row!(p_VRE: p_AO3, p_VRE, p_IVC);
+        row!(p_PLAC: p_AO4, p_PLAC, p_UV);
+        row!(p_LEG: p_AO4, p_LEG, p_IVC);
+        row!(p_UV: p_PLAC, p_UV, p_HE, p_IVC);
+        row!(p_CA: Q_AO12, p_CA, p_BR);
+        row!(p_AA: V_LV, p_AA, Q_AA);
+        row!(p_PA1: V_RV, p_PA1, Q_APOL);
+        row!(V_LV: Q_MITR, V_LV, p_AA);
+        row!(V_LA: p_LUNG, V_LA, p_IVC, Q_MITR);
+        row!(Q_MITR: V_LA, V_LV, p_AA, Q_MITR);
+        row!(V_RV: Q_TRIC, V_RV, p_PA1);
+        row!(V_RA: p_SVC, p_IVC, V_RA, Q_TRIC);
+        row!(Q_TRIC: V_RA, V_RV, p_PA1, Q_TRIC);
     }
 }
 
