@@ -31,8 +31,8 @@ use crate::{Diverged, ParameterSet, Record, SimConfig, Simulator};
 /// Residuals and the columns of a chunk of parameters.
 type Columns = (Vec<f64>, Vec<Vec<f64>>);
 
-/// Tangents per dual pass.
-pub const CHUNK: usize = 8;
+/// Tangents per dual pass (the orbit's passes and [`dual_jacobian_on`]).
+pub const CHUNK: usize = crate::model::CHUNK_DUAL;
 
 /// Residuals at a point (the data's, then the prior's) and their derivatives with respect to
 /// the logarithms of the free parameters.

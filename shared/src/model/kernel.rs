@@ -980,6 +980,25 @@ pub struct DualTrace<const K: usize> {
     pub tangents: Vec<Vec<[f64; K]>>,
 }
 
+impl<const K: usize> DualTrace<K> {
+    /// `samples` zero samples of each of `tracings`.
+    fn zeroed(tracings: &[usize], samples: usize) -> Self {
+        Self {
+            tracings: tracings.to_vec(),
+            samples,
+            values: vec![vec![0.0; samples]; tracings.len()],
+            tangents: vec![vec![[0.0; K]; samples]; tracings.len()],
+        }
+    }
+}
+
+/// The (tracing, row) pairs of `tracings` that are states, and those that are outputs.
+#[allow(clippy::type_complexity)]
+fn split_tracings(tracings: &[usize]) -> (Vec<(usize, usize)>, Vec<(usize, usize)>) {
+    let rows = tracings.iter().enumerate().map(|(row, &i)| (i, row));
+    rows.partition(|&(i, _)| i < NUM_STATES)
+}
+
 /// What a tangent slot of a one-cycle dual pass ([`Simulator::last_cycle_dual`]) follows.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum Seed {
@@ -1286,20 +1305,8 @@ impl Simulator {
             .collect();
         let model = Model::<Dual<K>>::new_dual_slots(params, &param_seeds, self.config.dt);
         let n = self.act.steps_per_cycle();
-        let mut trace = DualTrace {
-            tracings: tracings.to_vec(),
-            samples: n,
-            values: vec![vec![0.0; n]; tracings.len()],
-            tangents: vec![vec![[0.0; K]; n]; tracings.len()],
-        };
-        let (mut states, mut outputs) = (Vec::new(), Vec::new());
-        for (row, &i) in tracings.iter().enumerate() {
-            if i < NUM_STATES {
-                states.push((i, row));
-            } else {
-                outputs.push((i, row));
-            }
-        }
+        let mut trace = DualTrace::zeroed(tracings, n);
+        let (states, outputs) = split_tracings(tracings);
         let mut sink = DualSink {
             states,
             outputs,
@@ -1399,12 +1406,7 @@ impl Simulator {
         tracings: &[usize],
     ) -> Result<DualTrace<NUM_PARAMS>, Diverged> {
         let n = self.act.steps_per_cycle();
-        let mut out = DualTrace {
-            tracings: tracings.to_vec(),
-            samples: n,
-            values: vec![vec![0.0; n]; tracings.len()],
-            tangents: vec![vec![[0.0; NUM_PARAMS]; n]; tracings.len()],
-        };
+        let mut out = DualTrace::zeroed(tracings, n);
         let passes: Vec<&[(usize, f64)]> = if seeds.is_empty() {
             vec![&[]]
         } else {
@@ -1450,20 +1452,13 @@ impl Simulator {
         let mut matrix = tangent::StepMatrix::new(&model);
         let n = self.act.steps_per_cycle();
         let cycles = self.config.cycles as usize;
-        let mut trace = DualTrace {
-            tracings: tracings.to_vec(),
-            samples: n,
-            values: vec![vec![0.0; n]; tracings.len()],
-            tangents: vec![vec![[0.0; NUM_PARAMS]; n]; tracings.len()],
-        };
-        let (mut states, mut outputs) = (Vec::new(), Vec::new());
-        for (row, &i) in tracings.iter().enumerate() {
-            if i < NUM_STATES {
-                states.push((i, row));
-            } else {
-                outputs.push((i - NUM_STATES, row));
-            }
-        }
+        let mut trace = DualTrace::zeroed(tracings, n);
+        let (states, outputs) = split_tracings(tracings);
+        // Outputs by their index in the 30.
+        let outputs: Vec<(usize, usize)> = outputs
+            .into_iter()
+            .map(|(i, row)| (i - NUM_STATES, row))
+            .collect();
         let act = &self.act.table[..];
         let mut x = initial_state();
         for c in 0..cycles {

@@ -40,11 +40,10 @@ pub(super) struct Partials {
     dv_inv: f64,
     dv_abs: f64,
     dv_q: f64,
-    /// Foramen ovale: base max(p_IVC − p_LA, 0)/K; the power law's partials in its base
-    /// and exponent (0 where the flow is 0); ∂q/∂(p_IVC − p_LA).
+    /// Foramen ovale: base max(p_IVC − p_LA, 0)/K; the power law's partial in its base (0
+    /// where the flow is 0); ∂q/∂(p_IVC − p_LA).
     fo_base: f64,
     fo_a: f64,
-    fo_b: f64,
     fo_dp: f64,
     /// Valves: dt/L, or 0 while closed; the coefficient of the flow's tangent in K·Q·|Q|
     /// and Q·|Q|.
@@ -113,11 +112,6 @@ impl Model<f64> {
             dv_q: y[o::Q_VDUC],
             fo_base,
             fo_a,
-            fo_b: if flows {
-                fo * crate::model::fastmath::ln_pos(fo_base)
-            } else {
-                0.0
-            },
             fo_dp: if flows && fo_diff > 0.0 {
                 fo_a * self.ik_fo
             } else {
@@ -141,6 +135,16 @@ impl Model<f64> {
             da_qq,
             mitr_pass: x1[tr::Q_MITR] > 0.0,
             tric_pass: x1[tr::Q_TRIC] > 0.0,
+        }
+    }
+
+    /// The factor of a flow into the increment of state `s`: dt/C of a compartment, dt for
+    /// the heart's volumes.
+    #[inline(always)]
+    fn flow_factor(&self, s: usize) -> f64 {
+        match s {
+            tr::V_LV | tr::V_LA | tr::V_RV | tr::V_RA => self.dt,
+            _ => self.ic_of(s),
         }
     }
 
@@ -410,7 +414,7 @@ impl Model<f64> {
         scale: f64,
         l: usize,
         w: usize,
-        (x, dx, y, a, aa): (&State, &State, &Outputs, f64, f64),
+        (x, _, y, a, aa): (&State, &State, &Outputs, f64, f64),
         lin: &Partials,
         t: &mut [f64],
         ty: Option<&mut [f64]>,
@@ -423,22 +427,10 @@ impl Model<f64> {
             t,
             ty,
         };
-        // Compartments: d = (dt/C)·Σ, ∂d/∂ln C = −d.
-        if let Some(s) = COMPARTMENT_OF[j] {
-            part.state(s, -scale * dx[s]);
-            return;
-        }
+        // Compartments, inertances and links are `ParamKind::Increment`/`Link`
+        // ([`Self::add_param_part_of`]); the rest are here.
         match j {
-            // Inertances: d = (dt/L)·(Δp − R·Q), ∂/∂ln L = −d, ∂/∂ln R = −(dt/L)·R·Q.
-            p::L_AA | p::L_CARO | p::L_PA | p::L_DA => {
-                let s = match j {
-                    p::L_AA => tr::Q_AA,
-                    p::L_CARO => tr::Q_AO12,
-                    p::L_PA => tr::Q_APOL,
-                    _ => tr::Q_ADUC,
-                };
-                part.state(s, -scale * dx[s]);
-            }
+            // Inertances: d = (dt/L)·(Δp − R·Q), ∂/∂ln R = −(dt/L)·R·Q.
             p::R_AA => part.state(tr::Q_AA, -scale * (self.il_aa * (self.r_aa * x[tr::Q_AA]))),
             p::R_CARO => part.state(
                 tr::Q_AO12,
@@ -454,8 +446,6 @@ impl Model<f64> {
             ),
             p::K_DA => part.state(tr::Q_ADUC, -scale * (self.il_da * (self.k_da * lin.da_qq))),
             // The valves, open: d = (dt/L)·(Δp − K·Q·|Q|).
-            p::L_Li => part.state(tr::Q_MITR, -scale * dx[tr::Q_MITR]),
-            p::L_Ri => part.state(tr::Q_TRIC, -scale * dx[tr::Q_TRIC]),
             p::K_Li => part.state(
                 tr::Q_MITR,
                 -scale * (lin.mitr_il * (self.k_li * lin.mitr_qq)),
@@ -474,14 +464,22 @@ impl Model<f64> {
             p::K_DV => part.ductus_venosus(scale * (self.k4_dv * lin.dv_abs), 0.0),
             // Foramen ovale, flowing: q = (m/K)^(1/β).
             p::K_FO => part.flow(Flow::Fo, lin.fo_a * (-scale * lin.fo_base)),
-            p::beta_FO => part.flow(Flow::Fo, -scale * (lin.fo_b * self.ibeta_fo)),
-            _ => {
-                if let Some(k) = LINK_OF[j] {
-                    // q = (p_a − p_b)/R: ∂q/∂ln R = −q.
-                    part.flow(Flow::Link(k), -scale * y[LINKS[k].out]);
+            p::beta_FO => {
+                // ∂q/∂(1/β) = q·ln(base), 0 where the flow is.
+                let fo = y[o::Q_FO];
+                let b = if fo != 0.0 {
+                    fo * crate::model::fastmath::ln_pos(lin.fo_base)
                 } else {
-                    part.ventricle(j, scale, x, a);
-                }
+                    0.0
+                };
+                part.flow(Flow::Fo, -scale * (b * self.ibeta_fo));
+            }
+            _ => {
+                debug_assert!(
+                    matches!(self.param_kind(j), ParamKind::Other(_)),
+                    "parameter {j} has a ParamKind of its own"
+                );
+                part.ventricle(j, scale, x, a);
             }
         }
     }
@@ -522,16 +520,12 @@ impl Model<f64> {
             _ => match LINK_OF[j] {
                 Some(k) => {
                     let link = &LINKS[k];
-                    let factor = |s: usize| match s {
-                        tr::V_LV | tr::V_LA | tr::V_RV | tr::V_RA => self.dt,
-                        _ => self.ic_of(s),
-                    };
                     ParamKind::Link {
                         out: link.out,
                         into: link.into,
-                        fi: factor(link.into),
+                        fi: self.flow_factor(link.into),
                         from: link.from,
-                        ff: factor(link.from),
+                        ff: self.flow_factor(link.from),
                     }
                 }
                 None => ParamKind::Other(j),
@@ -679,17 +673,6 @@ impl Part<'_> {
         }
     }
 
-    /// The factor of a flow into the increment of state `s`: dt/C of a compartment, dt for
-    /// the heart's volumes.
-    #[inline(always)]
-    fn factor(&self, s: usize) -> f64 {
-        let m = self.m;
-        match s {
-            tr::V_LV | tr::V_LA | tr::V_RV | tr::V_RA => m.dt,
-            _ => m.ic_of(s),
-        }
-    }
-
     /// A flow's tangent `v`, into the increments it enters and its output.
     #[inline(always)]
     fn flow(&mut self, f: Flow, v: f64) {
@@ -700,7 +683,7 @@ impl Part<'_> {
             Flow::Lv => (o::Q_LV, tr::p_AA, tr::V_LV),
             Flow::Rv => (o::Q_RV, tr::p_PA1, tr::V_RV),
         };
-        let (fi, ff) = (self.factor(into), self.factor(from));
+        let (fi, ff) = (self.m.flow_factor(into), self.m.flow_factor(from));
         self.state(into, fi * v);
         self.state(from, -(ff * v));
         self.output(out, v);
@@ -874,6 +857,12 @@ impl StepMatrix {
     }
 }
 
+/// The row of a compartment between two links, (dt/C)·(q_in − q_out) with q_in = g_in·(p_in −
+/// p) and q_out = g_out·(p − p_out): the coefficients of (p_in, p, p_out).
+fn between(c: f64, g_in: f64, g_out: f64) -> [f64; 3] {
+    [c * g_in, 1.0 - c * (g_in + g_out), c * g_out]
+}
+
 /// A ventricle's outflow and pressure along its volume's and arterial pressure's tangents:
 /// `(∂q/∂V, ∂q/∂p_art, ∂p/∂V, ∂p/∂p_art)`, the step's [`ventricle_tangent`] as numbers.
 #[inline(always)]
@@ -943,12 +932,7 @@ impl Model<f64> {
             c * (self.g_la * self.ic_al),
         ]);
         // D11: (dt/C)·(q_mca − q_br).
-        let c = self.ic_br;
-        a[tr::p_BR][..3].copy_from_slice(&[
-            c * self.g_mca,
-            1.0 - c * (self.g_mca + self.g_br),
-            c * self.g_br,
-        ]);
+        a[tr::p_BR][..3].copy_from_slice(&between(self.ic_br, self.g_mca, self.g_br));
         // D12: (dt/C)·(q_br + q_ub − q_svc).
         let c = self.ic_svc;
         a[tr::p_SVC][..4].copy_from_slice(&[
@@ -958,12 +942,7 @@ impl Model<f64> {
             c * (self.g_svc * self.ic_ar),
         ]);
         // D13: (dt/C)·(q_ao13 − q_ub).
-        let c = self.ic_ub;
-        a[tr::p_UB][..3].copy_from_slice(&[
-            c * self.g_uba,
-            1.0 - c * (self.g_uba + self.g_ubv),
-            c * self.g_ubv,
-        ]);
+        a[tr::p_UB][..3].copy_from_slice(&between(self.ic_ub, self.g_uba, self.g_ubv));
         // D15: (dt/C)·(q_uv1 + q_ao32 + q_inte − q_he).
         let c = self.ic_he;
         a[tr::p_HE][..5].copy_from_slice(&[
@@ -974,33 +953,13 @@ impl Model<f64> {
             c * self.g_hv,
         ]);
         // D16: (dt/C)·(q_ao33 − q_inte).
-        let c = self.ic_inte;
-        a[tr::p_INTE][..3].copy_from_slice(&[
-            c * self.g_mea,
-            1.0 - c * (self.g_mea + self.g_porv),
-            c * self.g_porv,
-        ]);
+        a[tr::p_INTE][..3].copy_from_slice(&between(self.ic_inte, self.g_mea, self.g_porv));
         // D17: (dt/C)·(q_kid − q_vre).
-        let c = self.ic_vre;
-        a[tr::p_VRE][..3].copy_from_slice(&[
-            c * self.g_rea,
-            1.0 - c * (self.g_rea + self.g_rev),
-            c * self.g_rev,
-        ]);
+        a[tr::p_VRE][..3].copy_from_slice(&between(self.ic_vre, self.g_rea, self.g_rev));
         // D18: (dt/C)·(q_aom − q_plac).
-        let c = self.ic_plac;
-        a[tr::p_PLAC][..3].copy_from_slice(&[
-            c * self.g_ua,
-            1.0 - c * (self.g_ua + self.g_plac),
-            c * self.g_plac,
-        ]);
+        a[tr::p_PLAC][..3].copy_from_slice(&between(self.ic_plac, self.g_ua, self.g_plac));
         // D19: (dt/C)·(q_ao41 − q_leg).
-        let c = self.ic_leg;
-        a[tr::p_LEG][..3].copy_from_slice(&[
-            c * self.g_fa,
-            1.0 - c * (self.g_fa + self.g_fv),
-            c * self.g_fv,
-        ]);
+        a[tr::p_LEG][..3].copy_from_slice(&between(self.ic_leg, self.g_fa, self.g_fv));
         // D21: (dt/C)·(Q_AO12 − q_mca).
         let c = self.ic_ca;
         a[tr::p_CA][..3].copy_from_slice(&[c, 1.0 - c * self.g_mca, c * self.g_mca]);
