@@ -378,14 +378,15 @@ impl JobLimits {
             job.bounds.free.len(),
         )?;
         if matches!(job.method, Method::PsiLm | Method::EnkfLm) {
-            let runs = jacobian_runs(&job.lm, job.bounds.free.len()) as u64;
-            let bytes = runs * job.objective.residual_count() as u64 * WORD;
+            let (runs, words) = jacobian_words(job);
+            let bytes = words * WORD;
             if bytes > self.max_memory_bytes {
                 return bad(
                     "lm.jacobian",
                     format!(
-                        "one Jacobian ({runs} runs of {} residuals) needs about {} MiB, beyond \
-                         this farm's cap of {} MiB: fewer observed samples, or a coarser dt",
+                        "one Jacobian ({runs} vectors of {} residuals, and the tangents of the \
+                         recorded cycle for an exact one) needs about {} MiB, beyond this \
+                         farm's cap of {} MiB: fewer observed samples, or a coarser dt",
                         job.objective.residual_count(),
                         bytes >> 20,
                         self.max_memory_bytes >> 20
@@ -397,7 +398,31 @@ impl JobLimits {
     }
 }
 
-/// Forward runs of one LM Jacobian with `free` parameters (an exact one: its dual passes).
+/// The memory of one LM Jacobian, in words, and the residual vectors it holds: a difference
+/// scheme's runs; for `exact` and `orbit`, the Jacobian's columns and the tangents of every
+/// observed tracing along the recorded cycle (a pass's trace holds all 72).
+fn jacobian_words(job: &Job) -> (u64, u64) {
+    use crate::methods::lm::JacobianScheme;
+    let m = job.objective.residual_count() as u64;
+    let free = job.bounds.free.len() as u64;
+    match job.lm.jacobian {
+        JacobianScheme::Stencil9 | JacobianScheme::Central => {
+            let runs = jacobian_runs(&job.lm, job.bounds.free.len()) as u64;
+            (runs, runs * m)
+        }
+        JacobianScheme::Exact | JacobianScheme::Orbit => {
+            let steps = job.sim.steps_per_cycle().unwrap_or(0) as u64;
+            let rows = job.objective.targets.observed.len() as u64;
+            (
+                free + 1,
+                (free + 1) * m + rows * steps * crate::NUM_PARAMS as u64,
+            )
+        }
+    }
+}
+
+/// Forward runs of one LM Jacobian with `free` parameters (an exact one: its passes, counted as
+/// dual passes of 8 columns).
 fn jacobian_runs(lm: &LmConfig, free: usize) -> usize {
     use crate::methods::lm::JacobianScheme;
     match lm.jacobian {

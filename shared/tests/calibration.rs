@@ -2,6 +2,7 @@
 
 use fetalfarm_shared::fit::evaluator::LocalEvaluator;
 use fetalfarm_shared::job::{JobSpec, Method};
+use fetalfarm_shared::methods::lm::JacobianScheme;
 use fetalfarm_shared::methods::study::{RunResult, run_study};
 use fetalfarm_shared::model::params::index_of;
 use fetalfarm_shared::*;
@@ -87,7 +88,7 @@ fn psi_lm_recovers_two_free_parameters_exactly() {
 fn psi_lm_with_fft_and_central_differences_converges() {
     let mut s = spec("B", "psi+lm", &["R_DV", "C_PLAC", "U_RO"]);
     s.metric = "fft".into();
-    s.lm.jacobian = fetalfarm_shared::methods::lm::JacobianScheme::Central;
+    s.lm.jacobian = JacobianScheme::Central;
     s.guesses = 1;
     let runs = study(&s, 2);
     let r = runs.iter().find(|r| r.method == Method::PsiLm).unwrap();
@@ -101,7 +102,7 @@ fn psi_lm_with_the_exact_jacobian_recovers_four_parameters() {
     let free = ["R_PLAC", "C_PLAC", "R_DV", "E_sysL"];
     let mut s = spec("B", "psi+lm", &free);
     s.psi.budget = 81; // a short global stage: LM must do the work
-    s.lm.jacobian = fetalfarm_shared::methods::lm::JacobianScheme::Exact;
+    s.lm.jacobian = JacobianScheme::Exact;
     s.guesses = 1;
     let runs = study(&s, 2);
     let r = runs.iter().find(|r| r.method == Method::PsiLm).unwrap();
@@ -271,21 +272,27 @@ fn measured_targets_from_a_csv_are_fitted() {
 
 #[test]
 fn case_a_psi_lm_recovers_all_72_parameters() {
-    let mut s = JobSpec {
-        case: Some("A".into()),
-        guesses: 1,
-        seed: 5,
-        ..JobSpec::default()
-    };
-    s.psi.budget = 401;
-    let runs = study(&s, 2);
-    let r = runs.iter().find(|r| r.method == Method::PsiLm).unwrap();
-    let worst = (0..NUM_PARAMS)
-        .map(|i| (r.estimate.get(i) / ParameterSet::reference().get(i) - 1.0).abs())
-        .fold(0.0, f64::max);
-    assert!(
-        worst < 0.01,
-        "worst relative error {worst:e} ({})",
-        r.termination
-    );
+    // From this start LM's early steps throw R_DA beyond its upper bound; without the
+    // projection of each step onto the bounds the exact and central Jacobians stalled there
+    // (objective 2.3e-4, K_DA 29% off).
+    for scheme in [JacobianScheme::Exact, JacobianScheme::Stencil9] {
+        let mut s = JobSpec {
+            case: Some("A".into()),
+            guesses: 1,
+            seed: 5,
+            ..JobSpec::default()
+        };
+        s.psi.budget = 401;
+        s.lm.jacobian = scheme;
+        let runs = study(&s, 2);
+        let r = runs.iter().find(|r| r.method == Method::PsiLm).unwrap();
+        let worst = (0..NUM_PARAMS)
+            .map(|i| (r.estimate.get(i) / ParameterSet::reference().get(i) - 1.0).abs())
+            .fold(0.0, f64::max);
+        assert!(
+            worst < 0.01,
+            "{scheme:?}: worst relative error {worst:e} ({})",
+            r.termination
+        );
+    }
 }

@@ -470,6 +470,7 @@ fn lm_heavy_job() -> JobSpec {
         "R_BR", "R_PLAC", "C_PLAC", "E_sysL", "R_DV", "K_DV", "C_BR", "E_diaR",
     ]);
     spec.psi.budget = 121;
+    spec.lm.jacobian = fetalfarm_shared::methods::lm::JacobianScheme::Stencil9;
     spec.lm.max_iterations = 10;
     spec
 }

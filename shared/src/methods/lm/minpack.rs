@@ -244,6 +244,17 @@ impl Lls {
         Some(max)
     }
 
+    /// ‖J·x‖ and bᵀ·J·x.
+    pub fn a_x_norm_and_dot(&mut self, x: &DVector<f64>) -> (f64, f64) {
+        let norm = self.a_x_norm(x);
+        // J·x = Q·R·Pᵀ·x, so bᵀ·J·x = (Qᵀ·b)ᵀ·(R·Pᵀ·x): `work` holds R·Pᵀ·x.
+        let n = self.qt_b.len();
+        (
+            norm,
+            dot(&self.qt_b.rows_range(..n), &self.work.rows_range(..n)),
+        )
+    }
+
     /// ‖J·x‖.
     pub fn a_x_norm(&mut self, x: &DVector<f64>) -> f64 {
         self.work.fill(0.0);

@@ -41,10 +41,10 @@ use minpack::{EPSMCH, Lls, enorm, lmpar};
 #[serde(rename_all = "lowercase")]
 pub enum JacobianScheme {
     /// The paper's smoothed 9-point stencil (8 runs per parameter).
-    #[default]
     Stencil9,
-    /// Exact, by dual numbers (the derivative of the discrete scheme; one pass per 8
-    /// parameters). Not the default yet: see docs/RESULTS.md, "Exact Jacobians".
+    /// Exact: the derivative of the discrete scheme, by the run's tangent-linear pass (the
+    /// default; docs/MODEL.md "Exact Jacobians", docs/RESULTS.md "Exact Jacobians").
+    #[default]
     Exact,
     /// The periodic orbit's Jacobian by shooting on the last cycle (one-cycle dual passes,
     /// `fit::jacobian::orbit_jacobian_on`): 3–4× cheaper than `exact`, but not the 20-cycle
@@ -225,7 +225,7 @@ pub struct LmConfig {
 impl Default for LmConfig {
     fn default() -> Self {
         Self {
-            jacobian: JacobianScheme::Stencil9,
+            jacobian: JacobianScheme::Exact,
             step: 1e-3,
             max_iterations: 50,
             ftol: 1e-12,
@@ -664,14 +664,36 @@ impl Lm {
         if !temp2.is_finite() {
             return self.finish(reason("Numerical(\"trust-region reduction\")"));
         }
-        let predicted_reduction = temp1 + temp2 / 0.5;
-        let dir_der = -(temp1 + temp2);
+        let mut predicted_reduction = temp1 + temp2 / 0.5;
+        let mut dir_der = -(temp1 + temp2);
+        let mut pnorm = pnorm;
+        let mut x = self.x.clone();
+        x.axpy(-1.0, &step.step, 1.0);
+        // Projected onto the bounds (a projected LM step): an iterate beyond a bound would
+        // see its residuals flat along that parameter (the runs clamp it), so no step back
+        // could be predicted right and the search would stall there.
+        let mut projected = false;
+        for (j, &i) in self.free.iter().enumerate() {
+            let c = x[j].clamp(self.lo[i], self.hi[i]);
+            if c != x[j] {
+                x[j] = c;
+                projected = true;
+            }
+        }
+        if projected {
+            // The linear model's reduction along the step actually taken, p = x − x⁺:
+            // 1 − ‖r − J·p‖²/‖r‖² = (2·rᵀJp − ‖Jp‖²)/‖r‖².
+            let p = &self.x - &x;
+            let (jp, rjp) = lls.a_x_norm_and_dot(&p);
+            let r2 = self.residuals_norm * self.residuals_norm;
+            predicted_reduction = (2.0 * rjp - jp * jp) / r2;
+            dir_der = -rjp / r2;
+            pnorm = enorm(&self.diag.component_mul(&p));
+        }
         if self.first_trust_region_iteration && pnorm < self.delta {
             self.delta = pnorm;
         }
         self.first_trust_region_iteration = false;
-        let mut x = self.x.clone();
-        x.axpy(-1.0, &step.step, 1.0);
         self.phase = Phase::Trial {
             lls,
             trial: Trial {
@@ -972,6 +994,49 @@ mod tests {
         assert!(lm.is_done());
         assert_same(&lm.outcome(), &whole);
         assert_eq!(lm.outcome().evaluations, whole.evaluations);
+    }
+
+    #[test]
+    fn a_search_against_a_bound_stays_on_it_and_ends_at_the_truth_there() {
+        // The truth of R_PLAC on the upper bound, the start 30–40 % below: the steps towards
+        // it overshoot the bound, and are projected back onto it.
+        let mut job = job(&["R_PLAC", "C_PLAC"], JacobianScheme::Exact, 30);
+        let i = crate::model::params::index_of("R_PLAC").unwrap();
+        let truth = ParameterSet::reference().get(i);
+        job.bounds.hi[i] = truth;
+        let ev = LocalEvaluator::new(job.objective.clone(), job.sim, 2);
+        let m = job.objective.residual_count();
+        for start in &job.starts {
+            let mut lm = Lm::new(start, &job.bounds, &job.lm, m);
+            let (lo, hi) = (lm.lo.clone(), lm.hi.clone());
+            let ji = lm.free.iter().position(|&k| k == i).unwrap();
+            let mut on_bound = 0;
+            while let Some(ask) = lm.ask() {
+                lm.tell(answer(&ev, &ask));
+                for (j, &k) in lm.free.iter().enumerate() {
+                    assert!(lo[k] <= lm.x[j] && lm.x[j] <= hi[k], "x[{j}] = {}", lm.x[j]);
+                }
+                if let Phase::Trial { trial, .. } = &lm.phase {
+                    assert!(trial.x[ji] <= hi[i], "a trial beyond the bound");
+                    on_bound += usize::from(trial.x[ji] == hi[i]);
+                }
+            }
+            let out = lm.outcome();
+            assert!(
+                on_bound > 0,
+                "no step reached the bound: {}",
+                out.termination
+            );
+            assert_eq!(out.estimate.get(i), truth, "{}", out.termination);
+            let c = crate::model::params::index_of("C_PLAC").unwrap();
+            let c_truth = ParameterSet::reference().get(c);
+            assert!(
+                (out.estimate.get(c) / c_truth - 1.0).abs() < 1e-4,
+                "C_PLAC {} ({})",
+                out.estimate.get(c),
+                out.termination
+            );
+        }
     }
 
     #[test]
