@@ -18,11 +18,16 @@ cleanup() {
 }
 trap cleanup EXIT INT TERM
 
+# The 9-point stencil, as in docs/FARM.md's figures (its Jacobians are 12 tasks; the default
+# exact one is 3).
 cat >"$tmp/job.toml" <<'TOML'
 case = "B"
 method = "psi+lm"
 guesses = 1
 seed = 1
+
+[lm]
+jacobian = "stencil9"
 TOML
 
 free_port() {
