@@ -7,11 +7,13 @@
 //! wherever it likes (local threads, or the farm's workers, a task per piece), and the
 //! state is plain data that can be stored after every tell and resumed to the bit. The
 //! numerical steps are MINPACK's, as the `levenberg-marquardt` crate writes them
-//! ([`minpack`]); the search takes bit for bit the crate's steps (tested against it).
+//! ([`minpack`]); the search takes bit for bit the crate's steps (tested against it) until a
+//! step would leave the bounds: that one is projected onto them (the crate's is not), with
+//! the predicted reduction along the step made (`Lm::trial`).
 //!
-//! The Jacobian is exact (forward-mode dual numbers through the model kernel,
-//! `fit::jacobian`: ⌈n/8⌉ dual passes for n free parameters), or the paper's smoothed 9-point
-//! central stencil (the default): for each parameter the
+//! The Jacobian is exact (the default: the run's tangent-linear pass through the model
+//! kernel, `fit::jacobian`), or the paper's smoothed 9-point central stencil: for each
+//! parameter the
 //! residuals at offsets −4h…+4h (8 extra runs), smoothed across the offsets by a Gaussian
 //! kernel (¼, ½, ¼), the extreme points dropped, and the slope taken by least squares from
 //! the remaining seven; or plain central differences (2 runs per parameter). All the runs of
@@ -335,7 +337,8 @@ pub enum LmAnswer {
 /// A trial step asked and not yet told.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 struct Trial {
-    /// The trial variables x − p (not clamped: MINPACK's own iterate).
+    /// The trial variables, x − p projected onto the bounds (MINPACK's own iterate, held
+    /// inside the box).
     x: DVector<f64>,
     pnorm: f64,
     predicted_reduction: f64,
@@ -436,7 +439,7 @@ impl Lm {
         }
     }
 
-    /// All 72 log-values for variables `x`, clamped into the bounds.
+    /// All 72 log-values for variables `x` (inside the bounds; clamped all the same).
     fn full(&self, x: &DVector<f64>) -> Vec<f64> {
         let mut u = self.base.clone();
         for (j, &i) in self.free.iter().enumerate() {
@@ -940,6 +943,8 @@ mod tests {
 
     #[test]
     fn the_machine_takes_the_crates_steps_bit_for_bit() {
+        // No step of these searches reaches a bound, where the machine projects and the
+        // crate does not.
         let cases = [
             (JacobianScheme::Stencil9, false, 12),
             (JacobianScheme::Central, true, 12),
