@@ -113,29 +113,35 @@ fn with_every_worker_gone_a_job_waits_past_the_grace_until_one_returns() {
 #[test]
 fn a_busy_worker_keeps_its_lease() {
     let _g = serial();
-    // One guess whose LM stage runs for several lease times on one thread.
+    // One task that runs for several lease times on one thread: an EnKF stage, which is one
+    // task (every analysis needs every member). PSI blocks and LM's Jacobians are cut into
+    // tasks far shorter than a lease, so they could not show it.
     let mut spec = small_job();
     spec.guesses = 1;
     spec.case = Some("B".into());
     spec.free = None;
-    spec.psi.budget = 61;
-    // Enough Jacobians to outlast the lease several times even on the widest kernel.
-    spec.lm.max_iterations = 40;
-    let (_dir, coord) = Coordinator::fresh(&["--lease-ttl", "1"]);
+    spec.method = "enkf".into();
+    spec.enkf.members = 400;
+    spec.enkf.cycles = 3;
+    let (_dir, coord) = Coordinator::fresh(&["--lease-ttl", "0.5"]);
     let _w = worker(&coord.url(), 1, 1, "busy");
     runtime().block_on(async {
         let mut c = connect(&coord.url()).await;
         let id = client::submit(&mut c, &spec).await.unwrap();
         wait_done(&mut c, &id, Duration::from_secs(180)).await;
-        let lm = farm_results(&mut c, &id)
-            .await
-            .into_iter()
-            .find(|r| r.method != Method::Psi)
-            .unwrap();
-        // The stage outlived the lease time several times over, without a retry.
-        assert!(lm.seconds > 3.0, "LM took {} s", lm.seconds);
+        let results = farm_results(&mut c, &id).await;
+        assert_eq!(results.len(), 1, "one EnKF stage");
+        assert_eq!(results[0].method, Method::Enkf);
+        // The task outlived the lease time several times over (four leases; it takes about
+        // 4.7 s on a 2-vCPU AMD EPYC), without a retry.
+        assert!(
+            results[0].seconds > 2.0,
+            "the EnKF task took {} s",
+            results[0].seconds
+        );
     });
     assert_eq!(coord.metric("fetalfarm_attempts_retried_total"), 0.0);
+    assert_eq!(coord.metric("fetalfarm_tasks_done_total"), 1.0);
 }
 
 #[test]
