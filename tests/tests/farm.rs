@@ -121,7 +121,7 @@ fn a_busy_worker_keeps_its_lease() {
     spec.case = Some("B".into());
     spec.free = None;
     spec.method = "enkf".into();
-    spec.enkf.members = 400;
+    spec.enkf.members = 800;
     spec.enkf.cycles = 3;
     let (_dir, coord) = Coordinator::fresh(&["--lease-ttl", "0.5"]);
     let _w = worker(&coord.url(), 1, 1, "busy");
@@ -133,7 +133,7 @@ fn a_busy_worker_keeps_its_lease() {
         assert_eq!(results.len(), 1, "one EnKF stage");
         assert_eq!(results[0].method, Method::Enkf);
         // The task outlived the lease time several times over (four leases; it takes about
-        // 4.7 s on a 2-vCPU AMD EPYC), without a retry.
+        // 11 s on a busy 2-vCPU AMD EPYC, half that idle), without a retry.
         assert!(
             results[0].seconds > 2.0,
             "the EnKF task took {} s",
