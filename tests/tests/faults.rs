@@ -77,8 +77,7 @@ fn a_hostile_worker_cannot_spoil_a_job() {
     let mut spec = small_job();
     spec.psi.budget = 601; // 10 blocks: enough tasks for both workers
     let want = reference(&spec);
-    let dir = tempfile::tempdir().unwrap();
-    let coord = Coordinator::start(&dir.path().join("f.db"), 0, &["--lease-ttl", "2"]);
+    let (_dir, coord) = Coordinator::fresh(&["--lease-ttl", "2"]);
     // One slot to the hostile worker's four, so that it gets a good share of the tasks.
     let _honest = worker(&coord.url(), 1, 1, "honest");
     runtime().block_on(async {

@@ -149,8 +149,9 @@ impl LeastSquaresProblem<f64, Dyn, Dyn> for Problem<'_> {
         let r = self.eval(&points);
         let r0 = self.residuals.as_ref().expect("set_params comes first");
         // The stencil's Jacobian, written out again rather than calling the machine's
-        // `difference_column` (mod.rs, which the workers run): this is the independent reference the machine is
-        // tested against bit for bit, so it must not share the code under test.
+        // `difference_column` (mod.rs, which the workers run): this is the independent
+        // reference the machine is tested against bit for bit, so it must not share the code
+        // under test.
         let mut jac = DMatrix::zeros(self.m, n);
         let per = offsets.len();
         for (col, &i) in self.free.iter().enumerate() {
