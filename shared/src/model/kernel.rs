@@ -1443,7 +1443,11 @@ impl Simulator {
                     .collect()
             })
             .collect();
+        let parts = tangent::PassParts::new(&chunks, w);
         let per = NUM_STATES * w;
+        // The state part takes [`GROUP`] vectors at a time, the last group fewer.
+        const GROUP: usize = 3;
+        let group = GROUP * per;
         // The state tangents, chunk-major, then state-major, `w` lanes per state.
         let mut tan = vec![0.0; chunks.len() * per];
         // The tangents after the step (the two swap places after each step).
@@ -1452,7 +1456,14 @@ impl Simulator {
         let mut matrix = tangent::StepMatrix::new(&model);
         let n = self.act.steps_per_cycle();
         let cycles = self.config.cycles as usize;
-        let mut trace = DualTrace::zeroed(tracings, n);
+        // The tangents' samples are appended as the recorded cycle reaches them, each
+        // zeroed just before it is written (in cache), not all zeroed ahead.
+        let mut trace = DualTrace {
+            tracings: tracings.to_vec(),
+            samples: n,
+            values: vec![vec![0.0; n]; tracings.len()],
+            tangents: (0..tracings.len()).map(|_| Vec::with_capacity(n)).collect(),
+        };
         let (states, outputs) = split_tracings(tracings);
         // Outputs by their index in the 30.
         let outputs: Vec<(usize, usize)> = outputs
@@ -1479,6 +1490,10 @@ impl Simulator {
                     let lin = model.partials(&x, a, &y, &x1);
                     model.varying_rows(&lin, &mut matrix);
                     if record {
+                        for samples in &mut trace.tangents {
+                            debug_assert_eq!(samples.len(), j, "samples in order");
+                            samples.push([0.0; NUM_PARAMS]);
+                        }
                         for &(i, row) in &states {
                             trace.values[row][j] = x[i];
                         }
@@ -1491,13 +1506,15 @@ impl Simulator {
                         // The state parts of every chunk first, then the parameters' parts:
                         // a lane's scalar update right after its vector's store would wait
                         // for the store to complete.
-                        for (t, t1) in tan.chunks(per).zip(next.chunks_mut(per)) {
-                            Model::matrix_step::<W>(&matrix, t, t1);
-                        }
-                        for (chunk, t1) in chunks.iter().zip(next.chunks_mut(per)) {
-                            for (l, &(p, scale)) in chunk.iter().enumerate() {
-                                model.add_param_part_of(p, scale, l, w, values, &lin, t1, None);
+                        for (t, t1) in tan.chunks(group).zip(next.chunks_mut(group)) {
+                            match t.len() / per {
+                                1 => Model::matrix_step::<W, 1>(&matrix, t, t1),
+                                2 => Model::matrix_step::<W, 2>(&matrix, t, t1),
+                                _ => Model::matrix_step::<W, GROUP>(&matrix, t, t1),
                             }
+                        }
+                        model.add_pass_parts(&parts, values, &lin, &mut next);
+                        for t1 in next.chunks_mut(per) {
                             Model::clamp_tangents(&lin, t1, w);
                         }
                         std::mem::swap(&mut tan, &mut next);

@@ -569,6 +569,100 @@ impl Model<f64> {
     }
 }
 
+/// A pass's parameters' parts ([`Model::add_param_part_of`]) on the steps that record
+/// nothing, resolved once per pass by their shape over the whole buffer of state tangents
+/// (vector-major, then state-major, `w` lanes per state): the compartments' and inertances'
+/// and the links' as flat lists of index updates with no branch per parameter, the rest
+/// through [`Model::add_param_part`]. The same operations as [`Model::add_param_part_of`] on the
+/// same entries (each lane's part touches only its own lane, so the order among the
+/// parameters does not matter).
+#[derive(Debug, Clone, Default)]
+pub(super) struct PassParts {
+    w: usize,
+    /// (index of the entry, its state, seed over value): −(its increment).
+    increments: Vec<(usize, usize, f64)>,
+    /// A link's −q into the entries of the two states it joins.
+    links: Vec<LinkPart>,
+    /// (vector, lane, parameter, seed over value).
+    other: Vec<(usize, usize, usize, f64)>,
+}
+
+#[derive(Debug, Clone, Copy)]
+struct LinkPart {
+    /// The link's output.
+    out: usize,
+    /// The indices of the entries of the states it joins, with their factors.
+    into: usize,
+    fi: f64,
+    from: usize,
+    ff: f64,
+    scale: f64,
+}
+
+impl PassParts {
+    /// The parts of `chunks` (a vector of `w` lanes each: a parameter's kind and its seed
+    /// over its value, a lane each).
+    pub(super) fn new(chunks: &[Vec<(ParamKind, f64)>], w: usize) -> Self {
+        let mut parts = Self {
+            w,
+            ..Self::default()
+        };
+        for (c, chunk) in chunks.iter().enumerate() {
+            let at = |s: usize, l: usize| (c * NUM_STATES + s) * w + l;
+            for (l, &(kind, scale)) in chunk.iter().enumerate() {
+                match kind {
+                    ParamKind::Increment(s) => parts.increments.push((at(s, l), s, scale)),
+                    ParamKind::Link {
+                        out,
+                        into,
+                        fi,
+                        from,
+                        ff,
+                    } => parts.links.push(LinkPart {
+                        out,
+                        into: at(into, l),
+                        fi,
+                        from: at(from, l),
+                        ff,
+                        scale,
+                    }),
+                    ParamKind::Other(j) => parts.other.push((c, l, j, scale)),
+                }
+            }
+        }
+        parts
+    }
+}
+
+impl Model<f64> {
+    /// Every parameter's own part of one step ([`PassParts`]) added to the state tangents
+    /// `t` (the whole buffer, before the clamps).
+    #[inline(always)]
+    pub(super) fn add_pass_parts(
+        &self,
+        parts: &PassParts,
+        values: (&State, &State, &Outputs, f64, f64),
+        lin: &Partials,
+        t: &mut [f64],
+    ) {
+        let (_, dx, y, _, _) = values;
+        for &(i, s, scale) in &parts.increments {
+            t[i] += -scale * dx[s];
+        }
+        for k in &parts.links {
+            let v = -k.scale * y[k.out];
+            t[k.into] += k.fi * v;
+            t[k.from] += -(k.ff * v);
+        }
+        let w = parts.w;
+        let per = NUM_STATES * w;
+        for &(c, l, j, scale) in &parts.other {
+            let t1 = &mut t[c * per..(c + 1) * per];
+            self.add_param_part(j, scale, l, w, values, lin, t1, None);
+        }
+    }
+}
+
 /// A flow whose tangent feeds the increments: one of the 22 links, the ductus venosus, the
 /// foramen ovale, or a ventricle's outflow.
 #[derive(Clone, Copy)]
@@ -1036,27 +1130,36 @@ impl Model<f64> {
         ]);
     }
 
-    /// The state part of one Euler step as [`StepMatrix`] `m` times the tangents: from `t`
-    /// (state-major, [`LaneVec::WIDTH`] lanes per state), `next` gets `m·t`, before the
-    /// parameters' parts and the clamps. The same derivative as [`Self::tangent_step`]
-    /// without its outputs, in fewer operations and no intermediate values: each row reads
-    /// its states straight from memory.
+    /// The state part of one Euler step as [`StepMatrix`] `m` times `G` vectors of tangents:
+    /// from `t` (vector-major, then state-major, [`LaneVec::WIDTH`] lanes per state), `next`
+    /// gets `m·t`, before the parameters' parts and the clamps. The same derivative as
+    /// [`Self::tangent_step`] without its outputs, in fewer operations and no intermediate
+    /// values: each row reads its states straight from memory, and each of its coefficients
+    /// is broadcast once for the `G` vectors. Every lane does the same operations in the same
+    /// order whatever `G` is.
     #[inline(always)]
-    pub(super) fn matrix_step<W: LaneVec>(m: &StepMatrix, t: &[f64], next: &mut [f64]) {
-        let w = W::WIDTH;
-        assert_eq!(t.len(), NUM_STATES * w, "the tangents of the 29 states");
-        assert_eq!(next.len(), NUM_STATES * w, "the tangents of the 29 states");
+    pub(super) fn matrix_step<W: LaneVec, const G: usize>(
+        m: &StepMatrix,
+        t: &[f64],
+        next: &mut [f64],
+    ) {
+        let per = NUM_STATES * W::WIDTH;
+        assert_eq!(t.len(), G * per, "the tangents of the 29 states");
+        assert_eq!(next.len(), G * per, "the tangents of the 29 states");
         // Row `r` of `m` times the states listed, in its order (see the rows' builders).
         macro_rules! row {
             ($r:ident: $c0:ident $(, $c:ident)*) => {{
                 let a = &m.a[tr::$r];
-                let mut acc = W::splat(a[0]) * lanes::<W>(t, tr::$c0);
-                let mut _k = 1;
-                $(
-                    acc = acc + W::splat(a[_k]) * lanes::<W>(t, tr::$c);
-                    _k += 1;
-                )*
-                put(next, tr::$r, acc);
+                for g in 0..G {
+                    let t = &t[g * per..(g + 1) * per];
+                    let mut acc = W::splat(a[0]) * lanes::<W>(t, tr::$c0);
+                    let mut _k = 1;
+                    $(
+                        acc = acc + W::splat(a[_k]) * lanes::<W>(t, tr::$c);
+                        _k += 1;
+                    )*
+                    put(&mut next[g * per..(g + 1) * per], tr::$r, acc);
+                }
             }};
         }
         row!(p_AO1: Q_AA, p_AO1, p_AO2, Q_AO12, p_UB);
