@@ -1513,7 +1513,7 @@ impl Simulator {
                                 _ => Model::matrix_step::<W, GROUP>(&matrix, t, t1),
                             }
                         }
-                        model.add_pass_parts(&parts, values, &lin, &mut next);
+                        model.add_pass_parts(&parts, w, values, &lin, &mut next);
                         for t1 in next.chunks_mut(per) {
                             Model::clamp_tangents(&lin, t1, w);
                         }

@@ -635,12 +635,13 @@ impl PassParts {
 }
 
 impl Model<f64> {
-    /// Every parameter's own part of one step ([`PassParts`]) added to the state tangents
-    /// `t` (the whole buffer, before the clamps).
+    /// Every parameter's own part of one step ([`PassParts`], built for vectors of `w`
+    /// lanes) added to the state tangents `t` (the whole buffer, before the clamps).
     #[inline(always)]
     pub(super) fn add_pass_parts(
         &self,
         parts: &PassParts,
+        w: usize,
         values: (&State, &State, &Outputs, f64, f64),
         lin: &Partials,
         t: &mut [f64],
@@ -654,7 +655,7 @@ impl Model<f64> {
             t[k.into] += k.fi * v;
             t[k.from] += -(k.ff * v);
         }
-        let w = parts.w;
+        debug_assert_eq!(parts.w, w, "parts built for vectors of {w} lanes");
         let per = NUM_STATES * w;
         for &(c, l, j, scale) in &parts.other {
             let t1 = &mut t[c * per..(c + 1) * per];
