@@ -578,7 +578,6 @@ impl Model<f64> {
 /// parameters does not matter).
 #[derive(Debug, Clone, Default)]
 pub(super) struct PassParts {
-    w: usize,
     /// (index of the entry, its state, seed over value): −(its increment).
     increments: Vec<(usize, usize, f64)>,
     /// A link's −q into the entries of the two states it joins.
@@ -603,10 +602,7 @@ impl PassParts {
     /// The parts of `chunks` (a vector of `w` lanes each: a parameter's kind and its seed
     /// over its value, a lane each).
     pub(super) fn new(chunks: &[Vec<(ParamKind, f64)>], w: usize) -> Self {
-        let mut parts = Self {
-            w,
-            ..Self::default()
-        };
+        let mut parts = Self::default();
         for (c, chunk) in chunks.iter().enumerate() {
             let at = |s: usize, l: usize| (c * NUM_STATES + s) * w + l;
             for (l, &(kind, scale)) in chunk.iter().enumerate() {
@@ -655,7 +651,6 @@ impl Model<f64> {
             t[k.into] += k.fi * v;
             t[k.from] += -(k.ff * v);
         }
-        debug_assert_eq!(parts.w, w, "parts built for vectors of {w} lanes");
         let per = NUM_STATES * w;
         for &(c, l, j, scale) in &parts.other {
             let t1 = &mut t[c * per..(c + 1) * per];
