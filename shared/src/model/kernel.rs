@@ -13,6 +13,7 @@ use crate::model::params::{NUM_PARAMS, ParameterSet, p};
 use crate::model::simd::Kernel;
 use crate::model::tracings::{NUM_OUTPUTS, NUM_STATES, NUM_TRACINGS, TRACING_NAMES, Tracings, tr};
 use crate::model::wide::LaneVec;
+use std::mem::MaybeUninit;
 
 mod tangent;
 
@@ -905,7 +906,8 @@ impl Sink<f64> for ScalarSink<'_> {
 
 /// Samples of a batch of runs, one tracing-major buffer per lane.
 struct LaneSink<'a, W> {
-    data: Vec<&'a mut [f64]>,
+    /// Each lane's tracings, written once each, never read: not zeroed ahead.
+    data: Vec<&'a mut [MaybeUninit<f64>]>,
     samples: usize,
     /// `stage[i * BLOCK + b]`: sample `start + b` of tracing `i`, every lane.
     stage: Vec<W>,
@@ -914,7 +916,7 @@ struct LaneSink<'a, W> {
 
 impl<'a, W: LaneVec> LaneSink<'a, W> {
     #[inline(always)]
-    fn new(data: Vec<&'a mut [f64]>, samples: usize) -> Self {
+    fn new(data: Vec<&'a mut [MaybeUninit<f64>]>, samples: usize) -> Self {
         Self {
             data,
             samples,
@@ -933,7 +935,7 @@ impl<'a, W: LaneVec> LaneSink<'a, W> {
             let at = i * self.samples + self.start;
             for (l, data) in self.data.iter_mut().enumerate() {
                 for (d, v) in data[at..at + len].iter_mut().zip(&lanes) {
-                    *d = v[l];
+                    d.write(v[l]);
                 }
             }
         }
@@ -1621,16 +1623,20 @@ impl Simulator {
         let n = self.act.steps_per_cycle();
         let first_cycle = self.config.cycles as usize - self.recorded_cycles();
         let samples = self.recorded_cycles() * n;
-        let mut bufs: Vec<Vec<f64>> = (0..W::WIDTH)
-            .map(|_| vec![0.0; samples * NUM_TRACINGS])
-            .collect();
+        // Every sample of every tracing is written exactly once (by `LaneSink::flush`), so
+        // the buffers are not zeroed first: that memset was about 6% of a batch's time.
+        let total = samples * NUM_TRACINGS;
+        let mut bufs: Vec<Vec<f64>> = (0..W::WIDTH).map(|_| Vec::with_capacity(total)).collect();
         let x0 = initial_state();
         let model = Model::<W>::build(|i| W::from_fn(|l| params[l].get(i)), self.config.dt);
         let mut x: [W; NUM_STATES] = std::array::from_fn(|i| W::splat(x0[i]));
         let mut retired = 0u32;
-        {
-            let mut sink =
-                LaneSink::<W>::new(bufs.iter_mut().map(|b| b.as_mut_slice()).collect(), samples);
+        let recorded = {
+            let data = bufs
+                .iter_mut()
+                .map(|b| &mut b.spare_capacity_mut()[..total])
+                .collect();
+            let mut sink = LaneSink::<W>::new(data, samples);
             let act = &self.act.table[..];
             let result = match self.config.integrator {
                 Integrator::Euler => self.integrate(
@@ -1647,6 +1653,18 @@ impl Simulator {
                 ),
             };
             debug_assert!(result.is_ok(), "a batch retires lanes instead of stopping");
+            sink.start
+        };
+        if recorded == samples {
+            for b in &mut bufs {
+                // SAFETY: the sink has flushed samples `0..samples` of each of the
+                // `NUM_TRACINGS` tracings, i.e. written every one of the `total` entries.
+                unsafe { b.set_len(total) };
+            }
+        } else {
+            // Not reached (a batch retires lanes instead of stopping), but never hand out
+            // unwritten samples: every lane is then run alone.
+            retired = u32::MAX;
         }
         let finals: Vec<[f64; MAX_WIDTH]> = x
             .iter()
