@@ -343,6 +343,8 @@ fn the_exact_posterior_agrees_with_central_differences() {
         "central: the point and 2 runs per parameter"
     );
     assert_eq!(b.evaluations, 1, "exact: one dual pass for 4 parameters");
+    assert_eq!(a.jacobian, Some(posterior::PosteriorJacobian::Central));
+    assert_eq!(b.jacobian, Some(posterior::PosteriorJacobian::Exact));
     assert_eq!(
         a.data_chi2.to_bits(),
         b.data_chi2.to_bits(),

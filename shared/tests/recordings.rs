@@ -756,4 +756,11 @@ fn six_recordings_fit_end_to_end() {
         "{md}"
     );
     assert!(md.contains("## Index targets"), "{md}");
+    // The report names the Jacobian the posterior took: the exact one, as LM's default.
+    assert!(job.lm.jacobian.is_dual());
+    assert!(
+        md.contains("J exact") && !md.contains("central differences"),
+        "{md}"
+    );
+    assert_eq!(v["runs"][0]["identifiability"]["jacobian"], "exact", "{v}");
 }

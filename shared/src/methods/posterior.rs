@@ -133,6 +133,33 @@ pub struct Posterior {
     pub residual_variance: f64,
     /// Forward runs spent (dual passes of 8 tangents with the exact Jacobian).
     pub evaluations: usize,
+    /// How J was taken; `None` in records written before this was kept.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub jacobian: Option<PosteriorJacobian>,
+}
+
+/// How a posterior's Jacobian was taken.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum PosteriorJacobian {
+    /// Central differences of step [`STEP`] in ln θ ([`data_jacobian`]): the jobs whose LM
+    /// takes a difference stencil.
+    Central,
+    /// The exact derivative of the discrete scheme ([`exact_data_jacobian`]): the jobs whose
+    /// LM takes a dual-number Jacobian (`exact` or `orbit`).
+    Exact,
+}
+
+impl PosteriorJacobian {
+    /// The report's words for it.
+    pub fn describe(self) -> String {
+        match self {
+            Self::Central => format!("J by central differences of step {STEP} in log-parameters"),
+            Self::Exact => {
+                "J exact (the derivative of the discrete scheme by its tangent-linear pass)".into()
+            }
+        }
+    }
 }
 
 impl Posterior {
@@ -239,7 +266,7 @@ pub fn laplace(
 ) -> Option<Posterior> {
     let u = to_log(estimate);
     let (jac, r0, evaluations) = data_jacobian(evaluator, &u, bounds)?;
-    Some(laplace_from(
+    let mut post = laplace_from(
         evaluator.objective(),
         estimate,
         bounds,
@@ -247,7 +274,9 @@ pub fn laplace(
         jac,
         r0,
         evaluations,
-    ))
+    );
+    post.jacobian = Some(PosteriorJacobian::Central);
+    Some(post)
 }
 
 /// The data rows of the exact Jacobian (dual numbers, [`crate::fit::jacobian`]) at
@@ -353,6 +382,7 @@ pub fn laplace_from(
         data_n: n,
         residual_variance,
         evaluations,
+        jacobian: None,
     }
 }
 
@@ -377,7 +407,7 @@ pub fn of_runs(
                     &job.bounds,
                     threads,
                 )?;
-                Some(laplace_from(
+                let mut post = laplace_from(
                     &job.objective,
                     &r.estimate,
                     &job.bounds,
@@ -385,7 +415,9 @@ pub fn of_runs(
                     jac,
                     r0,
                     passes,
-                ))
+                );
+                post.jacobian = Some(PosteriorJacobian::Exact);
+                Some(post)
             } else {
                 laplace(&ev, &r.estimate, &job.bounds, ens)
             }

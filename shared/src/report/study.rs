@@ -11,7 +11,7 @@ use crate::fit::evaluator::map_runs;
 use crate::fit::guesses::{PiSpread, pi_spread};
 use crate::fit::observation::SET_B;
 use crate::job::{Job, Method};
-use crate::methods::posterior::Posterior;
+use crate::methods::posterior::{Posterior, PosteriorJacobian};
 use crate::methods::study::{MethodStats, RunResult, method_stats, min_variance_pick};
 use crate::model::params::KEY_PARAMS;
 use crate::report::figures;
@@ -291,6 +291,7 @@ fn identifiability_json(p: &Posterior) -> serde_json::Value {
         "data_chi2": p.data_chi2,
         "data_n": p.data_n,
         "residual_variance": p.residual_variance,
+        "jacobian": p.jacobian,
     })
 }
 
@@ -943,13 +944,18 @@ fn noise_model(study: &Study, best: &RunResult, post: &Posterior) -> String {
     }
     writeln!(
         md,
-        "\nAt the estimate of guess {} ({}): data χ² = {:.4e} over n = {} residuals (χ²/n = {:.3}: ≈ 1 when σ is right and the fit reaches the noise). Posterior from the Gauss–Newton Hessian JᵀJ + prior precision in log-parameters, J by central differences ({} runs); interval = exp(log θ̂ ± 1.96·sd).\n",
+        "\nAt the estimate of guess {} ({}): data χ² = {:.4e} over n = {} residuals (χ²/n = {:.3}: ≈ 1 when σ is right and the fit reaches the noise). Posterior from the Gauss–Newton Hessian JᵀJ + prior precision in log-parameters, {}; interval = exp(log θ̂ ± 1.96·sd).\n",
         best.guess,
         best.method.name(),
         post.data_chi2,
         post.data_n,
         post.data_chi2 / post.data_n.max(1) as f64,
-        post.evaluations
+        match post.jacobian {
+            Some(PosteriorJacobian::Central) =>
+                format!("{} ({} runs)", PosteriorJacobian::Central.describe(), post.evaluations),
+            Some(PosteriorJacobian::Exact) => PosteriorJacobian::Exact.describe(),
+            None => format!("J from {} evaluations", post.evaluations),
+        }
     )
     .unwrap();
     md
