@@ -759,7 +759,9 @@ fn six_recordings_fit_end_to_end() {
     // The report names the Jacobian the posterior took: the exact one, as LM's default.
     assert!(job.lm.jacobian.is_dual());
     assert!(
-        md.contains("J exact") && !md.contains("central differences"),
+        md.contains("J exact")
+            && !md.contains("central differences")
+            && md.contains("LM: `exact` Jacobian, at most"),
         "{md}"
     );
     assert_eq!(v["runs"][0]["identifiability"]["jacobian"], "exact", "{v}");

@@ -567,8 +567,12 @@ fn header_section(study: &Study, sim: &Simulator, final_method: Method) -> Resul
         evals as f64 / study.wall_seconds
     )
     .unwrap();
-    writeln!(md, "PSI: blocks of {}, budget {} runs per guess, box half-width {} → {} (log units), bounds ×/÷ as set. LM: {:?} Jacobian, step {}, at most {} iterations.\n",
-        job.psi.block, job.psi.budget, job.psi.initial_width, job.psi.min_width, job.lm.jacobian, job.lm.step, job.lm.max_iterations).unwrap();
+    writeln!(md, "PSI: blocks of {}, budget {} runs per guess, box half-width {} → {} (log units), bounds ×/÷ as set. LM: `{}` Jacobian{}, at most {} iterations.\n",
+        job.psi.block, job.psi.budget, job.psi.initial_width, job.psi.min_width,
+        serde_json::to_value(job.lm.jacobian).ok().and_then(|v| v.as_str().map(str::to_owned)).unwrap_or_default(),
+        // The step is that of the difference stencils; the dual schemes take none.
+        if job.lm.jacobian.is_dual() { String::new() } else { format!(", step {} in log-parameters", job.lm.step) },
+        job.lm.max_iterations).unwrap();
 
     Ok(md)
 }
