@@ -103,6 +103,25 @@ fn enkf_plus_lm_runs_as_a_method() {
         let err = (runs[1].estimate.get(i) / ParameterSet::reference().get(i) - 1.0).abs();
         assert!(err < 1e-4, "{n}: {err:e}");
     }
+    // The report gives the settings of the stages this method ran, and no others.
+    let posteriors = fetalfarm_shared::methods::posterior::of_runs(&job, &runs, 2);
+    let study = fetalfarm_shared::report::study::Study {
+        job: job.clone(),
+        runs,
+        pi_spread: Vec::new(),
+        wall_seconds: 1.0,
+        threads: 2,
+        posteriors,
+    };
+    let dir = tempfile::tempdir().unwrap();
+    fetalfarm_shared::report::study::write_study(dir.path(), &study).unwrap();
+    let md = std::fs::read_to_string(dir.path().join("report.md")).unwrap();
+    assert!(
+        md.contains("EnKF: 16 members, 1 cycle of the target assimilated")
+            && md.contains("LM: `exact` Jacobian, at most 8 iterations.")
+            && !md.contains("PSI: blocks of"),
+        "{md}"
+    );
 }
 
 #[test]

@@ -761,7 +761,9 @@ fn six_recordings_fit_end_to_end() {
     assert!(
         md.contains("J exact")
             && !md.contains("central differences")
-            && md.contains("LM: `exact` Jacobian, at most"),
+            && md.contains("LM: `exact` Jacobian, at most")
+            && md.contains("PSI: blocks of")
+            && !md.contains("EnKF:"),
         "{md}"
     );
     assert_eq!(v["runs"][0]["identifiability"]["jacobian"], "exact", "{v}");

@@ -567,12 +567,43 @@ fn header_section(study: &Study, sim: &Simulator, final_method: Method) -> Resul
         evals as f64 / study.wall_seconds
     )
     .unwrap();
-    writeln!(md, "PSI: blocks of {}, budget {} runs per guess, box half-width {} → {} (log units), bounds ×/÷ as set. LM: `{}` Jacobian{}, at most {} iterations.\n",
-        job.psi.block, job.psi.budget, job.psi.initial_width, job.psi.min_width,
-        serde_json::to_value(job.lm.jacobian).ok().and_then(|v| v.as_str().map(str::to_owned)).unwrap_or_default(),
-        // The step is that of the difference stencils; the dual schemes take none.
-        if job.lm.jacobian.is_dual() { String::new() } else { format!(", step {} in log-parameters", job.lm.step) },
-        job.lm.max_iterations).unwrap();
+    // The settings of the stages this job's method runs.
+    let mut stages = Vec::new();
+    if matches!(job.method, Method::Psi | Method::PsiLm) {
+        stages.push(format!(
+            "PSI: blocks of {}, budget {} runs per guess, box half-width {} → {} (log units), bounds ×/÷ as set.",
+            job.psi.block, job.psi.budget, job.psi.initial_width, job.psi.min_width
+        ));
+    }
+    if matches!(job.method, Method::Enkf | Method::EnkfLm) {
+        let e = &job.enkf;
+        stages.push(format!(
+            "EnKF: {} members, {} cycle{} of the target assimilated, an analysis every {} steps, inflation {}, τ {}.",
+            e.members,
+            e.cycles,
+            if e.cycles == 1 { "" } else { "s" },
+            e.every,
+            e.inflation,
+            e.tau
+        ));
+    }
+    if matches!(job.method, Method::PsiLm | Method::EnkfLm) {
+        stages.push(format!(
+            "LM: `{}` Jacobian{}, at most {} iterations.",
+            serde_json::to_value(job.lm.jacobian)
+                .ok()
+                .and_then(|v| v.as_str().map(str::to_owned))
+                .unwrap_or_default(),
+            // The step is that of the difference stencils; the dual schemes take none.
+            if job.lm.jacobian.is_dual() {
+                String::new()
+            } else {
+                format!(", step {} in log-parameters", job.lm.step)
+            },
+            job.lm.max_iterations
+        ));
+    }
+    writeln!(md, "{}\n", stages.join(" ")).unwrap();
 
     Ok(md)
 }
