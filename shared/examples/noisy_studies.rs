@@ -286,6 +286,7 @@ fn main() {
                         10.0,
                     ),
                     &fetalfarm_shared::SimConfig::default(),
+                    fetalfarm_shared::methods::posterior::PosteriorJacobian::Exact,
                     LocalEvaluator::default_threads(),
                 )
                 .expect("design");

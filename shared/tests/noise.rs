@@ -290,6 +290,7 @@ fn design_ranks_candidates_by_information_and_adding_never_hurts() {
         Some(&prior),
         &fit::bounds::Bounds::around(&ParameterSet::reference(), 10.0),
         &SimConfig::default(),
+        methods::posterior::PosteriorJacobian::Exact,
         2,
     )
     .unwrap();
@@ -312,10 +313,51 @@ fn design_ranks_candidates_by_information_and_adding_never_hurts() {
         Some(&prior),
         &fit::bounds::Bounds::around(&ParameterSet::reference(), 10.0),
         &SimConfig::default(),
+        methods::posterior::PosteriorJacobian::Exact,
         2,
     )
     .unwrap();
     assert!(d2.candidates[0].log_det_reduction > d.candidates[0].log_det_reduction);
+    // The exact Jacobian (the default, as the posterior's) and central differences rank
+    // alike: the same leading tracing, every reduction within 1% of the larger (0.14% measured).
+    let central = methods::design::rank(
+        &ParameterSet::reference(),
+        &fit::observation::SET_C,
+        &|_| 0.02,
+        0.02,
+        Some(&prior),
+        &fit::bounds::Bounds::around(&ParameterSet::reference(), 10.0),
+        &SimConfig::default(),
+        methods::posterior::PosteriorJacobian::Central,
+        2,
+    )
+    .unwrap();
+    assert_eq!(
+        d.jacobian,
+        Some(methods::posterior::PosteriorJacobian::Exact)
+    );
+    assert_eq!(
+        central.jacobian,
+        Some(methods::posterior::PosteriorJacobian::Central)
+    );
+    assert_eq!(d.candidates[0].tracing, central.candidates[0].tracing);
+    let mut worst = (0.0f64, String::new());
+    for c in &central.candidates {
+        let e = d
+            .candidates
+            .iter()
+            .find(|e| e.tracing == c.tracing)
+            .unwrap();
+        let diff = (e.log_det_reduction - c.log_det_reduction).abs()
+            / c.log_det_reduction
+                .abs()
+                .max(e.log_det_reduction.abs())
+                .max(0.1);
+        if diff > worst.0 {
+            worst = (diff, c.tracing.clone());
+        }
+    }
+    assert!(worst.0 < 0.01, "{worst:?}");
 }
 
 /// With `lm.jacobian = "exact"` the posterior takes the exact Jacobian too (one dual pass per

@@ -6,6 +6,7 @@ use anyhow::Context;
 use fetalfarm_shared::fit::evaluator::LocalEvaluator;
 use fetalfarm_shared::fit::prior::{DEFAULT_SD_LOG, Prior};
 use fetalfarm_shared::methods::design::{rank, table};
+use fetalfarm_shared::methods::posterior::PosteriorJacobian;
 use fetalfarm_shared::{NUM_PARAMS, ParameterSet};
 
 use super::run::JobArgs;
@@ -89,6 +90,12 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         Some(&prior),
         &job.bounds,
         &job.sim,
+        // J as the job's posterior takes it.
+        if job.lm.jacobian.is_dual() {
+            PosteriorJacobian::Exact
+        } else {
+            PosteriorJacobian::Central
+        },
         threads,
     )?;
     let mut text = format!(

@@ -17,7 +17,9 @@ use crate::fit::bounds::{Bounds, to_log};
 use crate::fit::evaluator::LocalEvaluator;
 use crate::fit::objective::{Metric, Objective, Targets};
 use crate::fit::prior::Prior;
-use crate::methods::posterior::{data_jacobian, key_log_det, laplace_covariance};
+use crate::methods::posterior::{
+    PosteriorJacobian, data_jacobian, exact_data_jacobian, key_log_det, laplace_covariance,
+};
 use crate::model::params::KEY_PARAMS;
 use crate::{ObservationSet, PARAM_NAMES, ParameterSet, SimConfig, TRACING_NAMES};
 
@@ -45,7 +47,12 @@ pub struct Design {
     pub base_key_sd: Vec<(String, f64)>,
     /// Candidates, most informative first.
     pub candidates: Vec<Candidate>,
+    /// Forward runs spent (an exact Jacobian counted as one per 8 free parameters).
     pub evaluations: usize,
+    /// How the Jacobian was taken (as the job's posterior takes it); `None` in designs
+    /// written before this was kept.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub jacobian: Option<PosteriorJacobian>,
 }
 
 /// Why a design could not be made.
@@ -58,7 +65,9 @@ pub enum DesignError {
 }
 
 /// Ranks the tracings not in `observed` at point `at`. `sigma_of(i)` is tracing i's noise
-/// level when observed (candidates get `sigma`); `prior` over `bounds.free`.
+/// level when observed (candidates get `sigma`); `prior` over `bounds.free`. `jacobian`
+/// says how J is taken: exactly, as the posterior of a job whose LM takes a dual-number
+/// Jacobian (the default), or by central differences.
 #[allow(clippy::too_many_arguments)]
 pub fn rank(
     at: &ParameterSet,
@@ -68,6 +77,7 @@ pub fn rank(
     prior: Option<&Prior>,
     bounds: &Bounds,
     sim: &SimConfig,
+    jacobian: PosteriorJacobian,
     threads: usize,
 ) -> Result<Design, DesignError> {
     let free = &bounds.free;
@@ -91,9 +101,14 @@ pub fn rank(
         .collect();
     let objective = Objective::bayesian(targets, Metric::L2, Some(sig), None);
     let rows = objective.term_rows();
-    let ev = LocalEvaluator::new(Arc::new(objective), cfg, threads);
-    let (jac, _, evaluations) =
-        data_jacobian(&ev, &to_log(at), bounds).ok_or(DesignError::Diverged)?;
+    let (jac, _, evaluations) = match jacobian {
+        PosteriorJacobian::Exact => exact_data_jacobian(&objective, &cfg, at, bounds, threads),
+        PosteriorJacobian::Central => {
+            let ev = LocalEvaluator::new(Arc::new(objective), cfg, threads);
+            data_jacobian(&ev, &to_log(at), bounds)
+        }
+    }
+    .ok_or(DesignError::Diverged)?;
     let info = |tracings: &mut dyn Iterator<Item = usize>| -> DMatrix<f64> {
         let p = jac.ncols();
         let mut h = DMatrix::zeros(p, p);
@@ -158,6 +173,7 @@ pub fn rank(
             .collect(),
         candidates,
         evaluations,
+        jacobian: Some(jacobian),
     })
 }
 
@@ -171,10 +187,14 @@ fn sqrt_psd(h: &DMatrix<f64>) -> DMatrix<f64> {
 /// The design as a Markdown table.
 pub fn table(d: &Design) -> String {
     let mut s = format!(
-        "Observed: {}. Candidates with σ = {}; ranked by the reduction of log det of the {} key parameters' posterior covariance.\n\n",
+        "Observed: {}. Candidates with σ = {}; ranked by the reduction of log det of the {} key parameters' posterior covariance{}.\n\n",
         d.observed.join(", "),
         d.sigma,
-        KEY_PARAMS.len()
+        KEY_PARAMS.len(),
+        match d.jacobian {
+            Some(j) => format!(", {}", j.describe()),
+            None => String::new(),
+        }
     );
     s.push_str("| rank | add tracing | log det reduction (nats) | key sd shrink (geometric mean) | most helped key parameter |\n|---:|---|---:|---:|---|\n");
     for (k, c) in d.candidates.iter().enumerate() {
