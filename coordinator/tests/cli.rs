@@ -171,3 +171,61 @@ fn the_web_page_off_loopback_needs_a_client_token() {
         );
     }
 }
+
+/// `fetalfarm design` takes J as the job's posterior would: exactly by default, by central
+/// differences for a job whose LM takes a difference stencil; it says which, and both rank
+/// the candidates alike.
+#[test]
+fn design_names_its_jacobian_and_both_rank_alike() {
+    let dir = tempfile::tempdir().unwrap();
+    let job = dir.path().join("stencil.toml");
+    std::fs::write(
+        &job,
+        "case = \"B\"\nsigma = 0.03\n[lm]\njacobian = \"stencil9\"\n",
+    )
+    .unwrap();
+    let design = |args: &[&str], out: &str| -> (String, serde_json::Value) {
+        let out = dir.path().join(out);
+        let o = fetalfarm()
+            .args(["design", "--threads", "2", "--out"])
+            .arg(&out)
+            .args(args)
+            .output()
+            .unwrap();
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        let md = std::fs::read_to_string(out.join("design.md")).unwrap();
+        let json = std::fs::read_to_string(out.join("design.json")).unwrap();
+        (md, serde_json::from_str(&json).unwrap())
+    };
+    let (md_e, exact) = design(&["--case", "B", "--sigma", "0.03"], "exact");
+    let (md_c, central) = design(&["--job", job.to_str().unwrap()], "central");
+    assert_eq!(exact["jacobian"], "exact");
+    assert!(
+        md_e.contains("one exact Jacobian") && md_e.contains("J exact"),
+        "{md_e}"
+    );
+    assert_eq!(central["jacobian"], "central");
+    assert!(
+        md_c.contains("J by central differences") && md_c.contains("forward runs"),
+        "{md_c}"
+    );
+    let (ce, cc) = (
+        exact["candidates"].as_array().unwrap(),
+        central["candidates"].as_array().unwrap(),
+    );
+    assert_eq!(ce.len(), cc.len());
+    assert!(ce.len() >= 40, "case B leaves {} tracings to add", ce.len());
+    assert_eq!(ce[0]["tracing"], cc[0]["tracing"]);
+    for c in cc {
+        let e = ce.iter().find(|e| e["tracing"] == c["tracing"]).unwrap();
+        let (a, b) = (
+            e["log_det_reduction"].as_f64().unwrap(),
+            c["log_det_reduction"].as_f64().unwrap(),
+        );
+        assert!(
+            (a - b).abs() <= 0.01 * a.abs().max(b.abs()).max(0.1),
+            "{}: {a} (exact) against {b} (central)",
+            c["tracing"]
+        );
+    }
+}

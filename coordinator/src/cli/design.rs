@@ -99,7 +99,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         threads,
     )?;
     let mut text = format!(
-        "# Which tracing to add next\n\nAt {}, {} free parameters ({} of the 72), {}; {} forward runs.\n\n",
+        "# Which tracing to add next\n\nAt {}, {} free parameters ({} of the 72), {}; {}.\n\n",
         match &a.at {
             Some(p) => format!("the best estimate of {}", p.display()),
             None => "the reference fetus".into(),
@@ -111,7 +111,10 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             "some"
         },
         prior_note,
-        d.evaluations
+        match d.jacobian {
+            Some(PosteriorJacobian::Exact) => "one exact Jacobian".to_string(),
+            _ => format!("{} forward runs", d.evaluations),
+        }
     );
     text.push_str(&table(&d));
     print!("{text}");
