@@ -282,18 +282,23 @@ fn bad_sigma_and_prior_entries_are_refused_naming_the_field() {
 fn design_ranks_candidates_by_information_and_adding_never_hurts() {
     let all: Vec<usize> = (0..NUM_PARAMS).collect();
     let prior = fit::prior::Prior::around(&ParameterSet::reference(), 0.5, &all);
-    let d = methods::design::rank(
-        &ParameterSet::reference(),
-        &fit::observation::SET_C,
-        &|_| 0.02,
-        0.02,
-        Some(&prior),
-        &fit::bounds::Bounds::around(&ParameterSet::reference(), 10.0),
-        &SimConfig::default(),
-        methods::posterior::PosteriorJacobian::Exact,
-        2,
-    )
-    .unwrap();
+    use methods::posterior::PosteriorJacobian::{Central, Exact};
+    // Case C's tracings at σ 0.02, candidates at `sigma`, J taken as `jacobian` says.
+    let design = |sigma: f64, jacobian| {
+        methods::design::rank(
+            &ParameterSet::reference(),
+            &fit::observation::SET_C,
+            &|_| 0.02,
+            sigma,
+            Some(&prior),
+            &fit::bounds::Bounds::around(&ParameterSet::reference(), 10.0),
+            &SimConfig::default(),
+            jacobian,
+            2,
+        )
+        .unwrap()
+    };
+    let d = design(0.02, Exact);
     assert!(d.candidates.len() >= 50, "{}", d.candidates.len());
     assert!(
         d.candidates
@@ -305,41 +310,13 @@ fn design_ranks_candidates_by_information_and_adding_never_hurts() {
     assert!(!d.candidates.iter().any(|c| c.tracing == "Q_AA"));
     // A tracing observed twice over (the same Doppler site, σ halved ~ four times the
     // information) beats once: the ranking responds to σ.
-    let d2 = methods::design::rank(
-        &ParameterSet::reference(),
-        &fit::observation::SET_C,
-        &|_| 0.02,
-        0.01,
-        Some(&prior),
-        &fit::bounds::Bounds::around(&ParameterSet::reference(), 10.0),
-        &SimConfig::default(),
-        methods::posterior::PosteriorJacobian::Exact,
-        2,
-    )
-    .unwrap();
+    let d2 = design(0.01, Exact);
     assert!(d2.candidates[0].log_det_reduction > d.candidates[0].log_det_reduction);
     // The exact Jacobian (the default, as the posterior's) and central differences rank
     // alike: the same leading tracing, every reduction within 1% of the larger (0.14% measured).
-    let central = methods::design::rank(
-        &ParameterSet::reference(),
-        &fit::observation::SET_C,
-        &|_| 0.02,
-        0.02,
-        Some(&prior),
-        &fit::bounds::Bounds::around(&ParameterSet::reference(), 10.0),
-        &SimConfig::default(),
-        methods::posterior::PosteriorJacobian::Central,
-        2,
-    )
-    .unwrap();
-    assert_eq!(
-        d.jacobian,
-        Some(methods::posterior::PosteriorJacobian::Exact)
-    );
-    assert_eq!(
-        central.jacobian,
-        Some(methods::posterior::PosteriorJacobian::Central)
-    );
+    let central = design(0.02, Central);
+    assert_eq!(d.jacobian, Some(Exact));
+    assert_eq!(central.jacobian, Some(Central));
     assert_eq!(d.candidates[0].tracing, central.candidates[0].tracing);
     let mut worst = (0.0f64, String::new());
     for c in &central.candidates {

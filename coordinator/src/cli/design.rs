@@ -91,11 +91,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         &job.bounds,
         &job.sim,
         // J as the job's posterior takes it.
-        if job.lm.jacobian.is_dual() {
-            PosteriorJacobian::Exact
-        } else {
-            PosteriorJacobian::Central
-        },
+        PosteriorJacobian::of(job.lm.jacobian),
         threads,
     )?;
     let mut text = format!(

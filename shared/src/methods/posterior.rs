@@ -151,6 +151,17 @@ pub enum PosteriorJacobian {
 }
 
 impl PosteriorJacobian {
+    /// How the posterior of a job whose LM takes `scheme` takes J: exactly under the
+    /// dual-number schemes (`orbit` too: the posterior is the run's), else by central
+    /// differences.
+    pub fn of(scheme: crate::methods::lm::JacobianScheme) -> Self {
+        if scheme.is_dual() {
+            Self::Exact
+        } else {
+            Self::Central
+        }
+    }
+
     /// The report's words for it.
     pub fn describe(self) -> String {
         match self {
@@ -266,7 +277,7 @@ pub fn laplace(
 ) -> Option<Posterior> {
     let u = to_log(estimate);
     let (jac, r0, evaluations) = data_jacobian(evaluator, &u, bounds)?;
-    let mut post = laplace_from(
+    Some(laplace_from(
         evaluator.objective(),
         estimate,
         bounds,
@@ -274,9 +285,8 @@ pub fn laplace(
         jac,
         r0,
         evaluations,
-    );
-    post.jacobian = Some(PosteriorJacobian::Central);
-    Some(post)
+        PosteriorJacobian::Central,
+    ))
 }
 
 /// The data rows of the exact Jacobian (dual numbers, [`crate::fit::jacobian`]) at
@@ -298,7 +308,9 @@ pub fn exact_data_jacobian(
     Some((jac, j.residuals[..n_data].to_vec(), passes))
 }
 
-/// The Laplace posterior from the data Jacobian `jac` and residuals `r0` at `estimate`.
+/// The Laplace posterior from the data Jacobian `jac` (taken as `jacobian` says) and
+/// residuals `r0` at `estimate`.
+#[allow(clippy::too_many_arguments)]
 pub fn laplace_from(
     obj: &crate::fit::objective::Objective,
     estimate: &ParameterSet,
@@ -307,6 +319,7 @@ pub fn laplace_from(
     jac: DMatrix<f64>,
     r0: Vec<f64>,
     evaluations: usize,
+    jacobian: PosteriorJacobian,
 ) -> Posterior {
     let u = to_log(estimate);
     let free = &bounds.free;
@@ -382,7 +395,7 @@ pub fn laplace_from(
         data_n: n,
         residual_variance,
         evaluations,
-        jacobian: None,
+        jacobian: Some(jacobian),
     }
 }
 
@@ -394,8 +407,7 @@ pub fn of_runs(
     threads: usize,
 ) -> Vec<Option<Posterior>> {
     let ev = crate::fit::evaluator::LocalEvaluator::new(job.objective.clone(), job.sim, threads);
-    // The posterior takes the exact Jacobian of the run under `orbit` too.
-    let exact = job.lm.jacobian.is_dual();
+    let exact = PosteriorJacobian::of(job.lm.jacobian) == PosteriorJacobian::Exact;
     runs.iter()
         .map(|r| {
             let ens = r.enkf.as_ref().map(|e| e.sd.as_slice());
@@ -407,7 +419,7 @@ pub fn of_runs(
                     &job.bounds,
                     threads,
                 )?;
-                let mut post = laplace_from(
+                Some(laplace_from(
                     &job.objective,
                     &r.estimate,
                     &job.bounds,
@@ -415,9 +427,8 @@ pub fn of_runs(
                     jac,
                     r0,
                     passes,
-                );
-                post.jacobian = Some(PosteriorJacobian::Exact);
-                Some(post)
+                    PosteriorJacobian::Exact,
+                ))
             } else {
                 laplace(&ev, &r.estimate, &job.bounds, ens)
             }

@@ -590,10 +590,7 @@ fn header_section(study: &Study, sim: &Simulator, final_method: Method) -> Resul
     if matches!(job.method, Method::PsiLm | Method::EnkfLm) {
         stages.push(format!(
             "LM: `{}` Jacobian{}, at most {} iterations.",
-            serde_json::to_value(job.lm.jacobian)
-                .ok()
-                .and_then(|v| v.as_str().map(str::to_owned))
-                .unwrap_or_default(),
+            job.lm.jacobian.name(),
             // The step is that of the difference stencils; the dual schemes take none.
             if job.lm.jacobian.is_dual() {
                 String::new()

@@ -57,6 +57,16 @@ pub enum JacobianScheme {
 }
 
 impl JacobianScheme {
+    /// The job file's name of the scheme (`lm.jacobian`).
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Stencil9 => "stencil9",
+            Self::Exact => "exact",
+            Self::Orbit => "orbit",
+            Self::Central => "central",
+        }
+    }
+
     /// Whether the Jacobian comes from dual passes (`exact`, `orbit`) rather than runs.
     pub fn is_dual(self) -> bool {
         matches!(self, Self::Exact | Self::Orbit)
@@ -908,6 +918,14 @@ mod tests {
     use super::*;
     use crate::fit::evaluator::LocalEvaluator;
     use crate::job::{Job, JobSpec};
+
+    #[test]
+    fn a_scheme_is_named_as_the_job_file_spells_it() {
+        use JacobianScheme::*;
+        for s in [Stencil9, Exact, Orbit, Central] {
+            assert_eq!(serde_json::to_value(s).unwrap(), s.name());
+        }
+    }
 
     #[test]
     fn smoothed_slope_is_exact_for_lines_and_smooths_noise() {
