@@ -1,5 +1,8 @@
 # A coordinator and two workers (`docker compose up --scale worker=N` for more), on one host.
-# Tokens come from deploy/fetalfarm.env: make it with `deploy/make-tokens.sh env`.
+# Tokens come from deploy/fetalfarm.env: make it with `deploy/make-tokens.sh env` (mode 600).
+# To use a tokens file (`serve --tokens /run/fetalfarm/tokens.toml`) instead, mount it
+# read-only, owned by the image's user 65534 and mode 600 or 400: the coordinator refuses a
+# tokens file others may read.
 #
 # Plain text (--insecure), for this reason: the coordinator's off-loopback listeners carry
 # traffic only on this project's private Docker network (coordinator and workers on the same

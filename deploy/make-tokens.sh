@@ -8,7 +8,13 @@
 #   deploy/make-tokens.sh k8s          the Kubernetes Secret `fetalfarm-tokens` (keys
 #                                      worker-token, client-token) on standard output:
 #                                      deploy/make-tokens.sh k8s | kubectl apply -f -
+#   deploy/make-tokens.sh file FILE    one token in FILE, mode 600 (for FETALFARM_WORKER_TOKEN_FILE
+#                                      or FETALFARM_CLIENT_TOKEN_FILE); an existing file is left
+#                                      alone
 #   deploy/make-tokens.sh token        one token
+#
+# Files of tokens must be readable by their owner only: the coordinator and the workers refuse
+# a tokens file or a token file that its group or other users may read (`chmod 600 FILE`).
 set -euo pipefail
 
 token() {
@@ -30,6 +36,21 @@ env)
             echo "FETALFARM_WORKER_TOKEN=$(token)"
             echo "FETALFARM_CLIENT_TOKEN=$(token)"
         } >"$file"
+        chmod 600 "$file"
+    )
+    echo "wrote $file" >&2
+    ;;
+file)
+    file="${2:?usage: $0 file FILE}"
+    if [ -e "$file" ]; then
+        echo "$file exists: remove it first to make a new token" >&2
+        exit 1
+    fi
+    (
+        umask 077
+        token >"$file"
+        echo >>"$file"
+        chmod 600 "$file"
     )
     echo "wrote $file" >&2
     ;;
@@ -53,7 +74,7 @@ token)
     echo
     ;;
 *)
-    echo "usage: $0 env [FILE] | k8s | token" >&2
+    echo "usage: $0 env [FILE] | k8s | file FILE | token" >&2
     exit 2
     ;;
 esac

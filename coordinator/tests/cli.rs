@@ -229,3 +229,104 @@ fn design_names_its_jacobian_and_both_rank_alike() {
         );
     }
 }
+
+/// Runs `cmd`, which must fail within 60 s; its standard error.
+fn refused(mut cmd: Command) -> String {
+    for v in [
+        "FETALFARM_WORKER_TOKEN",
+        "FETALFARM_CLIENT_TOKEN",
+        "FETALFARM_WORKER_TOKEN_FILE",
+        "FETALFARM_CLIENT_TOKEN_FILE",
+    ] {
+        if cmd.get_envs().all(|(k, _)| k != v) {
+            cmd.env_remove(v);
+        }
+    }
+    let mut child = cmd
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(60);
+    loop {
+        if let Some(st) = child.try_wait().unwrap() {
+            assert!(!st.success(), "{cmd:?} succeeded");
+            break;
+        }
+        if std::time::Instant::now() > deadline {
+            let _ = child.kill();
+            panic!("{cmd:?} was not refused: it ran on");
+        }
+        std::thread::sleep(std::time::Duration::from_millis(50));
+    }
+    let mut err = String::new();
+    std::io::Read::read_to_string(&mut child.stderr.take().unwrap(), &mut err).unwrap();
+    err
+}
+
+#[test]
+fn empty_guessable_and_exposed_tokens_are_refused_naming_the_variable_or_the_file() {
+    let dir = tempfile::tempdir().unwrap();
+    let serve = |envs: &[(&str, &str)], args: &[&str]| {
+        let mut c = fetalfarm();
+        c.args(["serve", "--listen", "127.0.0.1:0", "--db"])
+            .arg(dir.path().join("f.db"))
+            .args(args);
+        for (k, v) in envs {
+            c.env(k, v);
+        }
+        refused(c)
+    };
+    // Set but empty is refused, not taken for unset, for every token variable.
+    for var in [
+        "FETALFARM_WORKER_TOKEN",
+        "FETALFARM_CLIENT_TOKEN",
+        "FETALFARM_WORKER_TOKEN_FILE",
+        "FETALFARM_CLIENT_TOKEN_FILE",
+    ] {
+        let e = serve(&[(var, "")], &[]);
+        assert!(e.contains(&format!("{var} is set but empty")), "{var}: {e}");
+    }
+    let mut jobs = fetalfarm();
+    jobs.args(["jobs", "--coordinator", "http://127.0.0.1:9"])
+        .env("FETALFARM_CLIENT_TOKEN", " ");
+    let e = refused(jobs);
+    assert!(e.contains("FETALFARM_CLIENT_TOKEN is set but empty"), "{e}");
+    // A guessable token is refused naming the variable, never showing the token.
+    let weak = "abababababababababababab";
+    let e = serve(&[("FETALFARM_WORKER_TOKEN", weak)], &[]);
+    assert!(
+        e.contains("FETALFARM_WORKER_TOKEN is too easy to guess") && !e.contains(weak),
+        "{e}"
+    );
+    // Files of tokens others may read are refused, naming the file and the fix.
+    #[cfg(unix)]
+    {
+        use std::os::unix::fs::PermissionsExt;
+        let token_file = dir.path().join("worker-token");
+        std::fs::write(&token_file, "5c0e9f2a7b41d836e9a0f7c2b5d18e4a\n").unwrap();
+        std::fs::set_permissions(&token_file, std::fs::Permissions::from_mode(0o644)).unwrap();
+        let shown = token_file.display().to_string();
+        let e = serve(&[("FETALFARM_WORKER_TOKEN_FILE", &shown)], &[]);
+        assert!(
+            e.contains("FETALFARM_WORKER_TOKEN_FILE")
+                && e.contains("mode 644")
+                && e.contains(&format!("chmod 600 {shown}")),
+            "{e}"
+        );
+        let tokens = dir.path().join("tokens.toml");
+        std::fs::write(
+            &tokens,
+            "[[token]]\nuser = \"alice\"\nrole = \"researcher\"\ntoken = \"5c0e9f2a7b41d836e9a0f7c2b5d18e4a\"\n",
+        )
+        .unwrap();
+        std::fs::set_permissions(&tokens, std::fs::Permissions::from_mode(0o640)).unwrap();
+        let shown = tokens.display().to_string();
+        let e = serve(&[], &["--tokens", &shown]);
+        assert!(
+            e.contains(&format!("tokens file {shown}: mode 640"))
+                && e.contains(&format!("chmod 600 {shown}")),
+            "{e}"
+        );
+    }
+}

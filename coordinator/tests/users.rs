@@ -21,10 +21,10 @@ use serde_json::Value;
 use support::serve;
 use tonic::Code;
 
-const ALICE: &str = "alice-token-0123456789";
-const BOB: &str = "bob-token-0123456789ab";
-const ROOT: &str = "root-token-0123456789a";
-const NODE: &str = "node-token-0123456789a";
+const ALICE: &str = "alice-token-8afa97912a1ac4dd42f4";
+const BOB: &str = "bob-token-e37d108796ce87e49081";
+const ROOT: &str = "root-token-9b958d7a48f474da18ec";
+const NODE: &str = "node-token-27955f3e72ec343ada10";
 
 fn tokens_file() -> String {
     format!(
@@ -263,7 +263,7 @@ async fn researchers_reach_only_their_own_jobs_and_admins_every_job() {
             .unwrap_err();
         assert_eq!(e.code(), Code::PermissionDenied);
     }
-    let e = worker_with("wrong-token-0123456789")
+    let e = worker_with("wrong-token-60f2a3d943a0d873d310")
         .lease(lease.clone())
         .await
         .unwrap_err();

@@ -13,8 +13,8 @@ use fetalfarm_worker::WorkerConfig;
 use serde_json::Value;
 use support::{Answer, call, serve};
 
-const CLIENT: &str = "web-test-client-token";
-const WORKER: &str = "web-test-worker-token";
+const CLIENT: &str = "web-test-client-8e06d8faf35b2ef36f47";
+const WORKER: &str = "web-test-worker-70d6f6ff35c860d1b682";
 
 /// A growth-restricted fetus: placental resistance raised by 70%, its compliance lowered,
 /// cerebral resistance lowered (brain sparing), a few others some % off.
@@ -35,7 +35,7 @@ budget = 161
 max_iterations = 8
 "#;
 
-const BEARER: &str = "Bearer web-test-client-token";
+const BEARER: &str = "Bearer web-test-client-8e06d8faf35b2ef36f47";
 
 async fn get(r: &Router, uri: &str) -> Answer {
     call(r, "GET", uri, &[("authorization", BEARER)], "").await

@@ -55,7 +55,11 @@ spec:
           # --tls-cert/--tls-key instead of --insecure, make the probes
           # `exec: ["/usr/local/bin/fetalfarm", "health", "--coordinator",
           # "https://localhost:7070", "--ca", CA]`, and the workers' --coordinator https://
-          # with --ca. Tokens: `deploy/make-tokens.sh k8s | kubectl apply -f -`.
+          # with --ca. Tokens: `deploy/make-tokens.sh k8s | kubectl apply -f -`, read from the
+          # environment below, not from a Secret volume (FETALFARM_*_TOKEN_FILE): a token file
+          # must be readable by its owner only (refused otherwise), and a Secret volume's files
+          # belong to root, or with fsGroup (above) are group-readable whatever defaultMode
+          # says. A root container mounting one must give it `defaultMode: 0400`.
           args: ["serve", "--listen", "0.0.0.0:7070", "--db", "/data/fetalfarm.db",
                  "--metrics", "0.0.0.0:9090", "--no-worker-grace", "300", "--insecure"]
           ports:

@@ -33,6 +33,9 @@ spec:
           ports:
             - name: health
               containerPort: 8080
+          # The token from the environment, not a Secret volume: a token file must be readable
+          # by its owner only, which a Secret's files are not for this non-root user (see
+          # coordinator.yaml).
           env:
             - name: FETALFARM_WORKER_TOKEN
               valueFrom:

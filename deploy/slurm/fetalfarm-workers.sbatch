@@ -4,7 +4,9 @@
 # run: a worker takes thousands of tasks.
 #
 #   export FETALFARM_COORDINATOR=https://coordinator.example:7070
-#   export FETALFARM_WORKER_TOKEN_FILE=$HOME/.fetalfarm/worker-token
+#   export FETALFARM_WORKER_TOKEN_FILE=$HOME/.fetalfarm/worker-token   # mode 600: the worker
+#                                   # refuses a token file others may read; make one with
+#                                   # deploy/make-tokens.sh file ~/.fetalfarm/worker-token
 #   export FETALFARM_CA=$HOME/.fetalfarm/ca.pem   # a private CA of the coordinator's TLS
 #                                                 # certificate (optional)
 #   sbatch --nodes=8 deploy/slurm/fetalfarm-workers.sbatch
@@ -21,6 +23,11 @@ set -euo pipefail
 : "${FETALFARM_COORDINATOR:?set FETALFARM_COORDINATOR to the URL of the coordinator}"
 if [ -z "${FETALFARM_WORKER_TOKEN:-}" ] && [ -z "${FETALFARM_WORKER_TOKEN_FILE:-}" ]; then
     echo "set FETALFARM_WORKER_TOKEN or FETALFARM_WORKER_TOKEN_FILE" >&2
+    exit 1
+fi
+# The workers would refuse it on every node: say so once, here.
+if [ -z "${FETALFARM_WORKER_TOKEN:-}" ] && [ -n "$(find "$FETALFARM_WORKER_TOKEN_FILE" -maxdepth 0 -perm /077 2>/dev/null)" ]; then
+    echo "$FETALFARM_WORKER_TOKEN_FILE: others may read it; make it private: chmod 600 $FETALFARM_WORKER_TOKEN_FILE" >&2
     exit 1
 fi
 WORKER="${FETALFARM_WORKER:-fetalfarm-worker}"

@@ -31,6 +31,10 @@ class Client:
         if token is None:
             token = os.environ.get("FETALFARM_CLIENT_TOKEN")
             path = os.environ.get("FETALFARM_CLIENT_TOKEN_FILE")
+            # Set but empty is a mistake, as for the fetalfarm commands, not "no token".
+            for var, value in (("FETALFARM_CLIENT_TOKEN", token), ("FETALFARM_CLIENT_TOKEN_FILE", path)):
+                if value is not None and not value.strip():
+                    raise ValueError(f"{var} is set but empty: give it a token, or unset it")
             if token is None and path:
                 with open(path, encoding="utf-8") as f:
                     token = f.read().strip()

@@ -17,8 +17,8 @@ use fetalfarm_shared::methods::study::{RunResult, run_study};
 #[path = "../../coordinator/tests/support/certs.rs"]
 pub mod certs;
 
-pub const WORKER_TOKEN: &str = "test-worker-token";
-pub const CLIENT_TOKEN: &str = "test-client-token";
+pub const WORKER_TOKEN: &str = "test-worker-61f77cf20c051fb70413";
+pub const CLIENT_TOKEN: &str = "test-client-ed551488a46fbed6223c";
 
 /// The directory of the workspace's built binaries (next to this test's executable).
 pub fn bin_dir() -> PathBuf {

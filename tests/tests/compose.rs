@@ -79,11 +79,11 @@ impl Compose {
         assert_eq!(built.trim(), tag);
         let dir = tempfile::tempdir().unwrap();
         let env_file = dir.path().join("fetalfarm.env");
-        let client_token = format!("compose-client-{pid}-{name}");
+        let client_token = format!("compose-client-{pid}-{name}-4b7f1e08d93c6a25");
         std::fs::write(
             &env_file,
             format!(
-                "FETALFARM_WORKER_TOKEN=compose-worker-{pid}-{name}\nFETALFARM_CLIENT_TOKEN={client_token}\n"
+                "FETALFARM_WORKER_TOKEN=compose-worker-{pid}-{name}-9d2e7b41c6f08a35\nFETALFARM_CLIENT_TOKEN={client_token}\n"
             ),
         )
         .unwrap();

@@ -252,6 +252,26 @@ fn compose_file_and_slurm_script_are_what_the_docs_say() {
         "an existing env file is left alone"
     );
     assert_eq!(std::fs::read_to_string(&env).unwrap(), text);
+    // One token in a file of its own (for `…_TOKEN_FILE`): private, and accepted.
+    let one = dir.path().join("worker-token");
+    let made = std::process::Command::new("bash")
+        .arg(deploy().join("make-tokens.sh"))
+        .arg("file")
+        .arg(&one)
+        .output()
+        .unwrap();
+    assert!(
+        made.status.success(),
+        "{}",
+        String::from_utf8_lossy(&made.stderr)
+    );
+    fetalfarm_coordinator::farm::auth::check_private_file("token file", &one)
+        .expect("the token file is private");
+    fetalfarm_coordinator::farm::auth::check_token(
+        "the token file",
+        std::fs::read_to_string(&one).unwrap().trim(),
+    )
+    .expect("the made token is accepted");
 
     let slurm = std::fs::read_to_string(deploy().join("slurm/fetalfarm-workers.sbatch")).unwrap();
     assert!(slurm.contains("#SBATCH --ntasks-per-node=1"));

@@ -278,10 +278,11 @@ fn a_stored_job_beyond_the_caps_is_parked_and_an_unreadable_one_does_not_stop_th
 }
 
 #[test]
-fn empty_short_and_example_tokens_are_refused() {
+fn empty_short_example_and_guessable_tokens_are_refused() {
     for (token, why) in [
         ("change-me-worker-0000", "example token"),
         ("short-token", "characters long"),
+        ("abababababababababab", "too easy to guess"),
     ] {
         let out = std::process::Command::new(bin_dir().join("fetalfarm"))
             .args(["serve", "--listen", "127.0.0.1:0", "--db"])

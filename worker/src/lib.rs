@@ -208,23 +208,78 @@ pub enum TokenError {
     },
     #[error("{var}={path}: the file is empty")]
     Empty { var: String, path: String },
+    /// Set to nothing: a mistake (a missing secret, a typo in an env file), not "no token".
+    #[error("{var} is set but empty: give it a token, or unset it")]
+    EmptyVar { var: String },
+    #[error(
+        "{what} {path}: mode {mode:03o} lets other users read or change it; make it private: chmod 600 {path}"
+    )]
+    Exposed {
+        what: String,
+        path: String,
+        mode: u32,
+    },
 }
 
-/// A token from the environment variable `var`, or from the file named by `var_FILE`.
-pub fn token_from_env(var: &str) -> Result<Option<String>, TokenError> {
-    if let Ok(t) = std::env::var(var)
-        && !t.trim().is_empty()
+/// Refuses, as ssh does for keys, a file of secrets that its group or other users may read
+/// or write (any of the mode bits `0o077`): a token anyone on the machine can read is no
+/// secret. `what` names the file's role in the message (e.g. "tokens file"). Elsewhere than
+/// on Unix there are no such bits to check.
+pub fn check_private_file(what: &str, path: &std::path::Path) -> Result<(), TokenError> {
+    #[cfg(unix)]
     {
-        return Ok(Some(t.trim().to_string()));
+        use std::os::unix::fs::PermissionsExt;
+        let mode = std::fs::metadata(path)
+            .map_err(|error| TokenError::Read {
+                var: what.to_string(),
+                path: path.display().to_string(),
+                error,
+            })?
+            .permissions()
+            .mode()
+            & 0o777;
+        if mode & 0o077 != 0 {
+            return Err(TokenError::Exposed {
+                what: what.to_string(),
+                path: path.display().to_string(),
+                mode,
+            });
+        }
+    }
+    #[cfg(not(unix))]
+    let _ = (what, path);
+    Ok(())
+}
+
+/// A token from the environment variable `var`, or from the file named by `var_FILE` (which
+/// must be private: [`check_private_file`]). Neither set: `None`. Either set to nothing is
+/// refused, not taken for unset: an empty secret is a mistake to report, and taking it for
+/// "no token" would quietly open a loopback coordinator's side.
+pub fn token_from_env(var: &str) -> Result<Option<String>, TokenError> {
+    if let Some(t) = std::env::var_os(var) {
+        let t = t.to_string_lossy();
+        let t = t.trim();
+        if t.is_empty() {
+            return Err(TokenError::EmptyVar {
+                var: var.to_string(),
+            });
+        }
+        return Ok(Some(t.to_string()));
     }
     let file_var = format!("{var}_FILE");
-    if let Ok(path) = std::env::var(&file_var) {
+    if let Some(path) = std::env::var_os(&file_var) {
+        if path.is_empty() {
+            return Err(TokenError::EmptyVar { var: file_var });
+        }
+        let path = std::path::PathBuf::from(path);
+        check_private_file(&file_var, &path)?;
+        let shown = path.display().to_string();
         let t = match std::fs::read_to_string(&path) {
             Ok(t) => t,
             Err(error) => {
                 return Err(TokenError::Read {
                     var: file_var,
-                    path,
+                    path: shown,
                     error,
                 });
             }
@@ -233,7 +288,7 @@ pub fn token_from_env(var: &str) -> Result<Option<String>, TokenError> {
         if t.is_empty() {
             return Err(TokenError::Empty {
                 var: file_var,
-                path,
+                path: shown,
             });
         }
         return Ok(Some(t.to_string()));

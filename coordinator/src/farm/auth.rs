@@ -11,7 +11,7 @@ use std::sync::Arc;
 
 use tonic::{Request, Status, service::Interceptor};
 
-pub use fetalfarm_worker::token_from_env;
+pub use fetalfarm_worker::{check_private_file, token_from_env};
 
 /// What a token may do.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
@@ -79,7 +79,46 @@ fn constant_time_eq(a: &[u8], b: &[u8]) -> bool {
 /// Shortest token accepted.
 pub const MIN_TOKEN_LEN: usize = 16;
 
-/// Refuses a token that is empty, short, or one of the examples (`change-me…`).
+/// Fewest bits a token must carry by [`token_bits`]. 32 random hex characters
+/// (`openssl rand -hex 16`, about 108 bits by the estimate, never below 64 in 300 000 draws)
+/// and `deploy/make-tokens.sh`'s 64 pass; a word, a keyboard row or a run does not.
+pub const MIN_TOKEN_BITS: f64 = 64.0;
+
+/// An estimate of the bits of guessing a token takes, from the token alone: the Shannon
+/// entropy of its own characters (how often each occurs: one character repeated carries
+/// nothing, two alternating one bit each) times the characters that add to it — not the
+/// same as the one before, and not continuing a run of steps of one (`abc`, `321`). It
+/// cannot know whether a token was drawn at random, so it errs low for short ones: 16
+/// random letters and digits score about 60, 22 random base64 characters about 90.
+pub fn token_bits(token: &str) -> f64 {
+    let chars: Vec<u32> = token.chars().map(u32::from).collect();
+    let n = chars.len() as f64;
+    let mut counts = std::collections::HashMap::<u32, usize>::new();
+    for &c in &chars {
+        *counts.entry(c).or_default() += 1;
+    }
+    let per_char: f64 = counts
+        .values()
+        .map(|&k| {
+            let p = k as f64 / n;
+            -p * p.log2()
+        })
+        .sum();
+    let step = |i: usize| i64::from(chars[i]) - i64::from(chars[i - 1]);
+    let adding = (0..chars.len())
+        .filter(|&i| {
+            let repeat = i >= 1 && step(i) == 0;
+            let run = i >= 2 && step(i).abs() == 1 && step(i) == step(i - 1);
+            !repeat && !run
+        })
+        .count();
+    per_char * adding as f64
+}
+
+/// Refuses a token that is empty, short, one of the examples (`change-me…`), holding white
+/// space, or too predictable ([`token_bits`] below [`MIN_TOKEN_BITS`]). `name` says which
+/// token (a variable, or a user in a tokens file); the token itself is never in the
+/// message.
 pub fn check_token(name: &str, token: &str) -> anyhow::Result<()> {
     if token.trim().is_empty() {
         anyhow::bail!("{name} is empty");
@@ -95,6 +134,12 @@ pub fn check_token(name: &str, token: &str) -> anyhow::Result<()> {
     }
     if token.chars().any(|c| c.is_whitespace() || c.is_control()) {
         anyhow::bail!("{name} contains white space or control characters");
+    }
+    let bits = token_bits(token);
+    if bits < MIN_TOKEN_BITS {
+        anyhow::bail!(
+            "{name} is too easy to guess: about {bits:.0} bits by the estimate (repeated characters and runs such as `aaaa` or `1234` count for nothing), at least {MIN_TOKEN_BITS:.0} are needed; make one with `deploy/make-tokens.sh token` or `openssl rand -hex 16`"
+        );
     }
     Ok(())
 }
@@ -201,10 +246,12 @@ impl Tokens {
         })
     }
 
-    /// Reads a tokens file (TOML, `[[token]]` tables of `user`, `role`, `token`).
+    /// Reads a tokens file (TOML, `[[token]]` tables of `user`, `role`, `token`), which
+    /// only its owner may read ([`check_private_file`]: refused otherwise, saying `chmod 600`).
     pub fn from_file(path: &Path) -> anyhow::Result<Self> {
         let text = std::fs::read_to_string(path)
             .map_err(|e| anyhow::anyhow!("tokens file {}: {e}", path.display()))?;
+        check_private_file("tokens file", path)?;
         Self::parse(&text, &path.display().to_string())
     }
 
@@ -382,49 +429,49 @@ mod tests {
 [[token]]
 user = "alice"
 role = "researcher"
-token = "alice-0123456789abcdef"
+token = "alice-80b5157f5882b91e5347"
 
 [[token]]
 user = "root"
 role = "admin"
-token = "root-0123456789abcdef"
+token = "root-5d3f213c02f6d100ba46"
 
 [[token]]
 user = "node"
 role = "worker"
-token = "node-0123456789abcdef"
+token = "node-1176efcf4d283f605d8e"
 "#;
 
     #[test]
     fn a_tokens_file_maps_tokens_to_users_and_roles() {
         let t = Tokens::parse(FILE, "tokens.toml").unwrap();
-        let alice = t.client(Some("alice-0123456789abcdef")).unwrap();
+        let alice = t.client(Some("alice-80b5157f5882b91e5347")).unwrap();
         assert_eq!(
             (alice.user.as_str(), alice.role),
             ("alice", Role::Researcher)
         );
         assert!(alice.may_see("alice") && !alice.may_see("bob"));
-        let root = t.client(Some("root-0123456789abcdef")).unwrap();
+        let root = t.client(Some("root-5d3f213c02f6d100ba46")).unwrap();
         assert!(root.role == Role::Admin && root.may_see("bob"));
         assert_eq!(
-            t.client(Some("node-0123456789abcdef")),
+            t.client(Some("node-1176efcf4d283f605d8e")),
             Err(AuthError::WorkerAsClient)
         );
-        assert_eq!(t.worker(Some("node-0123456789abcdef")), Ok(()));
+        assert_eq!(t.worker(Some("node-1176efcf4d283f605d8e")), Ok(()));
         assert_eq!(
-            t.worker(Some("alice-0123456789abcdef")),
+            t.worker(Some("alice-80b5157f5882b91e5347")),
             Err(AuthError::ClientAsWorker)
         );
         assert_eq!(
-            t.worker(Some("root-0123456789abcdef")),
+            t.worker(Some("root-5d3f213c02f6d100ba46")),
             Err(AuthError::ClientAsWorker)
         );
         assert_eq!(
-            t.client(Some("alice-0123456789abcdeF")),
+            t.client(Some("alice-80b5157f5882b91e534F")),
             Err(AuthError::Wrong)
         );
         assert_eq!(t.client(None), Err(AuthError::Missing));
-        assert!(!format!("{t:?}").contains("0123456789"), "{t:?}");
+        assert!(!format!("{t:?}").contains("80b5157f"), "{t:?}");
     }
 
     #[test]
@@ -434,19 +481,19 @@ token = "node-0123456789abcdef"
                 .unwrap_err()
                 .to_string()
         };
-        let e = bad("alice-0123456789abcdef", "short");
+        let e = bad("alice-80b5157f5882b91e5347", "short");
         assert!(
             e.starts_with("t.toml:6: the token of user `alice`") && e.contains("5 characters"),
             "{e}"
         );
-        let e = bad("root-0123456789abcdef", "change-me-admin-token");
+        let e = bad("root-5d3f213c02f6d100ba46", "change-me-admin-token");
         assert!(
             e.starts_with("t.toml:11:") && e.contains("example token"),
             "{e}"
         );
-        let e = bad("node-0123456789abcdef", "");
+        let e = bad("node-1176efcf4d283f605d8e", "");
         assert!(e.starts_with("t.toml:16:") && e.contains("is empty"), "{e}");
-        let e = bad("root-0123456789abcdef", "alice-0123456789abcdef");
+        let e = bad("root-5d3f213c02f6d100ba46", "alice-80b5157f5882b91e5347");
         assert!(e.starts_with("t.toml:11:") && e.contains("twice"), "{e}");
         let e = bad("\"admin\"", "\"boss\"");
         assert!(e.starts_with("t.toml:10:") && e.contains("boss"), "{e}");
@@ -465,18 +512,30 @@ token = "node-0123456789abcdef"
 
     #[test]
     fn the_single_token_variables_are_one_user() {
-        let t = Tokens::single(Some("worker-secret-0123"), Some("client-secret-0123")).unwrap();
-        let p = t.client(Some("client-secret-0123")).unwrap();
+        let t = Tokens::single(
+            Some("worker-secret-221806c9a0b9e56c88e7"),
+            Some("client-secret-f172c3b8d11cccdbe930"),
+        )
+        .unwrap();
+        let p = t
+            .client(Some("client-secret-f172c3b8d11cccdbe930"))
+            .unwrap();
         assert_eq!((p.user.as_str(), p.role), (CLIENT_USER, Role::Researcher));
         assert_eq!(
-            t.client(Some("worker-secret-0123")),
+            t.client(Some("worker-secret-221806c9a0b9e56c88e7")),
             Err(AuthError::WorkerAsClient)
         );
         assert_eq!(
-            t.worker(Some("client-secret-0123")),
+            t.worker(Some("client-secret-f172c3b8d11cccdbe930")),
             Err(AuthError::ClientAsWorker)
         );
-        assert!(Tokens::single(Some("same-secret-012345"), Some("same-secret-012345")).is_err());
+        assert!(
+            Tokens::single(
+                Some("same-secret-cd81b489a4d330c537ab"),
+                Some("same-secret-cd81b489a4d330c537ab")
+            )
+            .is_err()
+        );
         let e = Tokens::single(None, Some("change-me-client-x"))
             .err()
             .unwrap()
@@ -486,5 +545,73 @@ token = "node-0123456789abcdef"
         let open = Tokens::single(None, None).unwrap();
         assert_eq!(open.client(None).unwrap().user, CLIENT_USER);
         assert_eq!(open.worker(None), Ok(()));
+    }
+
+    #[test]
+    fn predictable_tokens_are_refused_naming_the_user_never_the_token() {
+        for weak in [
+            "abababababababababab",
+            "0123456789abcdefghij",
+            "passwordpassword",
+            "qwertyuiopasdfgh",
+        ] {
+            let e = Tokens::parse(&FILE.replace("alice-80b5157f5882b91e5347", weak), "t.toml")
+                .unwrap_err()
+                .to_string();
+            assert!(
+                e.starts_with("t.toml:6: the token of user `alice` is too easy to guess")
+                    && e.contains("at least 64"),
+                "{e}"
+            );
+            assert!(!e.contains(weak), "the token is echoed: {e}");
+            let e = Tokens::single(Some(weak), None).err().unwrap().to_string();
+            assert!(e.starts_with("FETALFARM_WORKER_TOKEN is too easy"), "{e}");
+        }
+        assert_eq!(token_bits("aaaaaaaaaaaaaaaa"), 0.0);
+        assert_eq!(token_bits(""), 0.0);
+        // Random hex as make-tokens.sh and `openssl rand -hex 16` make it always passes: 2000
+        // draws of a fixed sequence (SplitMix64), 32 and 64 characters.
+        let mut x = 0x9e37_79b9_7f4a_7c15_u64;
+        let mut next = || {
+            x = x.wrapping_add(0x9e37_79b9_7f4a_7c15);
+            let mut z = x;
+            z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+            z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+            z ^ (z >> 31)
+        };
+        let mut lowest = f64::INFINITY;
+        for _ in 0..2000 {
+            let hex32 = format!("{:016x}{:016x}", next(), next());
+            let hex64 = format!("{hex32}{:016x}{:016x}", next(), next());
+            lowest = lowest.min(token_bits(&hex32));
+            check_token("T", &hex32).unwrap();
+            check_token("T", &hex64).unwrap();
+        }
+        assert!(lowest > MIN_TOKEN_BITS + 4.0, "{lowest}");
+    }
+
+    #[cfg(unix)]
+    #[test]
+    fn a_tokens_file_others_may_read_is_refused_naming_it_and_the_fix() {
+        use std::os::unix::fs::PermissionsExt;
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("tokens.toml");
+        std::fs::write(&path, FILE).unwrap();
+        for mode in [0o644, 0o640, 0o604, 0o660] {
+            std::fs::set_permissions(&path, std::fs::Permissions::from_mode(mode)).unwrap();
+            let e = Tokens::from_file(&path).unwrap_err().to_string();
+            let shown = path.display().to_string();
+            assert!(
+                e.contains(&shown)
+                    && e.contains(&format!("mode {mode:03o}"))
+                    && e.contains(&format!("chmod 600 {shown}")),
+                "{e}"
+            );
+        }
+        for mode in [0o600, 0o400] {
+            std::fs::set_permissions(&path, std::fs::Permissions::from_mode(mode)).unwrap();
+            let t = Tokens::from_file(&path).unwrap();
+            assert_eq!(t.users().len(), 3);
+        }
     }
 }
