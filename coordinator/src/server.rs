@@ -214,6 +214,7 @@ pub async fn start(
                 farm.clone(),
                 web::WebConfig {
                     tokens: Arc::new(web_tokens),
+                    tls: http_tls.is_some(),
                 },
             );
             let a = serve_http(l, router)?;

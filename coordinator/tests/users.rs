@@ -284,6 +284,7 @@ async fn researchers_reach_only_their_own_jobs_and_admins_every_job() {
         r.farm.clone(),
         WebConfig {
             tokens: Arc::new(Tokens::parse(&tokens_file(), "tokens.toml").unwrap()),
+            tls: false,
         },
     );
     let (s, v) = call(&web, "GET", "/api/jobs", ALICE).await;
@@ -470,8 +471,20 @@ async fn off_loopback_plain_text_is_refused_unless_insecure() {
     assert!(list(&mut alice).await.is_empty());
 }
 
-/// `GET path` over TLS trusting `ca`, HTTP/1.1; the status line and body.
+/// `GET path` over TLS trusting `ca`, HTTP/1.1; the status line, headers and body.
 async fn https_get(addr: std::net::SocketAddr, ca: &[u8], path: &str) -> std::io::Result<String> {
+    https(addr, ca, "GET", path, &[], "").await
+}
+
+/// A request over TLS trusting `ca`, HTTP/1.1; the whole answer.
+async fn https(
+    addr: std::net::SocketAddr,
+    ca: &[u8],
+    method: &str,
+    path: &str,
+    headers: &[(&str, &str)],
+    body: &str,
+) -> std::io::Result<String> {
     use rustls::pki_types::pem::PemObject;
     use tokio::io::{AsyncReadExt, AsyncWriteExt};
     let mut roots = rustls::RootCertStore::empty();
@@ -489,10 +502,16 @@ async fn https_get(addr: std::net::SocketAddr, ca: &[u8], path: &str) -> std::io
     let mut s = tokio_rustls::TlsConnector::from(Arc::new(config))
         .connect("localhost".try_into().unwrap(), tcp)
         .await?;
-    s.write_all(
-        format!("GET {path} HTTP/1.1\r\nHost: localhost\r\nConnection: close\r\n\r\n").as_bytes(),
-    )
-    .await?;
+    let mut req = format!(
+        "{method} {path} HTTP/1.1\r\nHost: localhost\r\nConnection: close\r\nContent-Length: {}\r\n",
+        body.len()
+    );
+    for (k, v) in headers {
+        req.push_str(&format!("{k}: {v}\r\n"));
+    }
+    req.push_str("\r\n");
+    req.push_str(body);
+    s.write_all(req.as_bytes()).await?;
     let mut out = String::new();
     s.read_to_string(&mut out).await?;
     Ok(out)
@@ -550,4 +569,116 @@ async fn metrics_and_the_web_page_take_the_coordinators_certificate() {
     .await
     .unwrap();
     assert!(submit(&mut alice).await.is_ok());
+}
+
+/// The value of header `name` in a raw HTTP/1.1 answer (case-insensitive name).
+fn header_of<'a>(answer: &'a str, name: &str) -> Option<&'a str> {
+    let head = answer.split("\r\n\r\n").next()?;
+    head.lines().skip(1).find_map(|l| {
+        let (k, v) = l.split_once(':')?;
+        k.trim().eq_ignore_ascii_case(name).then_some(v.trim())
+    })
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn over_tls_the_cookie_is_secure_answers_carry_hsts_and_logout_takes_the_header() {
+    let certs = support::certs::localhost();
+    let dir = tempfile::tempdir().unwrap();
+    let mut c = cfg(dir.path(), 10);
+    c.tls = Some((certs.cert.into_bytes(), certs.key.into_bytes()));
+    c.http = Some("127.0.0.1:0".parse().unwrap());
+    let (r, _stop) = serve(c).await;
+    let (addr, ca) = (r.http_addr.unwrap(), certs.ca.into_bytes());
+    // Every answer, a refusal included, tells the browser to keep to HTTPS.
+    for path in ["/healthz", "/api/jobs", "/"] {
+        let a = https_get(addr, &ca, path).await.unwrap();
+        assert_eq!(
+            header_of(&a, "strict-transport-security"),
+            Some(fetalfarm_coordinator::web::HSTS),
+            "{path}: {a}"
+        );
+    }
+    let login = format!(r#"{{"token":"{ALICE}"}}"#);
+    let a = https(
+        addr,
+        &ca,
+        "POST",
+        "/api/login",
+        &[("content-type", "application/json")],
+        &login,
+    )
+    .await
+    .unwrap();
+    assert!(a.starts_with("HTTP/1.1 200"), "{a}");
+    let set = header_of(&a, "set-cookie").unwrap();
+    let attrs: Vec<&str> = set.split(';').map(str::trim).collect();
+    assert!(
+        attrs.contains(&"Secure") && attrs.contains(&"HttpOnly"),
+        "{set}"
+    );
+    let cookie = attrs[0].to_string();
+    let whoami = |cookie: String| {
+        let ca = ca.clone();
+        async move {
+            https(addr, &ca, "GET", "/api/whoami", &[("cookie", &cookie)], "")
+                .await
+                .unwrap()
+        }
+    };
+    assert!(whoami(cookie.clone()).await.starts_with("HTTP/1.1 200"));
+    // Logout with the cookie alone is refused as any other change is, and the session
+    // stays; with the page's header it ends the session, and the cleared cookie is Secure
+    // too.
+    let a = https(addr, &ca, "POST", "/api/logout", &[("cookie", &cookie)], "")
+        .await
+        .unwrap();
+    assert!(a.starts_with("HTTP/1.1 403"), "{a}");
+    assert!(a.contains("x-requested-with"), "{a}");
+    assert!(whoami(cookie.clone()).await.starts_with("HTTP/1.1 200"));
+    let a = https(
+        addr,
+        &ca,
+        "POST",
+        "/api/logout",
+        &[("cookie", &cookie), ("x-requested-with", "fetalfarm")],
+        "",
+    )
+    .await
+    .unwrap();
+    assert!(a.starts_with("HTTP/1.1 204"), "{a}");
+    let cleared = header_of(&a, "set-cookie").unwrap();
+    assert!(
+        cleared.contains("Max-Age=0") && cleared.contains("Secure"),
+        "{cleared}"
+    );
+    assert!(whoami(cookie).await.starts_with("HTTP/1.1 401"));
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn in_plain_text_the_cookie_is_not_secure_and_there_is_no_hsts() {
+    let dir = tempfile::tempdir().unwrap();
+    let (r, _stop) = serve(cfg(dir.path(), 10)).await;
+    let web = router(
+        r.farm.clone(),
+        WebConfig {
+            tokens: Arc::new(Tokens::parse(&tokens_file(), "tokens.toml").unwrap()),
+            tls: false,
+        },
+    );
+    let a = support::call(
+        &web,
+        "POST",
+        "/api/login",
+        &[("content-type", "application/json")],
+        &format!(r#"{{"token":"{ALICE}"}}"#),
+    )
+    .await;
+    assert_eq!(a.status, StatusCode::OK);
+    let set = a.headers[axum::http::header::SET_COOKIE].to_str().unwrap();
+    assert!(!set.contains("Secure"), "{set}");
+    assert!(
+        a.headers
+            .get(axum::http::header::STRICT_TRANSPORT_SECURITY)
+            .is_none()
+    );
 }

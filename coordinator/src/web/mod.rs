@@ -30,6 +30,9 @@ use crate::farm::metrics;
 pub struct WebConfig {
     /// The client tokens the page and its API take (open ones: loopback only).
     pub tokens: Arc<crate::farm::auth::Tokens>,
+    /// The page is served over TLS: the session cookie is `Secure`, and every answer
+    /// carries `Strict-Transport-Security` so that a browser never falls back to plain text.
+    pub tls: bool,
 }
 
 impl WebConfig {
@@ -37,6 +40,7 @@ impl WebConfig {
     pub fn single(client_token: Option<&str>) -> anyhow::Result<Self> {
         Ok(Self {
             tokens: Arc::new(crate::farm::auth::Tokens::single(None, client_token)?),
+            tls: false,
         })
     }
 }
@@ -78,11 +82,11 @@ pub fn router(farm: Arc<Farm>, cfg: WebConfig) -> Router {
     let app = App {
         live: live::Live::follow(&farm),
         metrics: Arc::new(metrics::registry(farm.clone())),
-        sessions: Arc::new(session::Sessions::new(cfg.tokens)),
+        sessions: Arc::new(session::Sessions::new(cfg.tokens, cfg.tls)),
         files: Arc::new(api::FileCache::default()),
         farm,
     };
-    Router::new()
+    let r = Router::new()
         .route("/", get(|| async { html(INDEX_HTML) }))
         .route("/jobs/{id}", get(|| async { html(JOB_HTML) }))
         .route("/workers", get(|| async { html(WORKERS_HTML) }))
@@ -109,8 +113,24 @@ pub fn router(farm: Arc<Farm>, cfg: WebConfig) -> Router {
         .route("/metrics", get(metrics_handler))
         .route("/healthz", get(healthz))
         .fallback(|| async { api::ApiError::new(StatusCode::NOT_FOUND, "no such page") })
-        .layer(axum::middleware::map_response(security_headers))
-        .with_state(app)
+        .layer(axum::middleware::map_response(security_headers));
+    let r = if cfg.tls {
+        r.layer(axum::middleware::map_response(hsts))
+    } else {
+        r
+    };
+    r.with_state(app)
+}
+
+/// How long a browser keeps to HTTPS for this host after an answer over TLS: a year.
+pub const HSTS: &str = "max-age=31536000";
+
+async fn hsts(mut r: Response) -> Response {
+    r.headers_mut().insert(
+        header::STRICT_TRANSPORT_SECURITY,
+        HeaderValue::from_static(HSTS),
+    );
+    r
 }
 
 /// Only `/metrics` and `/healthz` (the `--metrics` listener).

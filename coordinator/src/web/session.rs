@@ -1,9 +1,11 @@
 //! Who is asking: a bearer header, or a session cookie set by logging in with the token.
 //!
 //! Sessions are random 128-bit ids kept in memory (a restarted coordinator asks for the
-//! token again); the cookie is `HttpOnly` and `SameSite=Strict`, and requests that change
-//! something with a cookie must also carry `X-Requested-With: fetalfarm`, which a page on
-//! another site cannot add without the browser asking first.
+//! token again); the cookie is `HttpOnly` and `SameSite=Strict`, and also `Secure` when the
+//! page is served over TLS (a browser then never sends it in plain text). Requests that
+//! change something with a cookie — logging out included — must also carry
+//! `X-Requested-With: fetalfarm`, which a page on another site cannot add without the
+//! browser asking first.
 
 use std::collections::HashMap;
 use std::sync::Mutex;
@@ -31,6 +33,8 @@ const MAX_SESSIONS: usize = 10_000;
 pub struct Sessions {
     tokens: Arc<Tokens>,
     live: Mutex<HashMap<String, (Principal, Instant)>>,
+    /// The page is served over TLS: cookies are `Secure`.
+    secure: bool,
 }
 
 /// How a request was authenticated.
@@ -55,11 +59,19 @@ fn cookie_value<'a>(headers: &'a HeaderMap, name: &str) -> Option<&'a str> {
 }
 
 impl Sessions {
-    pub fn new(tokens: Arc<Tokens>) -> Self {
+    /// `secure`: the page is served over TLS, and its cookies say so.
+    pub fn new(tokens: Arc<Tokens>, secure: bool) -> Self {
         Self {
             tokens,
             live: Mutex::new(HashMap::new()),
+            secure,
         }
+    }
+
+    /// The `Set-Cookie` value of session `id` (empty with `max_age` 0: forget it).
+    fn cookie(&self, id: &str, max_age: u64) -> String {
+        let secure = if self.secure { "; Secure" } else { "" };
+        format!("{COOKIE}={id}; Path=/; HttpOnly; SameSite=Strict{secure}; Max-Age={max_age}")
     }
 
     pub fn open(&self) -> bool {
@@ -120,16 +132,8 @@ impl Sessions {
     /// enough without the `X-Requested-With: fetalfarm` header.
     pub fn who_for_change(&self, headers: &HeaderMap) -> Result<Principal, ApiError> {
         let (p, via) = self.who(headers)?;
-        if via == Via::Cookie
-            && headers
-                .get("x-requested-with")
-                .and_then(|v| v.to_str().ok())
-                != Some("fetalfarm")
-        {
-            return Err(ApiError::new(
-                StatusCode::FORBIDDEN,
-                "x-requested-with: `fetalfarm` is required with a session cookie",
-            ));
+        if via == Via::Cookie {
+            page_header(headers)?;
         }
         Ok(p)
     }
@@ -150,6 +154,24 @@ impl Sessions {
         }
         g.insert(id.clone(), (p, Instant::now()));
         id
+    }
+}
+
+/// The cross-site check of a request that changes something with a session cookie: the
+/// page's `X-Requested-With: fetalfarm` header, which another site's page cannot send
+/// without the browser asking first.
+fn page_header(headers: &HeaderMap) -> Result<(), ApiError> {
+    if headers
+        .get("x-requested-with")
+        .and_then(|v| v.to_str().ok())
+        == Some("fetalfarm")
+    {
+        Ok(())
+    } else {
+        Err(ApiError::new(
+            StatusCode::FORBIDDEN,
+            "x-requested-with: `fetalfarm` is required with a session cookie",
+        ))
     }
 }
 
@@ -179,10 +201,7 @@ pub async fn login(State(app): State<App>, body: Option<Json<Login>>) -> Respons
         Err(e) => return ApiError::new(StatusCode::FORBIDDEN, e.to_string()).into_response(),
     };
     let id = s.create(p.clone());
-    let cookie = format!(
-        "{COOKIE}={id}; Path=/; HttpOnly; SameSite=Strict; Max-Age={}",
-        SESSION_TTL.as_secs()
-    );
+    let cookie = s.cookie(&id, SESSION_TTL.as_secs());
     let mut r = Json(p).into_response();
     if let Ok(v) = HeaderValue::from_str(&cookie) {
         r.headers_mut().insert(header::SET_COOKIE, v);
@@ -190,18 +209,19 @@ pub async fn login(State(app): State<App>, body: Option<Json<Login>>) -> Respons
     r
 }
 
-/// `POST /api/logout`: forgets the session.
+/// `POST /api/logout`: forgets the session. With a session cookie it takes the page's
+/// header as every other change does: another site must not log a user out.
 pub async fn logout(State(app): State<App>, headers: HeaderMap) -> Response {
     if let Some(id) = cookie_value(&headers, COOKIE) {
+        if let Err(e) = page_header(&headers) {
+            return e.into_response();
+        }
         app.sessions.lock().remove(id);
     }
     let mut r = StatusCode::NO_CONTENT.into_response();
-    r.headers_mut().insert(
-        header::SET_COOKIE,
-        HeaderValue::from_static(
-            "fetalfarm_session=; Path=/; HttpOnly; SameSite=Strict; Max-Age=0",
-        ),
-    );
+    if let Ok(v) = HeaderValue::from_str(&app.sessions.cookie("", 0)) {
+        r.headers_mut().insert(header::SET_COOKIE, v);
+    }
     r
 }
 
