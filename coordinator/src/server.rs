@@ -12,7 +12,7 @@ use tokio::net::TcpListener;
 use tonic::transport::{Identity, Server, ServerTlsConfig};
 
 use crate::farm::auth::{BearerAuth, Side, Tokens};
-use crate::farm::service::{Clients, Workers};
+use crate::farm::service::{Clients, WatchCaps, Workers};
 use crate::farm::store::Store;
 use crate::farm::{Farm, FarmConfig};
 use crate::web;
@@ -41,6 +41,8 @@ pub struct ServeConfig {
     pub http: Option<SocketAddr>,
     /// The token the web page asks for (`fetalfarm serve`: the client token).
     pub http_token: Option<String>,
+    /// Caps on open Watch streams, per user and per connection.
+    pub watch: WatchCaps,
     pub farm: FarmConfig,
 }
 
@@ -59,6 +61,7 @@ impl std::fmt::Debug for ServeConfig {
             .field("metrics", &self.metrics)
             .field("http", &self.http)
             .field("http_token", &hidden(&self.http_token))
+            .field("watch", &self.watch)
             .field("farm", &self.farm)
             .finish()
     }
@@ -233,7 +236,7 @@ pub async fn start(
     let workers = WorkerServiceServer::new(Workers { farm: farm.clone() })
         .max_decoding_message_size(MAX_MESSAGE)
         .max_encoding_message_size(MAX_MESSAGE);
-    let clients = ClientServiceServer::new(Clients { farm: farm.clone() })
+    let clients = ClientServiceServer::new(Clients::new(farm.clone(), cfg.watch))
         .max_decoding_message_size(MAX_MESSAGE)
         .max_encoding_message_size(MAX_MESSAGE);
     let mut builder = Server::builder()

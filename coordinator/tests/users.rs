@@ -682,3 +682,95 @@ async fn in_plain_text_the_cookie_is_not_secure_and_there_is_no_hsts() {
             .is_none()
     );
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn watch_streams_are_capped_per_connection_and_per_user_and_a_closed_one_frees_its_slot() {
+    use fetalfarm_coordinator::farm::service::WatchCaps;
+    let dir = tempfile::tempdir().unwrap();
+    let mut c = cfg(dir.path(), 10);
+    c.watch = WatchCaps {
+        per_user: 3,
+        per_connection: 2,
+    };
+    let (r, _stop) = serve(c).await;
+    let mut first = as_user(&r, ALICE).await;
+    let job = submit(&mut first).await.unwrap();
+    let b = submit(&mut as_user(&r, BOB).await).await.unwrap();
+    let watch = |mut c: client::Client, id: String| async move {
+        c.watch(pb::WatchRequest { job_id: id })
+            .await
+            .map(|s| s.into_inner())
+    };
+    // A watch refused (a job alice may not see) gives its slot back at once.
+    for _ in 0..4 {
+        let e = watch(first.clone(), b.clone()).await.unwrap_err();
+        assert_eq!(e.code(), Code::NotFound, "{e:?}");
+    }
+    // Two streams on one connection; the third on it is refused naming the cap.
+    let mut on_first = Vec::new();
+    for _ in 0..2 {
+        let mut s = watch(first.clone(), job.clone()).await.unwrap();
+        s.message().await.unwrap().unwrap();
+        on_first.push(s);
+    }
+    let e = watch(first.clone(), job.clone()).await.unwrap_err();
+    assert_eq!(e.code(), Code::ResourceExhausted, "{e:?}");
+    assert!(
+        e.message().contains("max_watch_streams_per_connection")
+            && e.message().contains("at most 2"),
+        "{}",
+        e.message()
+    );
+    // Another connection of alice's takes her third; a fourth is refused per user.
+    let second = as_user(&r, ALICE).await;
+    let third_stream = watch(second.clone(), job.clone()).await.unwrap();
+    let e = watch(second.clone(), job.clone()).await.unwrap_err();
+    assert_eq!(e.code(), Code::ResourceExhausted, "{e:?}");
+    assert!(
+        e.message().contains("max_watch_streams_per_user")
+            && e.message().contains("user `alice`")
+            && e.message().contains("at most 3"),
+        "{}",
+        e.message()
+    );
+    // Bob is not held back by alice's streams.
+    let bob = as_user(&r, BOB).await;
+    let mut bs = watch(bob, b.clone()).await.unwrap();
+    bs.message().await.unwrap().unwrap();
+    // Closing a stream frees its slot, per user and per connection: once the coordinator
+    // has seen it go, the first connection opens another.
+    drop(on_first.pop());
+    let deadline = std::time::Instant::now() + Duration::from_secs(10);
+    let again = loop {
+        match watch(first.clone(), job.clone()).await {
+            Ok(s) => break s,
+            Err(e) => {
+                assert_eq!(e.code(), Code::ResourceExhausted, "{e:?}");
+                assert!(
+                    std::time::Instant::now() < deadline,
+                    "the slot stayed taken"
+                );
+                tokio::time::sleep(Duration::from_millis(50)).await;
+            }
+        }
+    };
+    drop((again, third_stream, on_first));
+    // All closed: the counts go back to nothing.
+    let deadline = std::time::Instant::now() + Duration::from_secs(10);
+    loop {
+        let mut opened = Vec::new();
+        let mut refused = false;
+        for _ in 0..3 {
+            match watch(as_user(&r, ALICE).await, job.clone()).await {
+                Ok(s) => opened.push(s),
+                Err(_) => refused = true,
+            }
+        }
+        if !refused {
+            break;
+        }
+        drop(opened);
+        assert!(std::time::Instant::now() < deadline, "slots stayed taken");
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+}

@@ -230,6 +230,7 @@ fn a_full_disk_stalls_a_job_which_goes_on_once_space_returns() {
                 metrics: Some(metrics_addr),
                 http: None,
                 http_token: None,
+                watch: Default::default(),
                 farm,
             },
             async move {

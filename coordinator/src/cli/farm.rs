@@ -8,6 +8,9 @@ use fetalfarm_coordinator::client;
 use fetalfarm_coordinator::farm::FarmConfig;
 use fetalfarm_coordinator::farm::auth::{Tokens, token_from_env};
 use fetalfarm_coordinator::farm::driver::DEFAULT_MAX_RUNNING_JOBS;
+use fetalfarm_coordinator::farm::service::{
+    DEFAULT_MAX_WATCH_STREAMS_PER_CONNECTION, DEFAULT_MAX_WATCH_STREAMS_PER_USER, WatchCaps,
+};
 use fetalfarm_coordinator::server::{ServeConfig, start};
 use fetalfarm_proto::v1 as pb;
 use fetalfarm_shared::limits;
@@ -49,6 +52,13 @@ pub struct ServeArgs {
     /// Jobs one user may have queued or running at once (0: no quota).
     #[arg(long, default_value_t = DEFAULT_MAX_RUNNING_JOBS)]
     max_running_jobs: usize,
+    /// Watch streams (`fetalfarm watch`, `submit --wait`) one user may have open at once,
+    /// over all their connections (0: no cap).
+    #[arg(long, default_value_t = DEFAULT_MAX_WATCH_STREAMS_PER_USER)]
+    max_watch_streams_per_user: usize,
+    /// Watch streams one client connection may have open at once (0: no cap).
+    #[arg(long, default_value_t = DEFAULT_MAX_WATCH_STREAMS_PER_CONNECTION)]
+    max_watch_streams_per_connection: usize,
     /// Delete finished jobs (done, failed, cancelled) this many days after they finished
     /// (default: keep them until deleted).
     #[arg(long, value_name = "DAYS")]
@@ -116,6 +126,10 @@ pub fn serve(a: ServeArgs) -> anyhow::Result<()> {
         insecure: a.insecure,
         metrics: a.metrics,
         http: a.http,
+        watch: WatchCaps {
+            per_user: a.max_watch_streams_per_user,
+            per_connection: a.max_watch_streams_per_connection,
+        },
         farm,
     };
     let scheme = if cfg.tls.is_some() { "https" } else { "http" };

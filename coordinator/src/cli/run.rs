@@ -260,6 +260,7 @@ impl LocalFarm {
                 metrics: None,
                 http: a.http,
                 http_token,
+                watch: Default::default(),
                 farm: farm_cfg,
             },
             stopped(&stop),

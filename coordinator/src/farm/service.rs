@@ -1,7 +1,10 @@
 //! The gRPC services: translate requests into calls on the [`Farm`] and its scheduler.
 
+use std::collections::HashMap;
+use std::net::SocketAddr;
 use std::pin::Pin;
-use std::sync::Arc;
+use std::sync::{Arc, Mutex};
+use std::task::{Context, Poll};
 use std::time::Duration;
 
 use fetalfarm_proto::v1 as pb;
@@ -26,6 +29,146 @@ pub struct Workers {
 
 pub struct Clients {
     pub farm: Arc<Farm>,
+    /// The Watch streams open, and their caps.
+    pub watches: Arc<WatchSlots>,
+}
+
+impl Clients {
+    pub fn new(farm: Arc<Farm>, caps: WatchCaps) -> Self {
+        Self {
+            farm,
+            watches: Arc::new(WatchSlots::new(caps)),
+        }
+    }
+}
+
+/// Default cap on the Watch streams one user has open at once.
+pub const DEFAULT_MAX_WATCH_STREAMS_PER_USER: usize = 32;
+/// Default cap on the Watch streams open at once on one connection.
+pub const DEFAULT_MAX_WATCH_STREAMS_PER_CONNECTION: usize = 16;
+
+/// Caps on open Watch streams (0: no cap). Each stream holds a task, a channel and a
+/// subscription to every job's events until it ends: without a cap, a client opening
+/// thousands of them would take the coordinator's memory and threads.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct WatchCaps {
+    /// Per user, over all their connections.
+    pub per_user: usize,
+    /// Per client connection (one HTTP/2 connection, known by its peer address).
+    pub per_connection: usize,
+}
+
+impl Default for WatchCaps {
+    fn default() -> Self {
+        Self {
+            per_user: DEFAULT_MAX_WATCH_STREAMS_PER_USER,
+            per_connection: DEFAULT_MAX_WATCH_STREAMS_PER_CONNECTION,
+        }
+    }
+}
+
+/// The Watch streams open, by user and by connection.
+#[derive(Debug, Default)]
+pub struct WatchSlots {
+    caps: WatchCaps,
+    open: Mutex<OpenWatches>,
+}
+
+#[derive(Debug, Default)]
+struct OpenWatches {
+    by_user: HashMap<String, usize>,
+    by_connection: HashMap<SocketAddr, usize>,
+}
+
+impl WatchSlots {
+    pub fn new(caps: WatchCaps) -> Self {
+        Self {
+            caps,
+            open: Mutex::default(),
+        }
+    }
+
+    fn lock(&self) -> std::sync::MutexGuard<'_, OpenWatches> {
+        // The counts stay consistent under a panic (each change is one statement).
+        self.open
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner)
+    }
+
+    /// A slot for one more stream of `user` on `connection` (`None`: a connection of
+    /// unknown address, capped per user only), or `ResourceExhausted` naming the cap. The
+    /// slot is given back when the guard drops, with the stream.
+    pub fn take(
+        self: &Arc<Self>,
+        user: &str,
+        connection: Option<SocketAddr>,
+    ) -> Result<WatchSlot, Status> {
+        let mut g = self.lock();
+        let mine = g.by_user.get(user).copied().unwrap_or(0);
+        if self.caps.per_user > 0 && mine >= self.caps.per_user {
+            return Err(Status::resource_exhausted(format!(
+                "cap `max_watch_streams_per_user`: user `{user}` has {mine} Watch streams open, at most {} are allowed; close one",
+                self.caps.per_user
+            )));
+        }
+        if let Some(c) = connection {
+            let here = g.by_connection.get(&c).copied().unwrap_or(0);
+            if self.caps.per_connection > 0 && here >= self.caps.per_connection {
+                return Err(Status::resource_exhausted(format!(
+                    "cap `max_watch_streams_per_connection`: this connection has {here} Watch streams open, at most {} are allowed; close one",
+                    self.caps.per_connection
+                )));
+            }
+            *g.by_connection.entry(c).or_default() += 1;
+        }
+        *g.by_user.entry(user.to_string()).or_default() += 1;
+        Ok(WatchSlot {
+            slots: self.clone(),
+            user: user.to_string(),
+            connection,
+        })
+    }
+}
+
+/// One open Watch stream's place under the caps; dropping it gives the place back.
+#[derive(Debug)]
+pub struct WatchSlot {
+    slots: Arc<WatchSlots>,
+    user: String,
+    connection: Option<SocketAddr>,
+}
+
+impl Drop for WatchSlot {
+    fn drop(&mut self) {
+        let mut g = self.slots.lock();
+        fn give_back<K: std::hash::Hash + Eq>(m: &mut HashMap<K, usize>, k: &K) {
+            if let Some(n) = m.get_mut(k) {
+                *n = n.saturating_sub(1);
+                if *n == 0 {
+                    m.remove(k);
+                }
+            }
+        }
+        give_back(&mut g.by_user, &self.user);
+        if let Some(c) = self.connection {
+            give_back(&mut g.by_connection, &c);
+        }
+    }
+}
+
+/// A stream holding its [`WatchSlot`]: however the stream ends (the job ends, the client
+/// goes away), the slot goes with it.
+struct Slotted<S> {
+    inner: S,
+    _slot: WatchSlot,
+}
+
+impl<S: Stream + Unpin> Stream for Slotted<S> {
+    type Item = S::Item;
+
+    fn poll_next(mut self: Pin<&mut Self>, cx: &mut Context<'_>) -> Poll<Option<S::Item>> {
+        Pin::new(&mut self.inner).poll_next(cx)
+    }
 }
 
 fn internal<E: std::fmt::Display>(e: E) -> Status {
@@ -387,6 +530,7 @@ impl ClientService for Clients {
         req: Request<pb::WatchRequest>,
     ) -> Result<Response<Self::WatchStream>, Status> {
         let who = principal(&req)?;
+        let slot = self.watches.take(&who.user, req.remote_addr())?;
         let id = req.into_inner().job_id;
         let farm = self.farm.clone();
         let mut rx = farm.events.subscribe();
@@ -406,7 +550,12 @@ impl ClientService for Clients {
                 return;
             }
             loop {
-                let ev = match tokio::time::timeout(Duration::from_secs(2), rx.recv()).await {
+                let next = tokio::select! {
+                    // The client went away: end now, not at the next send.
+                    _ = tx.closed() => return,
+                    n = tokio::time::timeout(Duration::from_secs(2), rx.recv()) => n,
+                };
+                let ev = match next {
                     Ok(Ok(ev)) if ev.job_id == id => Some(ev),
                     Ok(Ok(_)) => continue,
                     Ok(Err(tokio::sync::broadcast::error::RecvError::Lagged(_))) => None,
@@ -442,7 +591,10 @@ impl ClientService for Clients {
                 }
             }
         });
-        Ok(Response::new(Box::pin(stream)))
+        Ok(Response::new(Box::pin(Slotted {
+            inner: stream,
+            _slot: slot,
+        })))
     }
 
     async fn status(&self, req: Request<pb::JobRef>) -> Result<Response<pb::JobStatus>, Status> {
@@ -521,7 +673,7 @@ impl ClientService for Clients {
 }
 
 /// A stream fed by a spawned producer through a small channel.
-fn async_stream<F, Fut>(f: F) -> impl Stream<Item = Result<pb::JobEvent, Status>>
+fn async_stream<F, Fut>(f: F) -> impl Stream<Item = Result<pb::JobEvent, Status>> + Unpin
 where
     F: FnOnce(tokio::sync::mpsc::Sender<Result<pb::JobEvent, Status>>) -> Fut,
     Fut: std::future::Future<Output = ()> + Send + 'static,

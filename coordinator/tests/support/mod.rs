@@ -30,6 +30,7 @@ pub fn serve_config(dir: &Path) -> ServeConfig {
         metrics: None,
         http: None,
         http_token: None,
+        watch: Default::default(),
         farm: FarmConfig::default(),
     }
 }
