@@ -571,6 +571,58 @@ async fn metrics_and_the_web_page_take_the_coordinators_certificate() {
     assert!(submit(&mut alice).await.is_ok());
 }
 
+/// `fetalfarm jobs` as `token` against `r`: its lines.
+async fn jobs_command(r: &Running, token: &str) -> Vec<String> {
+    let url = format!("http://{}", r.addr);
+    let token = token.to_string();
+    let out = tokio::task::spawn_blocking(move || {
+        std::process::Command::new(env!("CARGO_BIN_EXE_fetalfarm"))
+            .args(["jobs", "--coordinator", &url])
+            .env("FETALFARM_CLIENT_TOKEN", token)
+            .env_remove("FETALFARM_CLIENT_TOKEN_FILE")
+            .output()
+            .unwrap()
+    })
+    .await
+    .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    String::from_utf8(out.stdout)
+        .unwrap()
+        .lines()
+        .map(str::to_string)
+        .collect()
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_jobs_command_shows_each_jobs_owner() {
+    let dir = tempfile::tempdir().unwrap();
+    let (r, _stop) = serve(cfg(dir.path(), 10)).await;
+    let a = submit(&mut as_user(&r, ALICE).await).await.unwrap();
+    let b = submit(&mut as_user(&r, BOB).await).await.unwrap();
+    // The admin sees both, each with its owner right after the id, in one column.
+    let mut lines = jobs_command(&r, ROOT).await;
+    lines.sort();
+    let mut want = [(a.clone(), "alice"), (b.clone(), "bob  ")];
+    want.sort();
+    assert_eq!(lines.len(), 2, "{lines:?}");
+    // The id, the owner in its column, then the status line's state.
+    let owned_by = |line: &str, id: &str, owner: &str| {
+        line.strip_prefix(&format!("{id}  {owner}  "))
+            .is_some_and(|rest| rest.starts_with(|c: char| c.is_ascii_lowercase()))
+    };
+    for (line, (id, owner)) in lines.iter().zip(&want) {
+        assert!(owned_by(line, id, owner), "{line:?}");
+    }
+    // A researcher sees their own only.
+    let mine = jobs_command(&r, BOB).await;
+    assert_eq!(mine.len(), 1, "{mine:?}");
+    assert!(owned_by(&mine[0], &b, "bob"), "{mine:?}");
+}
+
 /// The value of header `name` in a raw HTTP/1.1 answer (case-insensitive name).
 fn header_of<'a>(answer: &'a str, name: &str) -> Option<&'a str> {
     let head = answer.split("\r\n\r\n").next()?;

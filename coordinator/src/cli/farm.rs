@@ -298,9 +298,23 @@ pub fn jobs(a: JobsArgs) -> anyhow::Result<()> {
             .await
             .map_err(|s| anyhow::anyhow!("{}", s.message()))?
             .into_inner();
-        for j in l.jobs {
-            println!("{}", client::status_line(&j));
+        for line in job_lines(&l.jobs) {
+            println!("{line}");
         }
         Ok(())
     })
+}
+
+/// The `jobs` listing: each job's status line with its owner after the id, in a column as
+/// wide as the longest owner (an admin sees every user's jobs, and must tell them apart).
+fn job_lines(jobs: &[pb::JobStatus]) -> Vec<String> {
+    let width = jobs.iter().map(|j| j.owner.len()).max().unwrap_or(0);
+    jobs.iter()
+        .map(|j| {
+            let line = client::status_line(j);
+            // The status line starts with the id; the owner goes right after it.
+            let rest = line.strip_prefix(j.job_id.as_str()).unwrap_or(&line);
+            format!("{}  {:<width$}{rest}", j.job_id, j.owner)
+        })
+        .collect()
 }

@@ -35,7 +35,7 @@ pub enum Command {
     /// Deletes a job that is not queued or running (cancel it first), with everything the
     /// coordinator stored for it.
     Delete(farm::JobIdArgs),
-    /// Lists the coordinator's jobs.
+    /// Lists the jobs the caller may see (an admin: every job), each with its owner.
     Jobs(farm::JobsArgs),
     /// Checks a coordinator's or worker's gRPC health (exit status 0 when serving).
     Health(health::Args),
