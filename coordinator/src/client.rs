@@ -8,6 +8,7 @@ use anyhow::Context;
 use fetalfarm_proto::v1 as pb;
 use fetalfarm_proto::v1::client_service_client::ClientServiceClient;
 use fetalfarm_shared::job::JobSpec;
+use fetalfarm_shared::limits;
 use fetalfarm_shared::methods::study::method_stats;
 use fetalfarm_shared::report::study::{Study, write_study};
 use fetalfarm_worker::Token;
@@ -48,15 +49,23 @@ pub async fn connect(
 
 /// The request for `spec`: the spec as TOML plus the contents of the files it names (the
 /// recordings' inside the spec, as each `[[recording]]`'s `content`).
+///
+/// Each file is read here, on the submitter's machine, capped at the coordinator's limit for
+/// its field; an empty or unreadable one is refused, naming the field and the file (an empty
+/// file would ship no content, and the coordinator refuses a path without one).
 pub fn submit_request(spec: &JobSpec) -> anyhow::Result<pb::SubmitRequest> {
     let read = |p: &Path, field: &str| {
-        std::fs::read_to_string(p)
-            .with_context(|| format!("job field `{field}`: cannot read {}", p.display()))
+        let cap = match field {
+            "truth" => limits::MAX_TRUTH_BYTES,
+            _ => limits::MAX_TARGETS_BYTES,
+        };
+        fetalfarm_shared::files::read_text(p, cap)
+            .map_err(|e| anyhow::anyhow!("job field `{field}`: {e}"))
     };
     let mut shipped = spec.clone();
-    for r in &mut shipped.recordings {
+    for (k, r) in shipped.recordings.iter_mut().enumerate() {
         if r.content.is_none() {
-            r.content = Some(read(&r.file, "recording")?);
+            r.content = Some(read(&r.file, &format!("recording[{k}].file"))?);
         }
     }
     Ok(pb::SubmitRequest {

@@ -47,12 +47,43 @@ class JobRequest:
         return f"JobRequest({self.spec!r})"
 
 
+# The coordinator's caps on what a job ships (shared/src/limits.rs): a file is read here,
+# on the submitter's machine, and never more than its cap (so that `/dev/zero` is an error).
+_MAX_TRUTH_BYTES = 64 << 10
+_MAX_TARGETS_BYTES = 16 << 20
+
+
 def _read(path: Any, field: str) -> str:
+    """The text of a file the job names, read here: the coordinator opens no file a job
+    names, so every file travels as content. An empty, oversized or unreadable file is
+    refused, naming the field and the file."""
+    cap = _MAX_TRUTH_BYTES if field == "truth" else _MAX_TARGETS_BYTES
+    shown = os.fspath(path)
     try:
-        with open(path, encoding="utf-8") as f:
-            return f.read()
+        with open(path, "rb") as f:
+            data = f.read(cap + 1)
     except OSError as e:
-        raise JobError(f"job field `{field}`: cannot read {os.fspath(path)}: {e}", field) from None
+        raise JobError(f"job field `{field}`: cannot read {shown}: {e}", field) from None
+    if len(data) > cap:
+        raise JobError(
+            f"job field `{field}`: {shown} is larger than the cap of {cap} bytes", field
+        )
+    if not data.strip():
+        raise JobError(f"job field `{field}`: {shown} is empty", field)
+    try:
+        return data.decode("utf-8")
+    except UnicodeDecodeError as e:
+        raise JobError(f"job field `{field}`: {shown} is not UTF-8 text: {e}", field) from None
+
+
+def _ship_recordings(spec: Dict[str, Any]) -> None:
+    """Puts each ``[[recording]]``'s file into the spec as its ``content``."""
+    recordings = spec.get("recording")
+    if not isinstance(recordings, list):
+        return
+    for k, r in enumerate(recordings):
+        if isinstance(r, dict) and r.get("content") is None and r.get("file") is not None:
+            r["content"] = _read(r["file"], f"recording[{k}].file")
 
 
 def _is_path(v: Any) -> bool:
@@ -106,6 +137,7 @@ def job_request(
             spec.setdefault(key, {}).update(value)
         else:
             spec[key] = value
+    _ship_recordings(spec)
     return JobRequest(spec, truth_toml, targets_csv)
 
 
@@ -115,6 +147,7 @@ def job_from_file(path: Any) -> JobRequest:
     spec = json.loads(_native.job_file_json(os.fspath(path)))
     truth = _read(spec["truth"], "truth") if spec.get("truth") else None
     targets = _read(spec["targets"], "targets") if spec.get("targets") else None
+    _ship_recordings(spec)
     return JobRequest(spec, truth, targets)
 
 

@@ -122,7 +122,9 @@ fn calibrate_json(
     let job = py
         .detach(|| spec.resolve_with(truth_toml, targets_csv))
         .map_err(|e| errors::job(py, &e))?;
-    let threads = spec.threads.unwrap_or_else(LocalEvaluator::default_threads);
+    // Capped at the machine's cores (more only adds contention; results never depend on it).
+    let cores = LocalEvaluator::default_threads();
+    let threads = spec.threads.map_or(cores, |t| t.min(cores));
     let failure: Mutex<Option<PyErr>> = Mutex::new(None);
     let on_progress = |p: Progress| {
         let stop = Python::attach(|py| -> Option<PyErr> {

@@ -22,8 +22,9 @@ pub enum ParamError {
     WrongCount { expected: usize, got: usize },
     #[error("parameter file does not parse: {0}")]
     Parse(String),
-    #[error("cannot read {path}: {message}")]
-    Io { path: String, message: String },
+    /// The file could not be read (missing, empty, over its cap): the message names it.
+    #[error("{0}")]
+    File(String),
     #[error("{path}: {source}")]
     InFile {
         path: String,

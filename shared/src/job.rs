@@ -19,7 +19,7 @@ use crate::methods::lm::LmConfig;
 use crate::methods::psi::PsiConfig;
 use crate::model::params::index_of;
 use crate::model::tracings::{TRACING_NAMES, tracing_index};
-use crate::{ObservationSet, ParameterSet, SimConfig, model};
+use crate::{ObservationSet, ParameterSet, SimConfig, files, model};
 
 /// A calibration method.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
@@ -491,9 +491,10 @@ impl JobSpec {
             let Some(i) = index_of(name) else {
                 return bad("free", format!("unknown parameter `{name}`"));
             };
-            if !free.contains(&i) {
-                free.push(i);
+            if free.contains(&i) {
+                return bad("free", format!("`{name}` is named twice"));
             }
+            free.push(i);
         }
         free.sort_unstable();
         Ok(free)
@@ -551,11 +552,13 @@ impl JobSpec {
 
     /// Parses a job file (TOML). Paths in it are relative to the file's directory.
     pub fn from_toml_file(path: &Path) -> Result<Self, JobError> {
-        let text = std::fs::read_to_string(path).map_err(|e| JobError {
+        let cap = crate::limits::MAX_SPEC_BYTES + crate::limits::MAX_TARGETS_BYTES;
+        let text = files::read_text(path, cap).map_err(|message| JobError {
             field: "job".into(),
-            message: format!("cannot read {}: {e}", path.display()),
+            message,
         })?;
-        let mut spec: Self = toml::from_str(&text).map_err(|e| JobError {
+        let text = files::strip_bom(&text);
+        let mut spec: Self = toml::from_str(text).map_err(|e| JobError {
             field: "job".into(),
             message: format!("{}: {e}", path.display()),
         })?;
@@ -565,14 +568,14 @@ impl JobSpec {
                 *p = dir.join(&*p);
             }
         }
-        let lines = recordings::table_lines(&text, "recording");
+        let lines = recordings::table_lines(text, "recording");
         for (k, r) in spec.recordings.iter_mut().enumerate() {
             if r.file.is_relative() && r.content.is_none() {
                 r.file = dir.join(&r.file);
             }
             r.job_line = lines.get(k).copied();
         }
-        let lines = recordings::table_lines(&text, "index");
+        let lines = recordings::table_lines(text, "index");
         for (k, r) in spec.indices.iter_mut().enumerate() {
             r.job_line = lines.get(k).copied();
         }
@@ -607,7 +610,48 @@ impl JobSpec {
         truth_text: Option<&str>,
         targets_text: Option<&str>,
     ) -> Result<Job, JobError> {
-        let job = self.resolve_inner(limits, truth_text, targets_text)?;
+        let job = self.resolve_inner(limits, truth_text, targets_text, Disk::Read)?;
+        limits.check_job(&job)?;
+        Ok(job)
+    }
+
+    /// [`resolve_limited`](Self::resolve_limited) of a spec that came over the network,
+    /// as a coordinator resolves it: only from what came with it. Every field that names a
+    /// file (`truth`, `targets`, each `[[recording]]`'s `file`) must come with its content,
+    /// else it is refused, naming the field, and nothing is opened: a path is only a label
+    /// here. A coordinator's own files are never the caller's to name.
+    pub fn resolve_shipped(
+        &self,
+        limits: &JobLimits,
+        truth_text: Option<&str>,
+        targets_text: Option<&str>,
+    ) -> Result<Job, JobError> {
+        let unshipped = |field: &str, path: &Path| {
+            bad(
+                field,
+                format!(
+                    "names the file `{}` but its content did not come with the job: a \
+                     coordinator opens no file on its own disk; send the file's content (the \
+                     `fetalfarm` command line and the Python client do)",
+                    files::excerpt(&path.display().to_string(), files::MAX_PATH_SHOWN)
+                ),
+            )
+        };
+        if let (Some(p), None) = (&self.truth, truth_text) {
+            return unshipped("truth", p);
+        }
+        if let (Some(p), None) = (&self.targets, targets_text) {
+            return unshipped("targets", p);
+        }
+        if let Some((k, r)) = self
+            .recordings
+            .iter()
+            .enumerate()
+            .find(|(_, r)| r.content.is_none())
+        {
+            return unshipped(&format!("recording[{k}].file"), &r.file);
+        }
+        let job = self.resolve_inner(limits, truth_text, targets_text, Disk::Refuse)?;
         limits.check_job(&job)?;
         Ok(job)
     }
@@ -617,13 +661,14 @@ impl JobSpec {
         limits: &JobLimits,
         truth_text: Option<&str>,
         targets_text: Option<&str>,
+        disk: Disk,
     ) -> Result<Job, JobError> {
         let (method, metric) = self.check_fields()?;
         let job_file = self
             .source
             .as_ref()
             .map_or("the job".to_string(), |p| p.display().to_string());
-        let (loaded, index_targets) = self.measurements(&job_file)?;
+        let (loaded, index_targets) = self.measurements(&job_file, disk)?;
         let measured = !loaded.is_empty() || !index_targets.is_empty();
         if measured && matches!(method, Method::Enkf | Method::EnkfLm) {
             return bad(
@@ -635,12 +680,13 @@ impl JobSpec {
             );
         }
         let (sim, heart_rate_estimate) = self.settings(&loaded, limits)?;
-        let (case, truth) = self.case_and_truth(truth_text)?;
+        let (case, truth) = self.case_and_truth(truth_text, disk)?;
         let targets_path = match (targets_text, &self.targets) {
             (Some(_), p) => Some(p.clone().unwrap_or_else(|| "targets.csv".into())),
             (None, p) => p.clone(),
         };
         let sources = Sources {
+            disk,
             targets_text,
             targets_path: targets_path.as_deref(),
             case: case.as_ref(),
@@ -731,8 +777,15 @@ impl JobSpec {
                 format!("must be a relative level in [0, 1), got {}", self.noise),
             );
         }
-        if self.threads == Some(0) {
-            return bad("threads", "must be at least 1");
+        match self.threads {
+            Some(0) => return bad("threads", "must be at least 1"),
+            Some(t) if t > crate::limits::MAX_THREADS => {
+                return bad(
+                    "threads",
+                    format!("{t} threads: at most {}", crate::limits::MAX_THREADS),
+                );
+            }
+            _ => {}
         }
         if !(self.bounds_factor.is_finite() && self.bounds_factor > 1.0) {
             return bad(
@@ -747,9 +800,11 @@ impl JobSpec {
     fn measurements(
         &self,
         job_file: &str,
+        disk: Disk,
     ) -> Result<(Vec<recordings::Loaded>, Vec<IndexTarget>), JobError> {
-        let mut loaded = recordings::load_all(&self.recordings, job_file, &|p| {
-            std::fs::read_to_string(p).map_err(|e| format!("cannot read: {e}"))
+        let mut loaded = recordings::load_all(&self.recordings, job_file, &|p| match disk {
+            Disk::Read => files::read_text(p, crate::limits::MAX_TARGETS_BYTES),
+            Disk::Refuse => Err(Disk::REFUSED.to_string()),
         })
         .or_else(|e| recording_bad("recording", e))?;
         loaded.sort_by_key(|r| r.tracing);
@@ -809,10 +864,12 @@ impl JobSpec {
             Err(e) => return bad("dt", e.to_string()),
             Ok(()) => {}
         }
+        // The caps first: a block of 10⁹ points is the block's fault, not the budget's that
+        // cannot hold it.
+        limits.check_spec(self)?;
         self.psi.check().or_else(|(f, m)| bad(f, m))?;
         self.lm.check().or_else(|(f, m)| bad(f, m))?;
         self.enkf.check().or_else(|(f, m)| bad(f, m))?;
-        limits.check_spec(self)?;
         Ok((sim, heart_rate_estimate))
     }
 
@@ -820,6 +877,7 @@ impl JobSpec {
     fn case_and_truth(
         &self,
         truth_text: Option<&str>,
+        disk: Disk,
     ) -> Result<(Option<ObservationSet>, Option<ParameterSet>), JobError> {
         let case = match &self.case {
             Some(c) => Some(ObservationSet::from_case(c).map_or_else(
@@ -835,8 +893,16 @@ impl JobSpec {
                     .map_or("truth".into(), |p| p.display().to_string());
                 bad("truth", format!("{label}: {e}"))
             })?),
+            (None, Some(_)) if disk == Disk::Refuse => return bad("truth", Disk::REFUSED),
             (None, Some(p)) => {
-                Some(ParameterSet::load(p).or_else(|e| bad("truth", e.to_string()))?)
+                let text = files::read_text(p, crate::limits::MAX_TRUTH_BYTES)
+                    .or_else(|e| bad("truth", e))?;
+                Some(
+                    ParameterSet::from_toml_str(files::strip_bom(&text)).or_else(|e| {
+                        let label = files::excerpt(&p.display().to_string(), files::MAX_PATH_SHOWN);
+                        bad("truth", format!("{label}: {e}"))
+                    })?,
+                )
             }
             (None, None) => None,
         };
@@ -859,9 +925,11 @@ impl JobSpec {
                 values: Vec::new(),
             },
             (Some(path), case) => {
-                let t = match s.targets_text {
-                    Some(text) => Targets::from_csv_str(text, &path.display().to_string(), s.sim),
-                    None => Targets::from_csv(path, s.sim),
+                let label = files::excerpt(&path.display().to_string(), files::MAX_PATH_SHOWN);
+                let t = match (s.targets_text, s.disk) {
+                    (Some(text), _) => Targets::from_csv_str(text, &label, s.sim),
+                    (None, Disk::Refuse) => return bad("targets", Disk::REFUSED),
+                    (None, Disk::Read) => Targets::from_csv(path, s.sim),
                 }
                 .or_else(|e| bad("targets", e.to_string()))?;
                 match case {
@@ -1120,8 +1188,23 @@ impl JobSpec {
 /// An [[index]] target: tracing, kind, value and sd.
 type IndexTarget = (usize, recordings::IndexKind, f64, f64);
 
+/// Whether resolving a job may read the files its spec names from this machine's disk.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Disk {
+    /// The user's own machine: the command line, the Python package's local calibration.
+    Read,
+    /// A coordinator: only what came with the request (`resolve_shipped`).
+    Refuse,
+}
+
+impl Disk {
+    const REFUSED: &'static str =
+        "its content did not come with the job, and a coordinator opens no file on its disk";
+}
+
 /// What the targets of a job are made from.
 struct Sources<'a> {
+    disk: Disk,
     targets_text: Option<&'a str>,
     targets_path: Option<&'a std::path::Path>,
     case: Option<&'a ObservationSet>,

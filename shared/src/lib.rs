@@ -12,6 +12,7 @@
 pub mod bench;
 pub mod codec;
 pub mod error;
+pub mod files;
 pub mod fit;
 pub mod job;
 pub mod limits;

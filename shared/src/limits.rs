@@ -16,6 +16,14 @@ pub const MAX_MESSAGE_BYTES: usize = 64 << 20;
 pub const MAX_SPEC_BYTES: usize = 64 << 10;
 /// Largest targets CSV (and, apart, the sum of the recordings in a spec), bytes.
 pub const MAX_TARGETS_BYTES: usize = 16 << 20;
+/// Largest parameter file (`truth`), bytes: the 72 parameters with comments take about 4 KiB.
+pub const MAX_TRUTH_BYTES: usize = 64 << 10;
+/// Longest error message a coordinator sends back, characters (each line of it at most
+/// `files::MAX_EXCERPT`): an error quotes only a short excerpt of the caller's own data.
+pub const MAX_ERROR_CHARS: usize = 2000;
+/// Most threads a job may ask for (`threads`); `fetalfarm run` also caps it at the
+/// machine's cores.
+pub const MAX_THREADS: usize = 1024;
 /// Tasks a worker may run at once.
 pub const MAX_WORKER_SLOTS: u32 = 1024;
 /// Longest worker name, bytes.

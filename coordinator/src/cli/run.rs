@@ -197,7 +197,15 @@ fn prepare(a: &Args) -> anyhow::Result<Prepared> {
         spec.threads = Some(t);
     }
     let job = spec.resolve()?;
-    let threads = spec.threads.unwrap_or_else(LocalEvaluator::default_threads);
+    // More threads than cores only adds contention (results never depend on the count).
+    let cores = LocalEvaluator::default_threads();
+    let threads = match spec.threads {
+        Some(t) if t > cores => {
+            eprintln!("threads: {t} asked, capped at this machine's {cores} cores");
+            cores
+        }
+        t => t.unwrap_or(cores),
+    };
     let http_token = match a.http {
         Some(_) => fetalfarm_coordinator::farm::auth::token_from_env("FETALFARM_CLIENT_TOKEN")
             .map_err(anyhow::Error::msg)?,

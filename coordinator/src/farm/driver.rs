@@ -236,6 +236,9 @@ impl Farm {
         if let Some(t) = targets.filter(|t| t.len() > max_targets) {
             return Err(too_large("targets", t.len(), max_targets));
         }
+        if let Some(t) = truth.filter(|t| t.len() > limits::MAX_TRUTH_BYTES) {
+            return Err(too_large("truth", t.len(), limits::MAX_TRUTH_BYTES));
+        }
         let spec: JobSpec = toml::from_str(spec_toml)?;
         let recorded: usize = spec
             .recordings
@@ -249,7 +252,9 @@ impl Farm {
         if own > max_spec {
             return Err(too_large("job", own, max_spec));
         }
-        let job = spec.resolve_limited(&self.config.limits, truth, targets)?;
+        // Only from what came with the request: a spec that names a file without its
+        // content is refused, and nothing on this machine is opened.
+        let job = spec.resolve_shipped(&self.config.limits, truth, targets)?;
         let id = new_job_id();
         let quota = self.config.max_running_jobs;
         if let Err(running) = self

@@ -36,7 +36,8 @@ fn internal<E: std::fmt::Display>(e: E) -> Status {
 /// store that may recover (retry), or a stored row that cannot be read (it will not).
 impl From<FarmError> for Status {
     fn from(e: FarmError) -> Self {
-        let msg = e.to_string();
+        // A job's error may quote the caller's own data (a parser's line): a short excerpt.
+        let msg = fetalfarm_shared::files::bounded_message(&e.to_string(), limits::MAX_ERROR_CHARS);
         match e {
             FarmError::TooLarge { .. } | FarmError::Spec(_) | FarmError::Job(_) => {
                 Status::invalid_argument(msg)

@@ -106,11 +106,16 @@ impl Targets {
     /// period, [`SimConfig::timing`]). The last cycle is taken; when its times are not the model's grid it is resampled onto it by
     /// periodic linear interpolation in the cycle phase.
     pub fn from_csv(path: &Path, config: &SimConfig) -> Result<Self, TargetError> {
-        let text = std::fs::read_to_string(path).map_err(|e| TargetError::Csv {
-            path: path.display().to_string(),
-            msg: format!("cannot read: {e}"),
-        })?;
-        Self::from_csv_str(&text, &path.display().to_string(), config)
+        let label =
+            crate::files::excerpt(&path.display().to_string(), crate::files::MAX_PATH_SHOWN);
+        let text =
+            crate::files::read_text(path, crate::limits::MAX_TARGETS_BYTES).map_err(|msg| {
+                TargetError::Csv {
+                    path: label.clone(),
+                    msg,
+                }
+            })?;
+        Self::from_csv_str(&text, &label, config)
     }
 
     /// [`from_csv`](Self::from_csv) of the file's contents; `label` names it in errors.
@@ -119,6 +124,8 @@ impl Targets {
             path: label.to_string(),
             msg,
         };
+        // A spreadsheet's byte-order mark is not part of the first column's name.
+        let text = crate::files::strip_bom(text);
         let mut lines = text.lines().filter(|l| !l.trim().is_empty());
         let header: Vec<&str> = lines
             .next()

@@ -253,11 +253,9 @@ impl ParameterSet {
 
     /// Reads a parameter file (see [`Self::from_toml_str`]); errors name the file.
     pub fn load(path: &Path) -> Result<Self, ParamError> {
-        let text = std::fs::read_to_string(path).map_err(|e| ParamError::Io {
-            path: path.display().to_string(),
-            message: e.to_string(),
-        })?;
-        Self::from_toml_str(&text).map_err(|e| ParamError::InFile {
+        let text = crate::files::read_text(path, crate::limits::MAX_TRUTH_BYTES)
+            .map_err(ParamError::File)?;
+        Self::from_toml_str(crate::files::strip_bom(&text)).map_err(|e| ParamError::InFile {
             path: path.display().to_string(),
             source: Box::new(e),
         })
