@@ -12,6 +12,7 @@ use tokio::net::TcpListener;
 use tonic::transport::{Identity, Server, ServerTlsConfig};
 
 use crate::farm::auth::{BearerAuth, Side, Tokens};
+use crate::farm::lock::StoreLock;
 use crate::farm::service::{Clients, Workers};
 use crate::farm::store::Store;
 use crate::farm::{Farm, FarmConfig};
@@ -91,7 +92,8 @@ pub struct Running {
     pub server: tokio::task::JoinHandle<Result<(), tonic::transport::Error>>,
 }
 
-/// Checks the settings, opens the store (resuming unfinished jobs), binds and serves until
+/// Checks the settings, takes the store's lock (one coordinator per store: held until the
+/// server stops), opens the store (resuming unfinished jobs), binds and serves until
 /// `shutdown` resolves.
 pub async fn start(
     cfg: ServeConfig,
@@ -161,6 +163,7 @@ pub async fn start(
         Some((cert, key)) => Some(Arc::new(web::tls_server_config(cert, key)?)),
         None => None,
     };
+    let lock = StoreLock::acquire(&cfg.db)?;
     let store = Store::open(&cfg.db)
         .with_context(|| format!("opening the job store {}", cfg.db.display()))?;
     let farm = Farm::start(store, cfg.farm);
@@ -229,6 +232,27 @@ pub async fn start(
     health_reporter
         .set_serving::<ClientServiceServer<Clients>>()
         .await;
+    // A damaged store (found at the start or later) is NOT_SERVING, the server as a whole
+    // and each service: a probe takes the coordinator out, and an operator looks at its log.
+    let mut damage = farm.store.watch_damage();
+    let reporter = health_reporter.clone();
+    let not_serving = async move {
+        if damage.wait_for(Option::is_some).await.is_ok() {
+            use tonic_health::ServingStatus::NotServing;
+            reporter.set_service_status("", NotServing).await;
+            reporter
+                .set_not_serving::<WorkerServiceServer<Workers>>()
+                .await;
+            reporter
+                .set_not_serving::<ClientServiceServer<Clients>>()
+                .await;
+        }
+    };
+    if farm.store.damage().is_some() {
+        not_serving.await;
+    } else {
+        tokio::spawn(not_serving);
+    }
     let workers = WorkerServiceServer::new(Workers { farm: farm.clone() })
         .max_decoding_message_size(MAX_MESSAGE)
         .max_encoding_message_size(MAX_MESSAGE);
@@ -257,7 +281,13 @@ pub async fn start(
     // Nagle off on every accepted connection: small replies (a lease, an ack) must not wait
     // for delayed ACKs.
     let incoming = tonic::transport::server::TcpIncoming::from(listener).with_nodelay(Some(true));
-    let server = tokio::spawn(router.serve_with_incoming_shutdown(incoming, shutdown));
+    let server = tokio::spawn(async move {
+        let served = router
+            .serve_with_incoming_shutdown(incoming, shutdown)
+            .await;
+        drop(lock);
+        served
+    });
     tracing::info!(%addr, "coordinator serving");
     Ok(Running {
         addr,

@@ -7,7 +7,7 @@ use std::time::Duration;
 use fetalfarm_coordinator::client;
 use fetalfarm_coordinator::farm::FarmConfig;
 use fetalfarm_coordinator::farm::auth::{Tokens, token_from_env};
-use fetalfarm_coordinator::farm::driver::DEFAULT_MAX_RUNNING_JOBS;
+use fetalfarm_coordinator::farm::driver::{DEFAULT_INTEGRITY_CHECK, DEFAULT_MAX_RUNNING_JOBS};
 use fetalfarm_coordinator::server::{ServeConfig, start};
 use fetalfarm_proto::v1 as pb;
 use fetalfarm_shared::limits;
@@ -20,8 +20,9 @@ pub struct ServeArgs {
     /// Address to serve gRPC on.
     #[arg(long, default_value = "127.0.0.1:7070")]
     listen: SocketAddr,
-    /// The job store (SQLite; created if need be). Restarting on the same file resumes
-    /// every unfinished job.
+    /// The job store (SQLite; created if no file is there, refused if the file is not a
+    /// store). Restarting on the same file resumes every unfinished job. One coordinator per
+    /// store: a second one on it is refused (the lock is `PATH.lock`).
     #[arg(long, value_name = "PATH", default_value = "fetalfarm.db")]
     db: PathBuf,
     /// Prometheus metrics address (`/metrics` and `/healthz` only).
@@ -66,6 +67,10 @@ pub struct ServeArgs {
     /// Parameter vectors per evaluation task.
     #[arg(long, default_value_t = limits::PIECE_RUNS)]
     piece: usize,
+    /// Minutes between checks of the store for damage (`PRAGMA quick_check`) while serving;
+    /// it is also checked at the start (0: only then).
+    #[arg(long, value_name = "MINUTES", default_value_t = DEFAULT_INTEGRITY_CHECK.as_secs_f64() / 60.0)]
+    integrity_check_minutes: f64,
 }
 
 fn secs(v: f64, name: &str) -> anyhow::Result<Duration> {
@@ -93,6 +98,14 @@ pub fn serve(a: ServeArgs) -> anyhow::Result<()> {
     if let Some(d) = a.retention_days {
         farm.retention = Some(secs(d * 86_400.0, "retention-days")?);
     }
+    farm.integrity_check = if a.integrity_check_minutes == 0.0 {
+        None
+    } else {
+        Some(secs(
+            a.integrity_check_minutes * 60.0,
+            "integrity-check-minutes",
+        )?)
+    };
     let tokens = match &a.tokens {
         Some(p) => Some(Tokens::from_file(p)?),
         None => None,

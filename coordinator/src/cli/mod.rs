@@ -1,5 +1,6 @@
 //! Subcommands of `fetalfarm`.
 
+mod backup;
 mod bench;
 mod design;
 mod farm;
@@ -39,6 +40,8 @@ pub enum Command {
     Jobs(farm::JobsArgs),
     /// Checks a coordinator's or worker's gRPC health (exit status 0 when serving).
     Health(health::Args),
+    /// Copies a job store to a new file while its coordinator runs, and checks the copy.
+    Backup(backup::Args),
     /// Runs the forward model once and writes its tracings, summary and plot.
     Simulate(simulate::Args),
     /// Times forward runs.
@@ -59,6 +62,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Delete(a) => farm::delete(a),
         Command::Jobs(a) => farm::jobs(a),
         Command::Health(a) => health::run(a),
+        Command::Backup(a) => backup::run(a),
         Command::Simulate(a) => simulate::run(a),
         Command::Bench(a) => bench::run(a),
         Command::Design(a) => design::run(a),

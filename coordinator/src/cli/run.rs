@@ -206,11 +206,15 @@ fn prepare(a: &Args) -> anyhow::Result<Prepared> {
     std::fs::create_dir_all(&a.out)?;
     let db = a.out.join("fetalfarm.db");
     let request = client::submit_request(&spec)?;
+    // Refused at once if a coordinator (another `run`) holds the store; taken again by
+    // the coordinator below.
+    let lock = fetalfarm_coordinator::farm::lock::StoreLock::acquire(&db)?;
     let resume = Store::open(&db)?
         .unfinished_jobs()?
         .into_iter()
         .find(|j| j.job == job)
         .map(|j| j.id);
+    drop(lock);
     eprintln!(
         "{}: {} guesses, {} observed tracings, {} threads{}",
         job.name,

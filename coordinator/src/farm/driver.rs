@@ -43,6 +43,9 @@ pub struct FarmConfig {
     /// Finished jobs (done, failed, cancelled) are deleted this long after they finished
     /// (`None`: kept until deleted by hand).
     pub retention: Option<Duration>,
+    /// How often the store is checked for damage (`PRAGMA quick_check`) while serving, on
+    /// top of the check when the coordinator starts (`None`: only then).
+    pub integrity_check: Option<Duration>,
 }
 
 /// Jobs one user may have queued or running at once, unless set.
@@ -50,6 +53,11 @@ pub const DEFAULT_MAX_RUNNING_JOBS: usize = 10;
 
 /// How often the retention sweep runs.
 const RETENTION_SWEEP: Duration = Duration::from_secs(3600);
+
+/// How often the store is checked for damage, unless set: hourly. A check reads the whole
+/// file once, on a connection of its own, without holding up the coordinator's writes
+/// (docs/OPERATIONS.md has its cost).
+pub const DEFAULT_INTEGRITY_CHECK: Duration = Duration::from_secs(3600);
 
 impl Default for FarmConfig {
     fn default() -> Self {
@@ -64,6 +72,7 @@ impl Default for FarmConfig {
             store_retry_max: limits::STORE_RETRY_MAX,
             max_running_jobs: Some(DEFAULT_MAX_RUNNING_JOBS),
             retention: None,
+            integrity_check: Some(DEFAULT_INTEGRITY_CHECK),
         }
     }
 }
@@ -124,7 +133,9 @@ pub fn blob_hash(data: &[u8]) -> String {
 }
 
 impl Farm {
-    /// Opens the store and resumes every unfinished job.
+    /// Checks the store for damage and, if it is sound, resumes every unfinished job. A
+    /// damaged store is served as it is, for its jobs to be seen, but nothing is resumed or
+    /// accepted ([`Store::damage`]).
     pub fn start(store: Store, config: FarmConfig) -> Arc<Self> {
         let (events, _) = broadcast::channel(4096);
         let store = Arc::new(store);
@@ -173,7 +184,56 @@ impl Farm {
                 }
             });
         }
-        match farm.store.unfinished() {
+        {
+            // Damage found (by a check, or by SQLite under any read or write) stops every
+            // driver: no task goes out whose answer could not be stored.
+            let f = farm.clone();
+            let mut damage = farm.store.watch_damage();
+            tokio::spawn(async move {
+                if damage.wait_for(Option::is_some).await.is_ok() {
+                    let running: Vec<String> = f
+                        .running
+                        .lock()
+                        .expect("no panics")
+                        .keys()
+                        .cloned()
+                        .collect();
+                    for id in running {
+                        f.scheduler.cancel_job(&id);
+                    }
+                }
+            });
+        }
+        if let Some(every) = config.integrity_check {
+            let f = farm.clone();
+            tokio::spawn(async move {
+                let mut tick = tokio::time::interval_at(tokio::time::Instant::now() + every, every);
+                while f.store.damage().is_none() {
+                    tick.tick().await;
+                    let g = f.clone();
+                    match tokio::task::spawn_blocking(move || g.store.check()).await {
+                        Ok(Ok(())) => tracing::debug!("store: integrity check passed"),
+                        Ok(Err(e)) if e.is_damage() => {} // noted and logged by the store
+                        Ok(Err(e)) => tracing::warn!("store: the integrity check did not run: {e}"),
+                        Err(e) => tracing::error!("store: the integrity check panicked: {e}"),
+                    }
+                }
+            });
+        }
+        let t0 = Instant::now();
+        match farm.store.check() {
+            Ok(()) => tracing::info!(
+                seconds = t0.elapsed().as_secs_f64(),
+                "store: integrity check passed"
+            ),
+            Err(e) if e.is_damage() => {}
+            Err(e) => tracing::warn!("store: the integrity check did not run: {e}"),
+        }
+        match farm
+            .store
+            .check_sound()
+            .and_then(|()| farm.store.unfinished())
+        {
             Ok(jobs) => {
                 for j in jobs {
                     match j {
@@ -184,6 +244,7 @@ impl Farm {
                     }
                 }
             }
+            Err(e) if e.is_damage() => tracing::error!("no job is resumed: {e}"),
             Err(e) => tracing::error!("cannot read unfinished jobs: {e}"),
         }
         farm
@@ -227,6 +288,8 @@ impl Farm {
         truth: Option<&str>,
         targets: Option<&str>,
     ) -> Result<String, FarmError> {
+        // Nothing is accepted into a damaged store (it would be lost with it).
+        self.store.check_sound()?;
         let (max_spec, max_targets) = (self.config.max_spec_bytes, self.config.max_targets_bytes);
         let too_large = |field, bytes, cap| FarmError::TooLarge { field, bytes, cap };
         // Recordings travel inside the spec and count against the targets' limit.
@@ -383,12 +446,23 @@ impl Farm {
             };
             self.running.lock().expect("no panics").remove(&id);
             let seconds = t0.elapsed().as_secs_f64();
-            self.write("seconds", {
-                let id = id.clone();
-                move |s| s.add_seconds(&id, seconds)
-            })
-            .await;
-            if self.is_cancelled(&id).await {
+            let added = self
+                .write("seconds", {
+                    let id = id.clone();
+                    move |s| s.add_seconds(&id, seconds)
+                })
+                .await;
+            if let Err(e) = added.as_ref()
+                && !e.is_damage()
+            {
+                tracing::error!(job = %id, "cannot record the run time: {e}");
+            }
+            if let Some(damage) = self.store.damage() {
+                // Nothing more is written: the job stays as the store (or its backup) has it,
+                // and its watchers are told why (the store's error names the way out).
+                self.scheduler.cancel_job(&id);
+                tracing::error!(job = %id, "stopped, the job store is damaged: {damage}");
+            } else if self.is_cancelled(&id).await {
                 tracing::info!(job = %id, "cancelled");
             } else {
                 let (state, error) = match &outcome {
@@ -407,12 +481,15 @@ impl Farm {
                 let stopped = outcome
                     .as_ref()
                     .is_err_and(|e| e.disposition() == Disposition::Stop);
-                if !stopped {
-                    self.write("final state", {
-                        let (id, error) = (id.clone(), error.clone());
-                        move |s| s.set_state(&id, state, &error)
-                    })
-                    .await;
+                if !stopped
+                    && let Err(e) = self
+                        .write("final state", {
+                            let (id, error) = (id.clone(), error.clone());
+                            move |s| s.set_state(&id, state, &error)
+                        })
+                        .await
+                {
+                    tracing::error!(job = %id, "cannot record its end ({}): {e}", state.as_str());
                 }
                 match state {
                     JobState::Done => tracing::info!(job = %id, seconds, "done"),
@@ -443,18 +520,20 @@ impl Farm {
     }
 
     /// A store write off the async threads, retried until it is written: a full disk or a
-    /// locked file is waited out (and logged), never a reason to fail the job.
+    /// locked file is waited out (and logged), never a reason to fail the job. Only an error
+    /// no retry can mend (a damaged file) ends it.
     async fn write<T: Send + 'static>(
         self: &Arc<Self>,
         what: &str,
         f: impl Fn(&Store) -> Result<T, StoreError> + Send + Sync + 'static,
-    ) -> T {
+    ) -> Result<T, StoreError> {
         let f = Arc::new(f);
         let mut wait = Duration::from_millis(100);
         loop {
             let (me, g) = (self.clone(), f.clone());
             match tokio::task::spawn_blocking(move || g(&me.store)).await {
-                Ok(Ok(v)) => return v,
+                Ok(Ok(v)) => return Ok(v),
+                Ok(Err(e)) if !e.retryable() => return Err(e),
                 Ok(Err(e)) => {
                     self.store_write_failures
                         .fetch_add(1, std::sync::atomic::Ordering::Relaxed);
@@ -470,7 +549,7 @@ impl Farm {
     /// Stores a finished block piece through the piece writer (one transaction for all the
     /// pieces that wait), retried like [`write`](Self::write) until it is written; the
     /// worker's report is acknowledged (`ack`) as soon as the piece is committed.
-    async fn save_piece(self: &Arc<Self>, piece: Arc<Piece>, ack: Ack) {
+    async fn save_piece(self: &Arc<Self>, piece: Arc<Piece>, ack: Ack) -> Result<(), StoreError> {
         let mut wait = Duration::from_millis(100);
         let mut ack = Some(ack);
         loop {
@@ -480,9 +559,10 @@ impl Farm {
                 break;
             }
             match rx.await {
-                Ok(Ok(())) => return,
+                Ok(Ok(())) => return Ok(()),
                 Ok(Err((e, back))) => {
                     ack = back;
+                    self.store.check_sound()?;
                     self.store_write_failures
                         .fetch_add(1, std::sync::atomic::Ordering::Relaxed);
                     tracing::warn!(
@@ -495,10 +575,11 @@ impl Farm {
             wait = (wait * 2).min(self.config.store_retry_max);
         }
         self.write("block piece", move |s| s.save_pieces([&*piece]))
-            .await;
+            .await?;
         if let Some(ack) = ack {
             ack.stored();
         }
+        Ok(())
     }
 
     /// A store read off the async threads, tried a few times; a row that does not parse
@@ -530,7 +611,7 @@ impl Farm {
             let id = id.to_string();
             move |s| s.put_job_blob(&id, &hash, &context)
         })
-        .await;
+        .await?;
         let started = {
             let id = id.to_string();
             self.read(move |s| s.start(&id)).await?
@@ -664,7 +745,7 @@ impl Farm {
             let t_tell = t0.elapsed().as_secs_f64();
             if let Some(r) = &finished {
                 // A stage's result is stored before anything after it is asked.
-                self.finish_stage(id, r).await;
+                self.finish_stage(id, r).await?;
             }
             // Stored before the next batch goes out (a store write is a few milliseconds, a
             // batch far longer).
@@ -672,7 +753,7 @@ impl Farm {
                 let (id, d) = (id.to_string(), driver.clone());
                 move |s| s.save_driver(&id, g, &d)
             })
-            .await;
+            .await?;
             tracing::debug!(
                 target: "fetalfarm_coordinator::timing",
                 kind,
@@ -893,12 +974,12 @@ impl Farm {
         }
     }
 
-    async fn finish_stage(self: &Arc<Self>, id: &str, r: &RunResult) {
+    async fn finish_stage(self: &Arc<Self>, id: &str, r: &RunResult) -> Result<(), StoreError> {
         self.write("stage result", {
             let (id, r) = (id.to_string(), r.clone());
             move |s| s.save_result(&id, &r)
         })
-        .await;
+        .await?;
         let _ = self.events.send(Event {
             job_id: id.to_string(),
             guess: r.guess,
@@ -909,6 +990,7 @@ impl Farm {
             job_finished: false,
             lm: None,
         });
+        Ok(())
     }
 
     /// The objective values of a PSI block: pieces already stored (before a restart) are
@@ -959,7 +1041,7 @@ impl Farm {
                     (TaskOutput::Eval(v), ack) if v.len() == n => {
                         // Acknowledged by the piece writer once committed.
                         me.save_piece(Arc::new(Piece::new(&id, g, key, k, &v)), ack)
-                            .await;
+                            .await?;
                         Ok((k, v))
                     }
                     _ => Err(DriveError::WrongAnswer("the wrong number of values")),

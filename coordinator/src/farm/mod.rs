@@ -2,7 +2,9 @@
 //! that turn methods into tasks, and the gRPC services in front of them.
 
 pub mod auth;
+pub mod backup;
 pub mod driver;
+pub mod lock;
 pub mod metrics;
 pub mod scheduler;
 pub mod service;

@@ -406,6 +406,11 @@ impl ClientService for Clients {
                 return;
             }
             loop {
+                // A damaged store advances no job: the watch ends, saying why.
+                if let Err(e) = farm.store.check_sound() {
+                    let _ = tx.send(Err(e.into())).await;
+                    return;
+                }
                 let ev = match tokio::time::timeout(Duration::from_secs(2), rx.recv()).await {
                     Ok(Ok(ev)) if ev.job_id == id => Some(ev),
                     Ok(Ok(_)) => continue,

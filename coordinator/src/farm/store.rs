@@ -16,12 +16,22 @@
 //! Jobs, PSI states and results are CBOR (`fetalfarm_shared::codec`), which keeps NaN and
 //! ±∞; rows written as JSON by earlier versions are still read. A row that cannot be read is
 //! an error, never taken for a missing one.
+//!
+//! A store is marked as fetalfarm's (`PRAGMA application_id`, and its schema version in
+//! `user_version`), so that an empty file, another program's database or a store of a newer
+//! version is refused by name rather than taken for a new, empty store; a new store is made
+//! whole under a temporary name and renamed into place, so that a crash while creating it
+//! leaves nothing at its path. Damage to the file itself (a page SQLite cannot read,
+//! `SQLITE_CORRUPT` or `SQLITE_NOTADB`, or a failed `PRAGMA quick_check`) is a different
+//! thing from a row that does not parse: it is noted once ([`Store::damage`]), logged with the
+//! way out (restore a backup, docs/OPERATIONS.md), and from then on nothing more is written
+//! into the file.
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::sync::Mutex;
 
 use rusqlite::types::Value;
-use rusqlite::{Connection, OptionalExtension, params};
+use rusqlite::{Connection, OpenFlags, OptionalExtension, params};
 
 use fetalfarm_shared::codec;
 use fetalfarm_shared::job::{Job, Method};
@@ -85,12 +95,33 @@ pub enum StoreError {
     /// row would silently start its work over.
     #[error("store: a stored row cannot be read: {0}")]
     Corrupt(#[from] codec::DecodeError),
+    /// The file at the store's path is not a fetalfarm store (empty, not SQLite, another
+    /// program's database, a store of a newer version): it is left as it is, never taken for
+    /// a new store.
+    #[error("{path} is not a fetalfarm job store: {reason}")]
+    NotAStore { path: String, reason: String },
+    /// The file is damaged (SQLite cannot read a page of it, or its integrity check failed):
+    /// nothing read from it can be trusted to be whole, and nothing more is written into it.
+    #[error(
+        "the job store {path} is damaged ({what}); no job is accepted or advanced: stop the coordinator and restore the latest backup (docs/OPERATIONS.md)"
+    )]
+    Damaged { path: String, what: String },
+    #[error("{path}: {source}")]
+    Io {
+        path: String,
+        source: std::io::Error,
+    },
 }
 
 impl StoreError {
     /// Whether another try may succeed.
     pub fn retryable(&self) -> bool {
         matches!(self, Self::Sql(_))
+    }
+
+    /// Whether the file itself is damaged (not one row that does not parse).
+    pub fn is_damage(&self) -> bool {
+        matches!(self, Self::Damaged { .. })
     }
 
     fn corrupt(what: &str, message: impl std::fmt::Display) -> Self {
@@ -182,6 +213,9 @@ impl Piece {
 
 pub struct Store {
     conn: Mutex<Connection>,
+    path: PathBuf,
+    /// What is wrong with the file, once damage was found (see [`Store::damage`]).
+    damage: tokio::sync::watch::Sender<Option<String>>,
 }
 
 type Res<T> = Result<T, StoreError>;
@@ -192,42 +226,195 @@ fn now() -> f64 {
         .map_or(0.0, |d| d.as_secs_f64())
 }
 
+/// SQLite's application id of a fetalfarm store (`FFS1`): tells it from other SQLite files.
+pub const APPLICATION_ID: i32 = 0x4646_5331;
+
+/// The store's schema version (`PRAGMA user_version`). 0: the stores of 0.1.0, before stores
+/// were marked; 1: marked (the tables are those of 0.1.0).
+pub const SCHEMA_VERSION: i32 = 1;
+
+/// The first 16 bytes of every SQLite database file.
+const SQLITE_HEADER: &[u8; 16] = b"SQLite format 3\0";
+
+/// Whether SQLite says the file itself is damaged.
+pub(super) fn is_damage_code(e: &rusqlite::Error) -> bool {
+    matches!(
+        e.sqlite_error_code(),
+        Some(rusqlite::ErrorCode::DatabaseCorrupt | rusqlite::ErrorCode::NotADatabase)
+    )
+}
+
+/// `path` with `suffix` added to its file name.
+pub(super) fn with_suffix(path: &Path, suffix: &str) -> PathBuf {
+    let mut s = path.as_os_str().to_os_string();
+    s.push(suffix);
+    PathBuf::from(s)
+}
+
+/// Refuses a file at a store's path that cannot be a store: a directory, an empty file, a
+/// file that is not SQLite. (Another program's SQLite database is told by
+/// [`Store::identify`].)
+pub(super) fn check_file(path: &Path, meta: &std::fs::Metadata) -> Res<()> {
+    let refuse = |reason: &str| StoreError::NotAStore {
+        path: path.display().to_string(),
+        reason: reason.to_string(),
+    };
+    if meta.is_dir() {
+        return Err(refuse("it is a directory"));
+    }
+    if meta.len() == 0 {
+        return Err(refuse(
+            "the file is empty (0 bytes). A new store is made only where no file exists: if this file holds nothing, delete it, or give another path",
+        ));
+    }
+    let mut head = [0u8; 16];
+    let read = std::fs::File::open(path).and_then(|mut f| {
+        use std::io::Read;
+        f.read_exact(&mut head)
+    });
+    match read {
+        Ok(()) if &head == SQLITE_HEADER => Ok(()),
+        Ok(()) => Err(refuse(
+            "it is not a SQLite database (its first bytes are not SQLite's header)",
+        )),
+        Err(e) if e.kind() == std::io::ErrorKind::UnexpectedEof => Err(refuse(&format!(
+            "it is not a SQLite database ({} bytes, shorter than SQLite's header)",
+            meta.len()
+        ))),
+        Err(source) => Err(StoreError::Io {
+            path: path.display().to_string(),
+            source,
+        }),
+    }
+}
+
+/// The tables of a store (those of 0.1.0; [`Store::migrate`] adds the later ones).
+const SCHEMA: &str = "CREATE TABLE IF NOT EXISTS jobs (
+         id TEXT PRIMARY KEY, seq INTEGER NOT NULL, name TEXT NOT NULL,
+         spec TEXT NOT NULL, job TEXT NOT NULL, state TEXT NOT NULL,
+         error TEXT NOT NULL DEFAULT '', created REAL NOT NULL, finished REAL,
+         seconds REAL NOT NULL DEFAULT 0, owner TEXT NOT NULL DEFAULT 'client');
+     CREATE TABLE IF NOT EXISTS psi (
+         job TEXT NOT NULL, guess INTEGER NOT NULL, state TEXT NOT NULL,
+         PRIMARY KEY (job, guess));
+     CREATE TABLE IF NOT EXISTS drivers (
+         job TEXT NOT NULL, guess INTEGER NOT NULL, state BLOB NOT NULL,
+         PRIMARY KEY (job, guess));
+     CREATE TABLE IF NOT EXISTS pieces (
+         job TEXT NOT NULL, guess INTEGER NOT NULL, iteration INTEGER NOT NULL,
+         piece INTEGER NOT NULL, vals BLOB NOT NULL,
+         PRIMARY KEY (job, guess, iteration, piece));
+     CREATE TABLE IF NOT EXISTS results (
+         job TEXT NOT NULL, guess INTEGER NOT NULL, method TEXT NOT NULL,
+         result TEXT NOT NULL, PRIMARY KEY (job, guess, method));
+     CREATE TABLE IF NOT EXISTS blobs (hash TEXT PRIMARY KEY, data BLOB NOT NULL);";
+
 impl Store {
-    /// Opens (creating if need be) the store at `path`.
+    /// Opens the store at `path`, creating it if no file is there. A file that is there but
+    /// is no fetalfarm store (empty, not SQLite, another program's database, a newer
+    /// version's store) is refused, naming the path; a store of an earlier version is brought
+    /// up to date. The file is not checked for damage here: [`check`](Self::check) does it.
     pub fn open(path: &Path) -> Res<Self> {
-        let conn = Connection::open(path)?;
-        conn.pragma_update(None, "journal_mode", "WAL")?;
-        conn.pragma_update(None, "synchronous", "NORMAL")?;
-        conn.busy_timeout(std::time::Duration::from_secs(5))?;
-        conn.execute_batch(
-            "CREATE TABLE IF NOT EXISTS jobs (
-                 id TEXT PRIMARY KEY, seq INTEGER NOT NULL, name TEXT NOT NULL,
-                 spec TEXT NOT NULL, job TEXT NOT NULL, state TEXT NOT NULL,
-                 error TEXT NOT NULL DEFAULT '', created REAL NOT NULL, finished REAL,
-                 seconds REAL NOT NULL DEFAULT 0, owner TEXT NOT NULL DEFAULT 'client');
-             CREATE TABLE IF NOT EXISTS psi (
-                 job TEXT NOT NULL, guess INTEGER NOT NULL, state TEXT NOT NULL,
-                 PRIMARY KEY (job, guess));
-             CREATE TABLE IF NOT EXISTS drivers (
-                 job TEXT NOT NULL, guess INTEGER NOT NULL, state BLOB NOT NULL,
-                 PRIMARY KEY (job, guess));
-             CREATE TABLE IF NOT EXISTS pieces (
-                 job TEXT NOT NULL, guess INTEGER NOT NULL, iteration INTEGER NOT NULL,
-                 piece INTEGER NOT NULL, vals BLOB NOT NULL,
-                 PRIMARY KEY (job, guess, iteration, piece));
-             CREATE TABLE IF NOT EXISTS results (
-                 job TEXT NOT NULL, guess INTEGER NOT NULL, method TEXT NOT NULL,
-                 result TEXT NOT NULL, PRIMARY KEY (job, guess, method));
-             CREATE TABLE IF NOT EXISTS blobs (hash TEXT PRIMARY KEY, data BLOB NOT NULL);",
-        )?;
-        Self::migrate(&conn)?;
+        let shown = || path.display().to_string();
+        match std::fs::metadata(path) {
+            Ok(meta) => check_file(path, &meta)?,
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => Self::create(path)?,
+            Err(source) => {
+                return Err(StoreError::Io {
+                    path: shown(),
+                    source,
+                });
+            }
+        }
+        // Damage found this early is an error of the opening (there is no store to note it).
+        let damaged = |e: StoreError| match e {
+            StoreError::Sql(e) if is_damage_code(&e) => StoreError::Damaged {
+                path: shown(),
+                what: e.to_string(),
+            },
+            e => e,
+        };
+        // The file exists now: never created here, whatever happens to it meanwhile.
+        let flags = OpenFlags::SQLITE_OPEN_READ_WRITE | OpenFlags::SQLITE_OPEN_NO_MUTEX;
+        let conn = Connection::open_with_flags(path, flags).map_err(|e| damaged(e.into()))?;
+        (|| {
+            conn.pragma_update(None, "journal_mode", "WAL")?;
+            conn.pragma_update(None, "synchronous", "NORMAL")?;
+            conn.busy_timeout(std::time::Duration::from_secs(5))?;
+            Self::identify(&conn, path)?;
+            conn.execute_batch(SCHEMA)?;
+            Self::migrate(&conn)
+        })()
+        .map_err(damaged)?;
         Ok(Self {
             conn: Mutex::new(conn),
+            path: path.to_path_buf(),
+            damage: tokio::sync::watch::channel(None).0,
         })
     }
 
+    /// Makes a new store at `path`: whole, under a temporary name next to it, then renamed
+    /// into place.
+    fn create(path: &Path) -> Res<()> {
+        let tmp = with_suffix(path, &format!(".creating-{}", std::process::id()));
+        let made = (|| {
+            let conn = Connection::open(&tmp)?;
+            conn.pragma_update(None, "journal_mode", "WAL")?;
+            conn.execute_batch(SCHEMA)?;
+            Self::migrate(&conn)?;
+            // Closing the only connection checkpoints the WAL into the file and removes it.
+            conn.close().map_err(|(_, e)| e)?;
+            std::fs::rename(&tmp, path).map_err(|source| StoreError::Io {
+                path: path.display().to_string(),
+                source,
+            })
+        })();
+        if made.is_err() {
+            for suffix in ["", "-wal", "-shm"] {
+                let _ = std::fs::remove_file(with_suffix(&tmp, suffix));
+            }
+        }
+        made
+    }
+
+    /// Refuses a SQLite database that is not a fetalfarm store, or a store of a newer
+    /// version (whose rows this version may misread).
+    pub(super) fn identify(conn: &Connection, path: &Path) -> Res<()> {
+        let refuse = |reason: String| StoreError::NotAStore {
+            path: path.display().to_string(),
+            reason,
+        };
+        let app: i32 = conn.query_row("PRAGMA application_id", [], |r| r.get(0))?;
+        let version: i32 = conn.query_row("PRAGMA user_version", [], |r| r.get(0))?;
+        let has_jobs = conn
+            .prepare("SELECT 1 FROM sqlite_master WHERE type = 'table' AND name = 'jobs'")?
+            .exists([])?;
+        match app {
+            APPLICATION_ID => {}
+            // A store of 0.1.0, before stores were marked.
+            0 if has_jobs && version == 0 => {}
+            0 => {
+                return Err(refuse(
+                    "it is a SQLite database without fetalfarm's tables".into(),
+                ));
+            }
+            other => {
+                return Err(refuse(format!(
+                    "it is another program's SQLite database (application id {other:#x})"
+                )));
+            }
+        }
+        if version > SCHEMA_VERSION {
+            return Err(refuse(format!(
+                "it was written by a newer fetalfarm (store schema {version}, this one knows up to {SCHEMA_VERSION}): use that version, or a backup made before the upgrade"
+            )));
+        }
+        Ok(())
+    }
+
     /// Brings a store written by an earlier version up to date, in one transaction: jobs get
-    /// an owner (`client`, the single-token user), and the blobs each job uses are recorded.
+    /// an owner (`client`, the single-token user), the blobs each job uses are recorded, and
+    /// the store is marked as fetalfarm's, of this schema version.
     fn migrate(conn: &Connection) -> Res<()> {
         let tx = conn.unchecked_transaction()?;
         let has_owner = tx
@@ -268,7 +455,110 @@ impl Store {
                 )?;
             }
         }
+        let app: i32 = tx.query_row("PRAGMA application_id", [], |r| r.get(0))?;
+        if app != APPLICATION_ID {
+            tx.pragma_update(None, "application_id", APPLICATION_ID)?;
+        }
+        let version: i32 = tx.query_row("PRAGMA user_version", [], |r| r.get(0))?;
+        if version != SCHEMA_VERSION {
+            tx.pragma_update(None, "user_version", SCHEMA_VERSION)?;
+        }
         Ok(tx.commit()?)
+    }
+
+    /// The store's file.
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+
+    /// What is wrong with the file, if damage was found: by [`check`](Self::check), or by
+    /// SQLite while reading or writing. Once found it stays (the file does not mend itself):
+    /// writes are refused from then on, reads are still tried.
+    pub fn damage(&self) -> Option<String> {
+        self.damage.borrow().clone()
+    }
+
+    /// Follows [`damage`](Self::damage): the receiver sees it change once.
+    pub fn watch_damage(&self) -> tokio::sync::watch::Receiver<Option<String>> {
+        self.damage.subscribe()
+    }
+
+    /// Notes damage to the file (the first note stands), and logs it with the way out.
+    pub fn mark_damaged(&self, what: &str) {
+        let first = self.damage.send_if_modified(|d| {
+            if d.is_some() {
+                return false;
+            }
+            *d = Some(what.to_string());
+            true
+        });
+        if first {
+            tracing::error!(
+                store = %self.path.display(),
+                "the job store is damaged: {what}. Nothing more is written into it and no job is accepted or advanced (gRPC health: NOT_SERVING). Stop the coordinator, restore the latest backup over the store (docs/OPERATIONS.md) and start it again; the jobs resume from the backup."
+            );
+        }
+    }
+
+    /// `Err(Damaged)` once the file is known to be damaged.
+    pub fn check_sound(&self) -> Res<()> {
+        match self.damage() {
+            None => Ok(()),
+            Some(what) => Err(StoreError::Damaged {
+                path: self.path.display().to_string(),
+                what,
+            }),
+        }
+    }
+
+    /// Checks the whole file (`PRAGMA quick_check`: every page, record and free list, not
+    /// the indexes against their tables) through a connection of its own, so that the
+    /// coordinator's reads and writes go on meanwhile (WAL). Damage found is noted
+    /// ([`damage`](Self::damage)) and is the error.
+    pub fn check(&self) -> Res<()> {
+        let checked = (|| {
+            let conn = Connection::open_with_flags(
+                &self.path,
+                OpenFlags::SQLITE_OPEN_READ_ONLY | OpenFlags::SQLITE_OPEN_NO_MUTEX,
+            )?;
+            conn.busy_timeout(std::time::Duration::from_secs(5))?;
+            let mut st = conn.prepare("PRAGMA quick_check(10)")?;
+            let found: Vec<String> = st
+                .query_map([], |r| r.get(0))?
+                .collect::<rusqlite::Result<_>>()?;
+            if found.len() == 1 && found[0] == "ok" {
+                return Ok(());
+            }
+            let what = format!("PRAGMA quick_check: {}", found.join("; "));
+            self.mark_damaged(&what);
+            self.check_sound()
+        })();
+        // SQLite may stop the check itself on a page it cannot read.
+        if let Err(StoreError::Sql(e)) = &checked
+            && is_damage_code(e)
+        {
+            self.mark_damaged(&format!("PRAGMA quick_check: {e}"));
+            return self.check_sound();
+        }
+        checked
+    }
+
+    /// Runs a read, noting damage that SQLite reports.
+    fn reading<T>(&self, f: impl FnOnce() -> Res<T>) -> Res<T> {
+        f().map_err(|e| match e {
+            StoreError::Sql(e) if is_damage_code(&e) => {
+                self.mark_damaged(&format!("SQLite: {e}"));
+                self.check_sound().err().unwrap_or(StoreError::Sql(e))
+            }
+            e => e,
+        })
+    }
+
+    /// Runs a write, unless the file is known to be damaged: writing into a damaged file can
+    /// only spread the damage (and a job accepted into it would be lost with it).
+    fn writing<T>(&self, f: impl FnOnce() -> Res<T>) -> Res<T> {
+        self.check_sound()?;
+        self.reading(f)
     }
 
     fn conn(&self) -> std::sync::MutexGuard<'_, Connection> {
@@ -292,6 +582,7 @@ impl Store {
         job: &Job,
         quota: Option<usize>,
     ) -> Res<Result<(), usize>> {
+        self.writing(|| {
         let c = self.conn();
         let tx = c.unchecked_transaction()?;
         if let Some(q) = quota {
@@ -313,111 +604,127 @@ impl Store {
         )?;
         tx.commit()?;
         Ok(Ok(()))
+        })
     }
 
     /// Deletes a job: its rows in every table and the blobs no other job uses, in one
     /// transaction (a crash leaves all of it or none). Returns whether the job existed.
     pub fn delete_job(&self, id: &str) -> Res<bool> {
-        let c = self.conn();
-        let tx = c.unchecked_transaction()?;
-        tx.execute(
-            "DELETE FROM blobs WHERE hash IN (SELECT hash FROM job_blobs WHERE job = ?1)
+        self.writing(|| {
+            let c = self.conn();
+            let tx = c.unchecked_transaction()?;
+            tx.execute(
+                "DELETE FROM blobs WHERE hash IN (SELECT hash FROM job_blobs WHERE job = ?1)
                  AND hash NOT IN (SELECT hash FROM job_blobs WHERE job <> ?1)",
-            [id],
-        )?;
-        for table in ["job_blobs", "results", "pieces", "drivers", "psi"] {
-            tx.execute(&format!("DELETE FROM {table} WHERE job = ?1"), [id])?;
-        }
-        let n = tx.execute("DELETE FROM jobs WHERE id = ?1", [id])?;
-        tx.commit()?;
-        Ok(n == 1)
+                [id],
+            )?;
+            for table in ["job_blobs", "results", "pieces", "drivers", "psi"] {
+                tx.execute(&format!("DELETE FROM {table} WHERE job = ?1"), [id])?;
+            }
+            let n = tx.execute("DELETE FROM jobs WHERE id = ?1", [id])?;
+            tx.commit()?;
+            Ok(n == 1)
+        })
     }
 
     /// The jobs in a final state (done, failed, cancelled) that finished before `cutoff`
     /// (Unix time, s), oldest first.
     pub fn finished_before(&self, cutoff: f64) -> Res<Vec<String>> {
-        let c = self.conn();
-        let mut st = c.prepare(
-            "SELECT id FROM jobs WHERE state IN ('done', 'failed', 'cancelled')
+        self.reading(|| {
+            let c = self.conn();
+            let mut st = c.prepare(
+                "SELECT id FROM jobs WHERE state IN ('done', 'failed', 'cancelled')
                  AND finished IS NOT NULL AND finished < ?1 ORDER BY finished",
-        )?;
-        Ok(st
-            .query_map([cutoff], |r| r.get(0))?
-            .collect::<rusqlite::Result<_>>()?)
+            )?;
+            Ok(st
+                .query_map([cutoff], |r| r.get(0))?
+                .collect::<rusqlite::Result<_>>()?)
+        })
     }
 
     /// Rows per table that belong to job `id` (blobs: those it uses), for checks.
     pub fn rows_of(&self, id: &str) -> Res<Vec<(&'static str, u64)>> {
-        let c = self.conn();
-        let mut out = Vec::new();
-        for (table, col) in [
-            ("jobs", "id"),
-            ("psi", "job"),
-            ("drivers", "job"),
-            ("pieces", "job"),
-            ("results", "job"),
-            ("job_blobs", "job"),
-        ] {
+        self.reading(|| {
+            let c = self.conn();
+            let mut out = Vec::new();
+            for (table, col) in [
+                ("jobs", "id"),
+                ("psi", "job"),
+                ("drivers", "job"),
+                ("pieces", "job"),
+                ("results", "job"),
+                ("job_blobs", "job"),
+            ] {
+                let n: u64 = c.query_row(
+                    &format!("SELECT COUNT(*) FROM {table} WHERE {col} = ?1"),
+                    [id],
+                    |r| r.get(0),
+                )?;
+                out.push((table, n));
+            }
             let n: u64 = c.query_row(
-                &format!("SELECT COUNT(*) FROM {table} WHERE {col} = ?1"),
-                [id],
-                |r| r.get(0),
-            )?;
-            out.push((table, n));
-        }
-        let n: u64 = c.query_row(
             "SELECT COUNT(*) FROM blobs WHERE hash IN (SELECT hash FROM job_blobs WHERE job = ?1)",
             [id],
             |r| r.get(0),
         )?;
-        out.push(("blobs", n));
-        Ok(out)
+            out.push(("blobs", n));
+            Ok(out)
+        })
     }
 
     /// Rows in each table, for checks.
     pub fn table_rows(&self) -> Res<Vec<(&'static str, u64)>> {
-        let c = self.conn();
-        let mut out = Vec::new();
-        for table in [
-            "jobs",
-            "psi",
-            "drivers",
-            "pieces",
-            "results",
-            "job_blobs",
-            "blobs",
-        ] {
-            let n: u64 = c.query_row(&format!("SELECT COUNT(*) FROM {table}"), [], |r| r.get(0))?;
-            out.push((table, n));
-        }
-        Ok(out)
+        self.reading(|| {
+            let c = self.conn();
+            let mut out = Vec::new();
+            for table in [
+                "jobs",
+                "psi",
+                "drivers",
+                "pieces",
+                "results",
+                "job_blobs",
+                "blobs",
+            ] {
+                let n: u64 =
+                    c.query_row(&format!("SELECT COUNT(*) FROM {table}"), [], |r| r.get(0))?;
+                out.push((table, n));
+            }
+            Ok(out)
+        })
     }
 
     pub fn set_state(&self, id: &str, state: JobState, error: &str) -> Res<()> {
+        self.writing(|| {
         let finished = state.is_final().then(now);
         self.conn().execute(
             "UPDATE jobs SET state = ?2, error = ?3, finished = COALESCE(?4, finished) WHERE id = ?1",
             params![id, state.as_str(), error, finished],
         )?;
         Ok(())
+        })
     }
 
     /// Marks a job running unless it has already ended (a cancel can come before its driver
     /// starts); returns whether it runs.
     pub fn start(&self, id: &str) -> Res<bool> {
+        self.writing(|| {
         let n = self.conn().execute(
             "UPDATE jobs SET state = 'running', error = '' WHERE id = ?1 AND state IN ('queued', 'running')",
             params![id],
         )?;
         Ok(n == 1)
+        })
     }
 
     pub fn add_seconds(&self, id: &str, s: f64) -> Res<()> {
-        self.conn().execute(
-            "UPDATE jobs SET seconds = seconds + ?2 WHERE id = ?1",
-            params![id, s],
-        )?;
-        Ok(())
+        self.writing(|| {
+            self.conn().execute(
+                "UPDATE jobs SET seconds = seconds + ?2 WHERE id = ?1",
+                params![id, s],
+            )?;
+            Ok(())
+        })
     }
 
     /// The columns of a job row as stored; [`Self::parse_row`] reads them.
@@ -455,15 +762,17 @@ impl Store {
     const COLS: &'static str = "id, name, job, state, error, created, finished, seconds, owner";
 
     pub fn job(&self, id: &str) -> Res<Option<JobRow>> {
-        self.conn()
-            .query_row(
-                &format!("SELECT {} FROM jobs WHERE id = ?1", Self::COLS),
-                [id],
-                Self::raw_row,
-            )
-            .optional()?
-            .map(Self::parse_row)
-            .transpose()
+        self.reading(|| {
+            self.conn()
+                .query_row(
+                    &format!("SELECT {} FROM jobs WHERE id = ?1", Self::COLS),
+                    [id],
+                    Self::raw_row,
+                )
+                .optional()?
+                .map(Self::parse_row)
+                .transpose()
+        })
     }
 
     /// Every readable job, in submission order. A row that cannot be read is logged and
@@ -471,21 +780,23 @@ impl Store {
     /// ([`Self::job`]) it is an error, and a coordinator starting parks its job with the
     /// reason.
     pub fn jobs(&self) -> Res<Vec<JobRow>> {
-        let raws: Vec<RawJob> = {
-            let c = self.conn();
-            let mut st = c.prepare(&format!("SELECT {} FROM jobs ORDER BY seq", Self::COLS))?;
-            st.query_map([], Self::raw_row)?
-                .collect::<rusqlite::Result<_>>()?
-        };
-        let mut out = Vec::with_capacity(raws.len());
-        for raw in raws {
-            match Self::parse_row(raw) {
-                Ok(r) => out.push(r),
-                Err(e @ StoreError::Corrupt(_)) => tracing::error!("{e}"),
-                Err(e) => return Err(e),
+        self.reading(|| {
+            let raws: Vec<RawJob> = {
+                let c = self.conn();
+                let mut st = c.prepare(&format!("SELECT {} FROM jobs ORDER BY seq", Self::COLS))?;
+                st.query_map([], Self::raw_row)?
+                    .collect::<rusqlite::Result<_>>()?
+            };
+            let mut out = Vec::with_capacity(raws.len());
+            for raw in raws {
+                match Self::parse_row(raw) {
+                    Ok(r) => out.push(r),
+                    Err(e @ StoreError::Corrupt(_)) => tracing::error!("{e}"),
+                    Err(e) => return Err(e),
+                }
             }
-        }
-        Ok(out)
+            Ok(out)
+        })
     }
 
     /// Every job not in a final state; the first row that cannot be read is the error.
@@ -499,21 +810,23 @@ impl Store {
     /// Every job not in a final state (parked ones included), each read on its own: a row
     /// that cannot be read is its id and the error, and does not hide the others.
     pub fn unfinished(&self) -> Res<Vec<Result<JobRow, (String, StoreError)>>> {
-        let ids: Vec<(String, String)> = {
-            let c = self.conn();
-            let mut st = c.prepare("SELECT id, state FROM jobs ORDER BY seq")?;
-            st.query_map([], |r| Ok((r.get(0)?, r.get(1)?)))?
-                .collect::<rusqlite::Result<_>>()?
-        };
-        Ok(ids
-            .into_iter()
-            .filter(|(_, state)| JobState::parse(state).is_none_or(|s| !s.is_final()))
-            .filter_map(|(id, _)| match self.job(&id) {
-                Ok(Some(row)) => Some(Ok(row)),
-                Ok(None) => None,
-                Err(e) => Some(Err((id, e))),
-            })
-            .collect())
+        self.reading(|| {
+            let ids: Vec<(String, String)> = {
+                let c = self.conn();
+                let mut st = c.prepare("SELECT id, state FROM jobs ORDER BY seq")?;
+                st.query_map([], |r| Ok((r.get(0)?, r.get(1)?)))?
+                    .collect::<rusqlite::Result<_>>()?
+            };
+            Ok(ids
+                .into_iter()
+                .filter(|(_, state)| JobState::parse(state).is_none_or(|s| !s.is_final()))
+                .filter_map(|(id, _)| match self.job(&id) {
+                    Ok(Some(row)) => Some(Ok(row)),
+                    Ok(None) => None,
+                    Err(e) => Some(Err((id, e))),
+                })
+                .collect())
+        })
     }
 
     /// The value of one column of one row, if the row exists, decoded.
@@ -523,15 +836,18 @@ impl Store {
         params: impl rusqlite::Params,
         what: impl FnOnce() -> String,
     ) -> Res<Option<T>> {
-        let v: Option<Value> = self
-            .conn()
-            .prepare_cached(sql)?
-            .query_row(params, |r| r.get(0))
-            .optional()?;
-        v.map(|v| decode(v, &what())).transpose()
+        self.reading(|| {
+            let v: Option<Value> = self
+                .conn()
+                .prepare_cached(sql)?
+                .query_row(params, |r| r.get(0))
+                .optional()?;
+            v.map(|v| decode(v, &what())).transpose()
+        })
     }
 
     pub fn save_psi(&self, job: &str, guess: u32, psi: &Psi) -> Res<()> {
+        self.writing(|| {
         let c = self.conn();
         let tx = c.unchecked_transaction()?;
         tx.prepare_cached(
@@ -542,6 +858,7 @@ impl Store {
         tx.prepare_cached("DELETE FROM pieces WHERE job = ?1 AND guess = ?2")?
             .execute(params![job, guess])?;
         Ok(tx.commit()?)
+        })
     }
 
     /// The PSI state of a guess in its PSI stage: its driver's, or a PSI row stored by an
@@ -560,6 +877,7 @@ impl Store {
     /// Stores the state of a guess's driver (after a tell), and forgets the pieces of the
     /// batch it answered.
     pub fn save_driver(&self, job: &str, guess: u32, driver: &GuessDriver) -> Res<()> {
+        self.writing(|| {
         let c = self.conn();
         let tx = c.unchecked_transaction()?;
         tx.execute(
@@ -571,6 +889,7 @@ impl Store {
             params![job, guess],
         )?;
         Ok(tx.commit()?)
+        })
     }
 
     /// The stored driver of a guess. A row that does not parse is an error, not a miss:
@@ -587,6 +906,7 @@ impl Store {
     /// PSI job, one piece per evaluation task: the farm's piece writer gathers the pieces
     /// that wait and commits them together).
     pub fn save_pieces<'a>(&self, pieces: impl IntoIterator<Item = &'a Piece>) -> Res<()> {
+        self.writing(|| {
         let c = self.conn();
         let tx = c.unchecked_transaction()?;
         {
@@ -598,6 +918,7 @@ impl Store {
             }
         }
         Ok(tx.commit()?)
+        })
     }
 
     pub fn save_piece(
@@ -614,39 +935,43 @@ impl Store {
     /// The stored pieces of a PSI block. A piece whose bytes are not whole f64 values is
     /// an error, not a shorter piece.
     pub fn pieces(&self, job: &str, guess: u32, iteration: u32) -> Res<Vec<(u32, Vec<f64>)>> {
-        let rows: Vec<(u32, Vec<u8>)> = {
-            let c = self.conn();
-            let mut st = c.prepare_cached(
+        self.reading(|| {
+            let rows: Vec<(u32, Vec<u8>)> = {
+                let c = self.conn();
+                let mut st = c.prepare_cached(
                 "SELECT piece, vals FROM pieces WHERE job = ?1 AND guess = ?2 AND iteration = ?3",
             )?;
-            st.query_map(params![job, guess, iteration], |r| {
-                Ok((r.get(0)?, r.get(1)?))
-            })?
-            .collect::<rusqlite::Result<_>>()?
-        };
-        rows.into_iter()
-            .map(|(k, b)| {
-                if !b.len().is_multiple_of(8) {
-                    return Err(StoreError::corrupt(
-                        &format!("piece {k} of job {job} guess {guess} block {iteration}"),
-                        format!("{} bytes are not whole f64 values", b.len()),
-                    ));
-                }
-                let v = b
-                    .chunks_exact(8)
-                    .map(|c| f64::from_le_bytes(c.try_into().expect("8 bytes")))
-                    .collect();
-                Ok((k, v))
-            })
-            .collect()
+                st.query_map(params![job, guess, iteration], |r| {
+                    Ok((r.get(0)?, r.get(1)?))
+                })?
+                .collect::<rusqlite::Result<_>>()?
+            };
+            rows.into_iter()
+                .map(|(k, b)| {
+                    if !b.len().is_multiple_of(8) {
+                        return Err(StoreError::corrupt(
+                            &format!("piece {k} of job {job} guess {guess} block {iteration}"),
+                            format!("{} bytes are not whole f64 values", b.len()),
+                        ));
+                    }
+                    let v = b
+                        .chunks_exact(8)
+                        .map(|c| f64::from_le_bytes(c.try_into().expect("8 bytes")))
+                        .collect();
+                    Ok((k, v))
+                })
+                .collect()
+        })
     }
 
     pub fn save_result(&self, job: &str, r: &RunResult) -> Res<()> {
+        self.writing(|| {
         self.conn().execute(
             "INSERT OR REPLACE INTO results (job, guess, method, result) SELECT ?1, ?2, ?3, ?4 WHERE EXISTS (SELECT 1 FROM jobs WHERE id = ?1)",
             params![job, r.guess, r.method.name(), codec::to_bytes(r)],
         )?;
         Ok(())
+        })
     }
 
     pub fn result(&self, job: &str, guess: u32, method: Method) -> Res<Option<RunResult>> {
@@ -659,19 +984,21 @@ impl Store {
 
     /// Every stage result of a job, by guess then method.
     pub fn results(&self, job: &str) -> Res<Vec<RunResult>> {
-        let rows: Vec<(u32, String, Value)> = {
-            let c = self.conn();
-            let mut st =
-                c.prepare_cached("SELECT guess, method, result FROM results WHERE job = ?1")?;
-            st.query_map([job], |r| Ok((r.get(0)?, r.get(1)?, r.get(2)?)))?
-                .collect::<rusqlite::Result<_>>()?
-        };
-        let mut v: Vec<RunResult> = rows
-            .into_iter()
-            .map(|(g, m, v)| decode(v, &format!("result of job {job} guess {g} {m}")))
-            .collect::<Res<_>>()?;
-        v.sort_by_key(|r| (r.guess, r.method));
-        Ok(v)
+        self.reading(|| {
+            let rows: Vec<(u32, String, Value)> = {
+                let c = self.conn();
+                let mut st =
+                    c.prepare_cached("SELECT guess, method, result FROM results WHERE job = ?1")?;
+                st.query_map([job], |r| Ok((r.get(0)?, r.get(1)?, r.get(2)?)))?
+                    .collect::<rusqlite::Result<_>>()?
+            };
+            let mut v: Vec<RunResult> = rows
+                .into_iter()
+                .map(|(g, m, v)| decode(v, &format!("result of job {job} guess {g} {m}")))
+                .collect::<Res<_>>()?;
+            v.sort_by_key(|r| (r.guess, r.method));
+            Ok(v)
+        })
     }
 
     /// Makes the store full, as a full disk would, for fault drills: the file is capped at
@@ -681,41 +1008,46 @@ impl Store {
     /// their own pages still succeed; the first that needs a page fails (`SQLITE_FULL`).
     /// Returns the page count it is capped at. [`unfill`](Self::unfill) gives the space back.
     pub fn fill(&self) -> Res<u64> {
-        let c = self.conn();
-        c.execute_batch("CREATE TABLE IF NOT EXISTS ballast (data BLOB NOT NULL)")?;
-        let pages: u64 = c.query_row("PRAGMA page_count", [], |r| r.get(0))?;
-        c.query_row(&format!("PRAGMA max_page_count = {pages}"), [], |r| {
-            r.get::<_, u64>(0)
-        })?;
-        let mut st = c.prepare("INSERT INTO ballast (data) VALUES (zeroblob(?1))")?;
-        for size in [1 << 16, 1 << 12, 1 << 9, 1 << 6] {
-            loop {
-                match st.execute([size]) {
-                    Ok(_) => {}
-                    Err(rusqlite::Error::SqliteFailure(e, _))
-                        if e.code == rusqlite::ErrorCode::DiskFull =>
-                    {
-                        break;
+        self.writing(|| {
+            let c = self.conn();
+            c.execute_batch("CREATE TABLE IF NOT EXISTS ballast (data BLOB NOT NULL)")?;
+            let pages: u64 = c.query_row("PRAGMA page_count", [], |r| r.get(0))?;
+            c.query_row(&format!("PRAGMA max_page_count = {pages}"), [], |r| {
+                r.get::<_, u64>(0)
+            })?;
+            let mut st = c.prepare("INSERT INTO ballast (data) VALUES (zeroblob(?1))")?;
+            for size in [1 << 16, 1 << 12, 1 << 9, 1 << 6] {
+                loop {
+                    match st.execute([size]) {
+                        Ok(_) => {}
+                        Err(rusqlite::Error::SqliteFailure(e, _))
+                            if e.code == rusqlite::ErrorCode::DiskFull =>
+                        {
+                            break;
+                        }
+                        Err(e) => return Err(e.into()),
                     }
-                    Err(e) => return Err(e.into()),
                 }
             }
-        }
-        Ok(pages)
+            Ok(pages)
+        })
     }
 
     /// Lifts the cap of [`fill`](Self::fill) and drops its ballast.
     pub fn unfill(&self) -> Res<()> {
-        let c = self.conn();
-        c.query_row("PRAGMA max_page_count = 4294967294", [], |r| {
-            r.get::<_, u64>(0)
-        })?;
-        Ok(c.execute_batch("DROP TABLE IF EXISTS ballast")?)
+        self.writing(|| {
+            let c = self.conn();
+            c.query_row("PRAGMA max_page_count = 4294967294", [], |r| {
+                r.get::<_, u64>(0)
+            })?;
+            Ok(c.execute_batch("DROP TABLE IF EXISTS ballast")?)
+        })
     }
 
     /// Stores a blob that job `job` uses, recording the use (nothing while the job row is
     /// gone).
     pub fn put_job_blob(&self, job: &str, hash: &str, data: &[u8]) -> Res<()> {
+        self.writing(|| {
         let c = self.conn();
         let tx = c.unchecked_transaction()?;
         let n = tx.execute(
@@ -733,15 +1065,18 @@ impl Store {
             )?;
         }
         Ok(tx.commit()?)
+        })
     }
 
     pub fn blob(&self, hash: &str) -> Res<Option<Vec<u8>>> {
-        Ok(self
-            .conn()
-            .query_row("SELECT data FROM blobs WHERE hash = ?1", [hash], |r| {
-                r.get(0)
-            })
-            .optional()?)
+        self.reading(|| {
+            Ok(self
+                .conn()
+                .query_row("SELECT data FROM blobs WHERE hash = ?1", [hash], |r| {
+                    r.get(0)
+                })
+                .optional()?)
+        })
     }
 }
 
@@ -977,6 +1312,113 @@ mod tests {
         assert_eq!(ins("a3", "alice"), Ok(()), "a finished job frees its place");
         assert_eq!(store.job("a3").unwrap().unwrap().owner, "alice");
         assert_eq!(store.job("a4").unwrap().map(|r| r.id), None);
+    }
+
+    #[test]
+    fn an_empty_or_foreign_file_is_refused_by_name_and_a_new_store_is_marked() {
+        let dir = tempfile::tempdir().unwrap();
+        let refused = |path: &Path| {
+            let e = Store::open(path).err().expect("refused");
+            assert!(matches!(e, StoreError::NotAStore { .. }), "{e}");
+            let msg = e.to_string();
+            assert!(msg.contains(&path.display().to_string()), "{msg}");
+            msg
+        };
+        let empty = dir.path().join("empty.db");
+        std::fs::write(&empty, b"").unwrap();
+        assert!(refused(&empty).contains("empty (0 bytes)"));
+        assert_eq!(
+            std::fs::metadata(&empty).unwrap().len(),
+            0,
+            "left as it was"
+        );
+        let text = dir.path().join("notes.db");
+        std::fs::write(&text, "not a database, but longer than a SQLite header").unwrap();
+        assert!(refused(&text).contains("not a SQLite database"));
+        let short = dir.path().join("short.db");
+        std::fs::write(&short, b"SQLite").unwrap();
+        assert!(refused(&short).contains("6 bytes"));
+        assert!(refused(dir.path()).contains("directory"));
+        let other = dir.path().join("other.db");
+        Connection::open(&other)
+            .unwrap()
+            .execute_batch("CREATE TABLE t (x)")
+            .unwrap();
+        assert!(refused(&other).contains("without fetalfarm's tables"));
+        let app = dir.path().join("app.db");
+        Connection::open(&app)
+            .unwrap()
+            .execute_batch("PRAGMA application_id = 42; CREATE TABLE jobs (x)")
+            .unwrap();
+        assert!(refused(&app).contains("another program's SQLite database (application id 0x2a)"));
+
+        // A new store is marked, and made without a temporary file left behind.
+        let fresh = dir.path().join("fresh.db");
+        drop(Store::open(&fresh).unwrap());
+        let c = Connection::open(&fresh).unwrap();
+        let pragma = |name: &str| -> i32 {
+            c.query_row(&format!("PRAGMA {name}"), [], |r| r.get(0))
+                .unwrap()
+        };
+        assert_eq!(pragma("application_id"), APPLICATION_ID);
+        assert_eq!(pragma("user_version"), SCHEMA_VERSION);
+        let left: Vec<String> = std::fs::read_dir(dir.path())
+            .unwrap()
+            .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+            .filter(|n| n.contains(".creating-"))
+            .collect();
+        assert!(left.is_empty(), "{left:?}");
+        // One of a newer version is refused (its rows may mean something else).
+        c.execute_batch("PRAGMA user_version = 99").unwrap();
+        drop(c);
+        assert!(refused(&fresh).contains("newer fetalfarm (store schema 99"));
+    }
+
+    #[test]
+    fn damage_sqlite_reports_is_noted_at_once_and_nothing_more_is_written() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("s.db");
+        let job = job();
+        let root: i64 = {
+            let store = Store::open(&path).unwrap();
+            store.insert_job("j", "", &job).unwrap();
+            store
+                .save_driver("j", 0, &GuessDriver::new(&job, 0))
+                .unwrap();
+            let c = store.conn();
+            c.query_row(
+                "SELECT rootpage FROM sqlite_master WHERE name = 'drivers'",
+                [],
+                |r| r.get(0),
+            )
+            .unwrap()
+        };
+        // Garbage over the root page of the drivers table (closed: the WAL is in the file).
+        {
+            use std::io::{Seek, SeekFrom, Write};
+            let mut f = std::fs::OpenOptions::new().write(true).open(&path).unwrap();
+            f.seek(SeekFrom::Start((root as u64 - 1) * 4096)).unwrap();
+            f.write_all(&[0xa5; 4096]).unwrap();
+        }
+        let store = Store::open(&path).unwrap();
+        assert_eq!(store.damage(), None, "not looked at yet");
+        let e = store.driver("j", 0).unwrap_err();
+        assert!(e.is_damage() && !e.retryable(), "{e}");
+        let msg = e.to_string();
+        assert!(msg.contains(&path.display().to_string()), "{msg}");
+        assert!(msg.contains("restore the latest backup"), "{msg}");
+        assert!(store.damage().is_some());
+        // Nothing more goes into the file; what is readable still is.
+        let e = store.insert_job("k", "", &job).unwrap_err();
+        assert!(e.is_damage(), "{e}");
+        assert!(
+            store
+                .set_state("j", JobState::Parked, "x")
+                .unwrap_err()
+                .is_damage()
+        );
+        assert_eq!(store.job("j").unwrap().unwrap().state, JobState::Queued);
+        assert!(store.check().unwrap_err().is_damage());
     }
 
     #[test]
