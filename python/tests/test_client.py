@@ -144,3 +144,32 @@ def test_a_wrong_token_or_no_coordinator_is_a_farm_error(farm):
         ff.Client("http://127.0.0.1:1", "x")
     with pytest.raises(ff.FarmError):
         ff.Client(url, token="x").results("no-such-job")
+
+
+def test_files_travel_as_content_and_a_path_alone_is_refused(farm, tmp_path):
+    """The coordinator opens no file a job names: the client reads and ships each one (an
+    empty one is refused here, naming it), and a spec naming a file without its content is
+    refused by the coordinator, naming the field, however it was sent."""
+    url, token = farm
+    client = ff.Client(url, token)
+    empty = tmp_path / "empty.csv"
+    empty.write_text("")
+    with pytest.raises(ff.JobError) as e:
+        client.submit(case="C", targets=str(empty))
+    assert e.value.field == "targets"
+    assert "empty.csv is empty" in str(e.value)
+    # A recording's file is shipped as its content; a missing one is refused by name.
+    with pytest.raises(ff.JobError) as e:
+        client.submit(recording=[{"tracing": "Q_PLAC", "unit": "ml/s",
+                                  "file": str(tmp_path / "missing.csv")}])
+    assert e.value.field == "recording[0].file"
+    # Bypassing the client's reading: the coordinator refuses the bare path.
+    secret = tmp_path / "secret.toml"
+    secret.write_text("[parameters]\nR_PLAC = 6.0 # canary-41c7\n")
+    for field in ("truth", "targets"):
+        spec = f'{{"case": "C", "guesses": 1, "{field}": "{secret}"}}'
+        with pytest.raises(ff.JobError) as e:
+            client._native.submit(spec, None, None)
+        assert e.value.field == field
+        assert "did not come with the job" in str(e.value)
+        assert "canary-41c7" not in str(e.value)
