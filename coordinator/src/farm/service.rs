@@ -179,7 +179,8 @@ fn internal<E: std::fmt::Display>(e: E) -> Status {
 /// store that may recover (retry), or a stored row that cannot be read (it will not).
 impl From<FarmError> for Status {
     fn from(e: FarmError) -> Self {
-        let msg = e.to_string();
+        // A job's error may quote the caller's own data (a parser's line): a short excerpt.
+        let msg = fetalfarm_shared::files::bounded_message(&e.to_string(), limits::MAX_ERROR_CHARS);
         match e {
             FarmError::TooLarge { .. } | FarmError::Spec(_) | FarmError::Job(_) => {
                 Status::invalid_argument(msg)
@@ -550,6 +551,11 @@ impl ClientService for Clients {
                 return;
             }
             loop {
+                // A damaged store advances no job: the watch ends, saying why.
+                if let Err(e) = farm.store.check_sound() {
+                    let _ = tx.send(Err(e.into())).await;
+                    return;
+                }
                 let next = tokio::select! {
                     // The client went away: end now, not at the next send.
                     _ = tx.closed() => return,
