@@ -309,6 +309,10 @@ async fn damage_found_while_serving_stops_the_jobs_and_turns_health_off() {
     let dir = tempfile::tempdir().unwrap();
     let (r, _stop) = support::serve(support::serve_config(dir.path())).await;
     assert_eq!(health(&r, "").await, ServingStatus::Serving);
+    // The HTTP probe says the same as gRPC health.
+    let probe = fetalfarm_coordinator::web::metrics_router(r.farm.clone());
+    let ok = support::call(&probe, "GET", "/healthz", &[], "").await;
+    assert_eq!((ok.status.as_u16(), ok.text().as_str()), (200, "ok\n"));
     let mut c = connect(&r).await;
     // No worker: the job waits for its first block.
     let id = client::submit(&mut c, &small_job()).await.unwrap();
@@ -342,6 +346,9 @@ async fn damage_found_while_serving_stops_the_jobs_and_turns_health_off() {
     .await
     .expect("the watch ends");
     assert!(ended.message().contains("btreeInitPage"), "{ended:?}");
+    let down = support::call(&probe, "GET", "/healthz", &[], "").await;
+    assert_eq!(down.status.as_u16(), 503, "{}", down.text());
+    assert!(down.text().contains("is damaged"), "{}", down.text());
     let e = client::submit(&mut c, &small_job()).await.unwrap_err();
     assert!(e.to_string().contains("is damaged"), "{e}");
     // The job's driver stopped: its tasks are gone, nothing more was written.

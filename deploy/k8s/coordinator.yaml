@@ -84,8 +84,10 @@ spec:
             grpc:
               port: 7070
             periodSeconds: 5
+          # Alive while the process answers on its port: a damaged store makes gRPC health
+          # NOT_SERVING (not ready, so no traffic), and restarting cannot mend the file.
           livenessProbe:
-            grpc:
+            tcpSocket:
               port: 7070
             periodSeconds: 10
             failureThreshold: 6

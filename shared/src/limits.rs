@@ -36,6 +36,12 @@ pub const MAX_WORKER_ID_BYTES: usize = 300;
 pub const MAX_RUNNING_LISTED: usize = 4096;
 /// Longest job id, bytes.
 pub const MAX_JOB_ID_BYTES: usize = 64;
+/// Longest task id a worker sends back, bytes.
+pub const MAX_TASK_ID_BYTES: usize = 300;
+/// Longest failure message a worker sends that the coordinator keeps, characters.
+pub const MAX_FAILURE_CHARS: usize = 2000;
+/// Most jobs one `List` (and `/api/jobs`) answers with: the newest the caller may see.
+pub const MAX_JOBS_LISTED: usize = 1000;
 /// Longest blob hash, bytes.
 pub const MAX_HASH_BYTES: usize = 128;
 /// Most tasks in one lease.

@@ -49,6 +49,15 @@ pub const CLIENT_USER: &str = "client";
 pub const WORKER_USER: &str = "worker";
 
 impl Principal {
+    /// The one owner whose jobs this client may see, or `None` for every owner (an admin).
+    /// A worker sees no job: its own name matches no owner of a client's job.
+    pub fn sees_only(&self) -> Option<&str> {
+        match self.role {
+            Role::Admin => None,
+            Role::Researcher | Role::Worker => Some(&self.user),
+        }
+    }
+
     /// Whether this client may see, cancel and delete a job owned by `owner`.
     pub fn may_see(&self, owner: &str) -> bool {
         match self.role {
@@ -249,9 +258,10 @@ impl Tokens {
     /// Reads a tokens file (TOML, `[[token]]` tables of `user`, `role`, `token`), which
     /// only its owner may read ([`check_private_file`]: refused otherwise, saying `chmod 600`).
     pub fn from_file(path: &Path) -> anyhow::Result<Self> {
-        let text = std::fs::read_to_string(path)
-            .map_err(|e| anyhow::anyhow!("tokens file {}: {e}", path.display()))?;
         check_private_file("tokens file", path)?;
+        // An operator's file, still read with a cap (a tokens file of 1 MiB holds ~5000).
+        let text = fetalfarm_shared::files::read_text(path, 1 << 20)
+            .map_err(|e| anyhow::anyhow!("tokens file: {e}"))?;
         Self::parse(&text, &path.display().to_string())
     }
 

@@ -340,6 +340,19 @@ impl WorkerService for Workers {
         req: Request<pb::HeartbeatRequest>,
     ) -> Result<Response<pb::HeartbeatResponse>, Status> {
         let r = req.into_inner();
+        if r.worker_id.len() > limits::MAX_WORKER_ID_BYTES
+            || r.running.len() > limits::MAX_RUNNING_LISTED
+            || r.running
+                .iter()
+                .any(|t| t.task_id.len() > limits::MAX_TASK_ID_BYTES)
+        {
+            return Err(Status::invalid_argument(format!(
+                "worker_id ≤ {} bytes, running ≤ {} tasks of ids ≤ {} bytes",
+                limits::MAX_WORKER_ID_BYTES,
+                limits::MAX_RUNNING_LISTED,
+                limits::MAX_TASK_ID_BYTES
+            )));
+        }
         let running: Vec<(String, u32)> = r
             .running
             .into_iter()
@@ -365,6 +378,15 @@ impl WorkerService for Workers {
         req: Request<pb::CompleteRequest>,
     ) -> Result<Response<pb::CompleteResponse>, Status> {
         let r = req.into_inner();
+        if r.worker_id.len() > limits::MAX_WORKER_ID_BYTES
+            || r.task_id.len() > limits::MAX_TASK_ID_BYTES
+        {
+            return Err(Status::invalid_argument(format!(
+                "worker_id ≤ {} bytes, task_id ≤ {} bytes",
+                limits::MAX_WORKER_ID_BYTES,
+                limits::MAX_TASK_ID_BYTES
+            )));
+        }
         let outcome = match r.outcome {
             Some(pb::complete_request::Outcome::Output(o)) => {
                 if o.result_cbor.is_empty() {
@@ -384,7 +406,11 @@ impl WorkerService for Workers {
                         pb::FailureKind::Cancelled => FailureKind::Cancelled,
                         _ => FailureKind::Internal,
                     };
-                Err((kind, f.message))
+                // Kept in the job's error and the log: a bounded excerpt of it.
+                Err((
+                    kind,
+                    fetalfarm_shared::files::bounded_message(&f.message, limits::MAX_FAILURE_CHARS),
+                ))
             }
             None => return Err(Status::invalid_argument("outcome: missing")),
         };
@@ -646,7 +672,9 @@ impl ClientService for Clients {
         let who = principal(&req)?;
         let farm = self.farm.clone();
         let jobs = blocking(move || {
-            let rows = farm.store.jobs()?;
+            let rows = farm
+                .store
+                .jobs_visible(who.sees_only(), limits::MAX_JOBS_LISTED)?;
             Ok(rows
                 .iter()
                 .filter(|r| who.may_see(&r.owner))

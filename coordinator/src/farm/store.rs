@@ -799,6 +799,35 @@ impl Store {
         })
     }
 
+    /// The newest `max` jobs of `owner` (of every owner with `None`), oldest first, as
+    /// [`Self::jobs`] reads them: what a `List` may answer with, read with a cap.
+    pub fn jobs_visible(&self, owner: Option<&str>, max: usize) -> Res<Vec<JobRow>> {
+        self.reading(|| {
+            let mut raws: Vec<RawJob> = {
+                let c = self.conn();
+                let mut st = c.prepare(&format!(
+                    "SELECT {} FROM jobs WHERE ?1 IS NULL OR owner = ?1 ORDER BY seq DESC LIMIT ?2",
+                    Self::COLS
+                ))?;
+                st.query_map(
+                    params![owner, i64::try_from(max).unwrap_or(i64::MAX)],
+                    Self::raw_row,
+                )?
+                .collect::<rusqlite::Result<_>>()?
+            };
+            raws.reverse();
+            let mut out = Vec::with_capacity(raws.len());
+            for raw in raws {
+                match Self::parse_row(raw) {
+                    Ok(r) => out.push(r),
+                    Err(e @ StoreError::Corrupt(_)) => tracing::error!("{e}"),
+                    Err(e) => return Err(e),
+                }
+            }
+            Ok(out)
+        })
+    }
+
     /// Every job not in a final state; the first row that cannot be read is the error.
     pub fn unfinished_jobs(&self) -> Res<Vec<JobRow>> {
         self.unfinished()?
@@ -1095,6 +1124,33 @@ mod tests {
         }
         .resolve()
         .unwrap()
+    }
+
+    #[test]
+    fn a_list_reads_the_newest_jobs_of_its_owner_up_to_its_cap() {
+        let dir = tempfile::tempdir().unwrap();
+        let store = Store::open(&dir.path().join("s.db")).unwrap();
+        let job = job();
+        for (id, owner) in [
+            ("a1", "alice"),
+            ("b1", "bob"),
+            ("a2", "alice"),
+            ("a3", "alice"),
+        ] {
+            store
+                .insert_job_for(id, owner, "", &job, None)
+                .unwrap()
+                .unwrap();
+        }
+        let ids = |owner, max| -> Vec<String> {
+            let rows = store.jobs_visible(owner, max).unwrap();
+            rows.into_iter().map(|r| r.id).collect()
+        };
+        assert_eq!(ids(Some("alice"), 2), ["a2", "a3"]);
+        assert_eq!(ids(Some("alice"), 10), ["a1", "a2", "a3"]);
+        assert_eq!(ids(Some("bob"), 10), ["b1"]);
+        assert!(ids(Some("carol"), 10).is_empty());
+        assert_eq!(ids(None, 3), ["b1", "a2", "a3"]);
     }
 
     #[test]

@@ -11,6 +11,7 @@ use serde::Serialize;
 use serde_json::Value;
 
 use fetalfarm_shared::job::{Job, Method};
+use fetalfarm_shared::limits;
 use fetalfarm_shared::methods::study::{RunResult, method_stats};
 use fetalfarm_shared::{NUM_PARAMS, PARAM_NAMES, ParameterSet, Simulator, TRACING_NAMES};
 
@@ -130,7 +131,10 @@ pub async fn jobs(State(app): State<App>, headers: HeaderMap) -> ApiResult<Json<
     let (who, _) = app.sessions.who(&headers)?;
     let farm = app.farm.clone();
     blocking(move || {
-        let rows = farm.store.jobs().map_err(ApiError::internal)?;
+        let rows = farm
+            .store
+            .jobs_visible(who.sees_only(), limits::MAX_JOBS_LISTED)
+            .map_err(ApiError::internal)?;
         Ok(Json(JobList {
             jobs: rows
                 .iter()
@@ -745,7 +749,10 @@ pub async fn file(
         let Some((_, body)) = f.files.iter().find(|(n, _)| *n == name) else {
             return Err(ApiError::new(
                 StatusCode::NOT_FOUND,
-                format!("job {id} has no file {name}"),
+                format!(
+                    "job {id} has no file {}",
+                    fetalfarm_shared::files::excerpt(&name, 100)
+                ),
             ));
         };
         let disposition = format!("inline; filename=\"{id}-{name}\"");

@@ -86,34 +86,42 @@ pub fn router(farm: Arc<Farm>, cfg: WebConfig) -> Router {
         files: Arc::new(api::FileCache::default()),
         farm,
     };
-    let r = Router::new()
-        .route("/", get(|| async { html(INDEX_HTML) }))
-        .route("/jobs/{id}", get(|| async { html(JOB_HTML) }))
-        .route("/workers", get(|| async { html(WORKERS_HTML) }))
-        .route("/login", get(|| async { html(LOGIN_HTML) }))
-        .route(
-            "/static/app.js",
-            get(|| async { asset("text/javascript; charset=utf-8", APP_JS) }),
-        )
-        .route(
-            "/static/app.css",
-            get(|| async { asset("text/css; charset=utf-8", APP_CSS) }),
-        )
-        .route("/api/login", post(session::login))
-        .route("/api/logout", post(session::logout))
-        .route("/api/whoami", get(session::whoami))
-        .route("/api/jobs", get(api::jobs))
-        .route("/api/jobs/{id}", get(api::job))
-        .route("/api/jobs/{id}/cancel", post(api::cancel))
-        .route("/api/jobs/{id}/delete", post(api::delete))
-        .route("/api/jobs/{id}/fit", get(api::fit))
-        .route("/api/jobs/{id}/files", get(api::files))
-        .route("/api/jobs/{id}/files/{name}", get(api::file))
-        .route("/api/workers", get(api::workers))
-        .route("/metrics", get(metrics_handler))
-        .route("/healthz", get(healthz))
-        .fallback(|| async { api::ApiError::new(StatusCode::NOT_FOUND, "no such page") })
-        .layer(axum::middleware::map_response(security_headers));
+    let r =
+        Router::new()
+            .route("/", get(|| async { html(INDEX_HTML) }))
+            .route("/jobs/{id}", get(|| async { html(JOB_HTML) }))
+            .route("/workers", get(|| async { html(WORKERS_HTML) }))
+            .route("/login", get(|| async { html(LOGIN_HTML) }))
+            .route(
+                "/static/app.js",
+                get(|| async { asset("text/javascript; charset=utf-8", APP_JS) }),
+            )
+            .route(
+                "/static/app.css",
+                get(|| async { asset("text/css; charset=utf-8", APP_CSS) }),
+            )
+            .route("/api/login", post(session::login))
+            .route("/api/logout", post(session::logout))
+            .route("/api/whoami", get(session::whoami))
+            .route("/api/jobs", get(api::jobs))
+            .route("/api/jobs/{id}", get(api::job))
+            .route("/api/jobs/{id}/cancel", post(api::cancel))
+            .route("/api/jobs/{id}/delete", post(api::delete))
+            .route("/api/jobs/{id}/fit", get(api::fit))
+            .route("/api/jobs/{id}/files", get(api::files))
+            .route("/api/jobs/{id}/files/{name}", get(api::file))
+            .route("/api/workers", get(api::workers))
+            .route("/metrics", get(metrics_handler))
+            .route(
+                "/healthz",
+                get(
+                    |axum::extract::State(app): axum::extract::State<App>| async move {
+                        healthz(&app.farm)
+                    },
+                ),
+            )
+            .fallback(|| async { api::ApiError::new(StatusCode::NOT_FOUND, "no such page") })
+            .layer(axum::middleware::map_response(security_headers));
     let r = if cfg.tls {
         r.layer(axum::middleware::map_response(hsts))
     } else {
@@ -135,7 +143,7 @@ async fn hsts(mut r: Response) -> Response {
 
 /// Only `/metrics` and `/healthz` (the `--metrics` listener).
 pub fn metrics_router(farm: Arc<Farm>) -> Router {
-    let registry = Arc::new(metrics::registry(farm));
+    let registry = Arc::new(metrics::registry(farm.clone()));
     Router::new()
         .route(
             "/metrics",
@@ -144,7 +152,7 @@ pub fn metrics_router(farm: Arc<Farm>) -> Router {
                 async move { metrics_response(r).await }
             }),
         )
-        .route("/healthz", get(healthz))
+        .route("/healthz", get(move || async move { healthz(&farm) }))
 }
 
 async fn security_headers(mut r: Response) -> Response {
@@ -175,8 +183,13 @@ async fn metrics_handler(axum::extract::State(app): axum::extract::State<App>) -
     metrics_response(app.metrics.clone()).await
 }
 
-async fn healthz() -> &'static str {
-    "ok\n"
+/// `ok`, or 503 with the reason once the store is known to be damaged (the same state in
+/// which gRPC health says NOT_SERVING).
+fn healthz(farm: &Farm) -> Response {
+    match farm.store.check_sound() {
+        Ok(()) => "ok\n".into_response(),
+        Err(e) => (StatusCode::SERVICE_UNAVAILABLE, format!("{e}\n")).into_response(),
+    }
 }
 
 /// Serves `router` on `listener` (a [`TcpListener`] or a [`TlsListener`]) until `shutdown`
