@@ -54,6 +54,23 @@ fn fifo_has_reader(p: &Path) -> bool {
     }
 }
 
+/// A coordinator with its store in `dir`, and a client of it.
+async fn coordinator(
+    dir: &Path,
+) -> (
+    fetalfarm_coordinator::server::Running,
+    support::StopSwitch,
+    client::Client,
+) {
+    let mut cfg = support::serve_config(dir);
+    cfg.client_token = Some(TOKEN.into());
+    let (r, stop) = support::serve(cfg).await;
+    let c = client::connect(&format!("http://{}", r.addr), Some(TOKEN), None)
+        .await
+        .unwrap();
+    (r, stop, c)
+}
+
 /// The specs to try, each with the field its refusal must name and what it ships.
 fn attempts(path: &str) -> Vec<(String, &'static str, pb::SubmitRequest)> {
     let patient = "[parameters]\nR_PLAC = 5.78\n".to_string();
@@ -116,12 +133,7 @@ async fn a_submit_naming_a_coordinator_file_is_refused_without_opening_it() {
     let dir = tempfile::tempdir().unwrap();
     let pipe = fifo(dir.path());
     let secret = canary_file(dir.path());
-    let mut cfg = support::serve_config(dir.path());
-    cfg.client_token = Some(TOKEN.into());
-    let (r, _stop) = support::serve(cfg).await;
-    let mut c = client::connect(&format!("http://{}", r.addr), Some(TOKEN), None)
-        .await
-        .unwrap();
+    let (_r, _stop, mut c) = coordinator(dir.path()).await;
     let paths = [
         pipe.display().to_string(),
         secret.display().to_string(),
@@ -166,12 +178,7 @@ async fn a_submit_naming_a_coordinator_file_is_refused_without_opening_it() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn an_error_quotes_at_most_a_short_excerpt_of_the_callers_data() {
     let dir = tempfile::tempdir().unwrap();
-    let mut cfg = support::serve_config(dir.path());
-    cfg.client_token = Some(TOKEN.into());
-    let (r, _stop) = support::serve(cfg).await;
-    let mut c = client::connect(&format!("http://{}", r.addr), Some(TOKEN), None)
-        .await
-        .unwrap();
+    let (_r, _stop, mut c) = coordinator(dir.path()).await;
     let long = "x".repeat(50_000);
     for (spec, truth, targets, field) in [
         (

@@ -126,6 +126,21 @@ fn spoil_middle_page(db: &Path) -> u64 {
     n
 }
 
+/// The error a watch ends with (within 10 s), its events before it skipped.
+async fn watch_error(stream: &mut tonic::Streaming<pb::JobEvent>) -> tonic::Status {
+    tokio::time::timeout(Duration::from_secs(10), async {
+        loop {
+            match stream.message().await {
+                Ok(Some(_)) => continue,
+                Ok(None) => panic!("the watch ended without an error"),
+                Err(s) => break s,
+            }
+        }
+    })
+    .await
+    .expect("the watch ends")
+}
+
 fn cfg_at(db: &Path) -> ServeConfig {
     let mut c = support::serve_config(db.parent().unwrap());
     c.db = db.to_path_buf();
@@ -289,17 +304,7 @@ async fn a_damaged_page_makes_the_coordinator_not_serving_and_submits_are_refuse
         .await
         .unwrap()
         .into_inner();
-    let ended = tokio::time::timeout(Duration::from_secs(10), async {
-        loop {
-            match stream.message().await {
-                Ok(Some(_)) => continue,
-                Ok(None) => panic!("the watch ended without an error"),
-                Err(s) => break s,
-            }
-        }
-    })
-    .await
-    .expect("the watch ends");
+    let ended = watch_error(&mut stream).await;
     assert!(ended.message().contains("is damaged"), "{ended:?}");
     assert_eq!(r.farm.scheduler.snapshot().queued, 0, "no task of the job");
 }
@@ -334,17 +339,7 @@ async fn damage_found_while_serving_stops_the_jobs_and_turns_health_off() {
         health(&r, "").await == ServingStatus::NotServing
     })
     .await;
-    let ended = tokio::time::timeout(Duration::from_secs(10), async {
-        loop {
-            match stream.message().await {
-                Ok(Some(_)) => continue,
-                Ok(None) => panic!("the watch ended without an error"),
-                Err(s) => break s,
-            }
-        }
-    })
-    .await
-    .expect("the watch ends");
+    let ended = watch_error(&mut stream).await;
     assert!(ended.message().contains("btreeInitPage"), "{ended:?}");
     let down = support::call(&probe, "GET", "/healthz", &[], "").await;
     assert_eq!(down.status.as_u16(), 503, "{}", down.text());

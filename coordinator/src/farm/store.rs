@@ -780,42 +780,31 @@ impl Store {
     /// ([`Self::job`]) it is an error, and a coordinator starting parks its job with the
     /// reason.
     pub fn jobs(&self) -> Res<Vec<JobRow>> {
-        self.reading(|| {
-            let raws: Vec<RawJob> = {
-                let c = self.conn();
-                let mut st = c.prepare(&format!("SELECT {} FROM jobs ORDER BY seq", Self::COLS))?;
-                st.query_map([], Self::raw_row)?
-                    .collect::<rusqlite::Result<_>>()?
-            };
-            let mut out = Vec::with_capacity(raws.len());
-            for raw in raws {
-                match Self::parse_row(raw) {
-                    Ok(r) => out.push(r),
-                    Err(e @ StoreError::Corrupt(_)) => tracing::error!("{e}"),
-                    Err(e) => return Err(e),
-                }
-            }
-            Ok(out)
-        })
+        self.jobs_where("ORDER BY seq", params![])
     }
 
     /// The newest `max` jobs of `owner` (of every owner with `None`), oldest first, as
     /// [`Self::jobs`] reads them: what a `List` may answer with, read with a cap.
     pub fn jobs_visible(&self, owner: Option<&str>, max: usize) -> Res<Vec<JobRow>> {
+        let max = i64::try_from(max).unwrap_or(i64::MAX);
+        let mut rows = self.jobs_where(
+            "WHERE ?1 IS NULL OR owner = ?1 ORDER BY seq DESC LIMIT ?2",
+            params![owner, max],
+        )?;
+        rows.reverse();
+        Ok(rows)
+    }
+
+    /// The readable jobs of `SELECT … FROM jobs {tail}`; an unreadable row is logged and
+    /// left out.
+    fn jobs_where(&self, tail: &str, p: impl rusqlite::Params) -> Res<Vec<JobRow>> {
         self.reading(|| {
-            let mut raws: Vec<RawJob> = {
+            let raws: Vec<RawJob> = {
                 let c = self.conn();
-                let mut st = c.prepare(&format!(
-                    "SELECT {} FROM jobs WHERE ?1 IS NULL OR owner = ?1 ORDER BY seq DESC LIMIT ?2",
-                    Self::COLS
-                ))?;
-                st.query_map(
-                    params![owner, i64::try_from(max).unwrap_or(i64::MAX)],
-                    Self::raw_row,
-                )?
-                .collect::<rusqlite::Result<_>>()?
+                let mut st = c.prepare(&format!("SELECT {} FROM jobs {tail}", Self::COLS))?;
+                st.query_map(p, Self::raw_row)?
+                    .collect::<rusqlite::Result<_>>()?
             };
-            raws.reverse();
             let mut out = Vec::with_capacity(raws.len());
             for raw in raws {
                 match Self::parse_row(raw) {
