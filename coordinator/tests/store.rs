@@ -22,6 +22,17 @@ fn fetalfarm() -> Command {
     Command::new(env!("CARGO_BIN_EXE_fetalfarm"))
 }
 
+/// `fetalfarm backup --db DB --to TO`, run to its end.
+fn backup_cli(db: &Path, to: &Path) -> std::process::Output {
+    fetalfarm()
+        .args(["backup", "--db"])
+        .arg(db)
+        .arg("--to")
+        .arg(to)
+        .output()
+        .unwrap()
+}
+
 /// A small PSI job: case C, one guess, four free parameters, 161 runs.
 fn small_job() -> JobSpec {
     let mut s = JobSpec {
@@ -399,13 +410,7 @@ fn a_backup_taken_while_serving_restores_and_its_job_resumes() {
         })
         .await;
         // Online, beside the coordinator holding the store's lock.
-        let o = fetalfarm()
-            .args(["backup", "--db"])
-            .arg(&db)
-            .arg("--to")
-            .arg(&copy)
-            .output()
-            .unwrap();
+        let o = backup_cli(&db, &copy);
         let out = String::from_utf8_lossy(&o.stdout);
         assert!(
             o.status.success(),
@@ -420,13 +425,7 @@ fn a_backup_taken_while_serving_restores_and_its_job_resumes() {
         let at_backup = Store::open(&copy).map(|s| evaluations(&s, &id)).unwrap();
         assert!(at_backup >= 40, "{at_backup}");
         // An existing file is not overwritten, unless asked, and then only a store.
-        let again = fetalfarm()
-            .args(["backup", "--db"])
-            .arg(&db)
-            .arg("--to")
-            .arg(&copy)
-            .output()
-            .unwrap();
+        let again = backup_cli(&db, &copy);
         assert!(!again.status.success());
         let err = String::from_utf8_lossy(&again.stderr);
         assert!(err.contains(&format!("{} exists", copy.display())), "{err}");
