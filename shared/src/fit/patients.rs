@@ -50,6 +50,42 @@ pub fn scanner_patient(seed: u64) -> ParameterSet {
     ps
 }
 
+/// A patient of the routine-exam study (docs/RESULTS.md, "A routine exam"), with its own
+/// heart rate.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ExamPatient {
+    pub params: ParameterSet,
+    /// The rate the patient's heart beats at, bpm.
+    pub heart_rate: f64,
+    /// How far the growth restriction has gone, in [0, 1].
+    pub severity: f64,
+}
+
+/// The patient of the routine-exam study: a growth-restricted fetus ([`growth_restricted`] of
+/// `seed + 200`) of a severity s drawn uniformly in [0, 1], which raises R_PLAC further by
+/// the factor 1 + 0.6·s (1.5–3.2× the reference in all), lowers C_PLAC further by 1 − 0.3·s
+/// and deepens the brain sparing, R_MCA and R_BR by 1 − 0.25·s; and a heart rate drawn
+/// uniformly in [120, 160] bpm.
+pub fn exam_patient(seed: u64) -> ExamPatient {
+    let mut params = growth_restricted(seed + 200);
+    let mut rng = seeds::rng(seed, seeds::PATIENT + 2);
+    let severity: f64 = rng.random_range(0.0..1.0);
+    for (i, f) in [
+        (p::R_PLAC, 1.0 + 0.6 * severity),
+        (p::C_PLAC, 1.0 - 0.3 * severity),
+        (p::R_MCA, 1.0 - 0.25 * severity),
+        (p::R_BR, 1.0 - 0.25 * severity),
+    ] {
+        params.set(i, params.get(i) * f).expect("a positive factor");
+    }
+    let heart_rate = rng.random_range(120.0..160.0);
+    ExamPatient {
+        params,
+        heart_rate,
+        severity,
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -69,6 +105,24 @@ mod tests {
         for s in 1..=4 {
             crate::model::simulate(&growth_restricted(s), &crate::SimConfig::default())
                 .expect("a growth-restricted patient runs");
+        }
+    }
+
+    #[test]
+    fn exam_patients_have_their_own_heart_rates_and_run() {
+        let a = exam_patient(1);
+        assert_eq!(a, exam_patient(1));
+        let b = exam_patient(2);
+        assert_ne!(a.params, b.params);
+        assert_ne!(a.heart_rate, b.heart_rate);
+        for s in 1..=4 {
+            let e = exam_patient(s);
+            assert!((120.0..160.0).contains(&e.heart_rate));
+            let cfg = crate::SimConfig {
+                heart_rate: Some(e.heart_rate),
+                ..crate::SimConfig::default()
+            };
+            crate::model::simulate(&e.params, &cfg).expect("an exam patient runs");
         }
     }
 }
