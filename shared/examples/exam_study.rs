@@ -482,6 +482,9 @@ struct Outcome {
     covered: (usize, usize),
     covered_best: (usize, usize),
     chi2_n: f64,
+    /// The median half-width of the key-12 95% intervals at the best guess, as a factor
+    /// (the interval is estimate ×/÷ this).
+    key_width: f64,
     seconds: f64,
 }
 
@@ -519,6 +522,7 @@ fn run_fit(job: &Job) -> Outcome {
         covered: (0, 0),
         covered_best: (0, 0),
         chi2_n: f64::NAN,
+        key_width: f64::NAN,
         seconds,
     };
     let mut best = f64::INFINITY;
@@ -544,9 +548,50 @@ fn run_fit(job: &Job) -> Outcome {
             out.chi2_n = p
                 .as_ref()
                 .map_or(f64::NAN, |p| p.data_chi2 / p.data_n as f64);
+            out.key_width = p.as_ref().map_or(f64::NAN, key_width);
         }
     }
     out
+}
+
+/// The median over the key 12 of exp(1.96·sd of log θ): each interval is the estimate ×/÷
+/// this factor.
+fn key_width(p: &posterior::Posterior) -> f64 {
+    let mut sd: Vec<f64> = p
+        .params
+        .iter()
+        .filter(|q| KEY_PARAMS.iter().any(|&i| PARAM_NAMES[i] == q.name))
+        .map(|q| q.sd_log)
+        .collect();
+    if sd.is_empty() {
+        return f64::NAN;
+    }
+    sd.sort_by(f64::total_cmp);
+    let m = sd.len();
+    let median = if m % 2 == 1 {
+        sd[m / 2]
+    } else {
+        0.5 * (sd[m / 2 - 1] + sd[m / 2])
+    };
+    (1.96 * median).exp()
+}
+
+/// χ²/n: plainly, or in full where it is far below 1 (a fit without σ, in relative units).
+fn chi2(v: f64) -> String {
+    if v.is_finite() && v < 0.01 {
+        format!("{v:.2e}")
+    } else {
+        format!("{v:.3}")
+    }
+}
+
+/// An interval's factor: plainly, or in powers of ten where it says nothing.
+fn factor(v: f64) -> String {
+    if v.is_finite() && v >= 100.0 {
+        format!("{v:.1e}")
+    } else {
+        format!("{v:.2}")
+    }
 }
 
 fn pct(h: usize, n: usize) -> String {
@@ -576,9 +621,9 @@ fn study(n: u64, guesses: u32, out: &Path, first: u64, fits: &[Fit]) {
         first + n - 1
     ));
     emit(
-        "| patient | bpm true (estimated) | fit | key-12 mean \\|err\\| % per guess | mean | best guess | 95% intervals hold truth, all guesses | best guess | χ²/n (best) | s |",
+        "| patient | bpm true (estimated) | fit | key-12 mean \\|err\\| % per guess | mean | best guess | 95% intervals hold truth, all guesses | best guess | key-12 intervals ×/÷ (median, best) | χ²/n (best) | s |",
     );
-    emit("|---:|---|---|---|---:|---:|---|---|---:|---:|");
+    emit("|---:|---|---|---|---:|---:|---|---|---:|---:|---:|");
     let mut sums: Vec<Vec<Outcome>> = fits.iter().map(|_| Vec::new()).collect();
     for seed in first..first + n {
         let exam = make(&out.join(format!("patient-{seed}")), seed, seed, guesses);
@@ -593,7 +638,7 @@ fn study(n: u64, guesses: u32, out: &Path, first: u64, fits: &[Fit]) {
                     let o = run_fit(&job);
                     let mean = o.per_guess.iter().sum::<f64>() / o.per_guess.len() as f64;
                     let row = format!(
-                        "| {seed} | {:.2} ({est}) | {}{note} | {} | {mean:.1} | {:.1} | {} | {} | {:.3} | {:.0} |",
+                        "| {seed} | {:.2} ({est}) | {}{note} | {} | {mean:.1} | {:.1} | {} | {} | {} | {} | {:.0} |",
                         exam.bpm(),
                         fit.name(),
                         o.per_guess
@@ -604,14 +649,15 @@ fn study(n: u64, guesses: u32, out: &Path, first: u64, fits: &[Fit]) {
                         o.best_key,
                         pct(o.covered.0, o.covered.1),
                         pct(o.covered_best.0, o.covered_best.1),
-                        o.chi2_n,
+                        factor(o.key_width),
+                        chi2(o.chi2_n),
                         o.seconds
                     );
                     sums[f].push(o);
                     row
                 }
                 Err(e) => format!(
-                    "| {seed} | {:.2} | {} | refused: {} | | | | | | |",
+                    "| {seed} | {:.2} | {} | refused: {} | | | | | | | |",
                     exam.bpm(),
                     fit.name(),
                     e.split_whitespace()
@@ -643,12 +689,14 @@ fn study(n: u64, guesses: u32, out: &Path, first: u64, fits: &[Fit]) {
             .fold((0, 0), |a, o| (a.0 + o.covered.0, a.1 + o.covered.1));
         emit(&format!(
             "- {} ({} patients): key-12 mean |error| per guess {per_guess:.1}%, at the best guess {:.1}%; \
-             intervals holding the truth {}; χ²/n {:.3}; {:.0} s a fit",
+             intervals holding the truth {}, key-12 intervals ×/÷ {} (median at the best guess); \
+             χ²/n {}; {:.0} s a fit",
             fit.name(),
             os.len(),
             os.iter().map(|o| o.best_key).sum::<f64>() / k,
             pct(h, m),
-            os.iter().map(|o| o.chi2_n).sum::<f64>() / k,
+            factor(os.iter().map(|o| o.key_width).sum::<f64>() / k),
+            chi2(os.iter().map(|o| o.chi2_n).sum::<f64>() / k),
             os.iter().map(|o| o.seconds).sum::<f64>() / k,
         ));
         means.push(per_guess);
