@@ -13,7 +13,7 @@ use crate::fit::guesses::initial_guess;
 use crate::fit::objective::{Metric, Objective, Targets};
 use crate::fit::prior::{Prior, PriorSpec};
 use crate::fit::recordings::{
-    self, HeartRateEstimate, IndexSpec, RecordingError, RecordingSpec, RecordingSummary,
+    self, HeartRateEstimate, IndexSpec, RecordingError, RecordingSpec, RecordingSummary, SigmaSpec,
 };
 use crate::methods::lm::LmConfig;
 use crate::methods::psi::PsiConfig;
@@ -114,8 +114,9 @@ pub struct JobSpec {
     /// Observation noise: the sd of each tracing's measurement error relative to its largest
     /// |value| (0.02: 2%). Residuals are divided by it, so the objective is −2·log-likelihood
     /// and the posterior has a scale. Default: `noise` when targets are made noisy, else none
-    /// (plain least squares as in the paper).
-    pub sigma: Option<f64>,
+    /// (plain least squares as in the paper). Recordings may also say `"auto"`, which is
+    /// their default: measured from their beats.
+    pub sigma: Option<SigmaSpec>,
     /// `prior = "default"` or `"none"`, or a `[prior]` table (see `fit::prior`). Left out: the
     /// default prior when the job has a σ, none otherwise.
     pub prior: Option<PriorSpec>,
@@ -514,7 +515,15 @@ impl JobSpec {
             }
         };
         let default = match self.sigma {
-            Some(v) => Some(check("sigma", v)?),
+            Some(SigmaSpec::Level(v)) => Some(check("sigma", v)?),
+            Some(SigmaSpec::Auto) if self.recordings.is_empty() => {
+                return bad(
+                    "sigma",
+                    "\"auto\" measures the noise from the beats of [[recording]]s; these \
+                     targets need a number",
+                );
+            }
+            Some(SigmaSpec::Auto) => None,
             None if self.noise > 0.0 => Some(self.noise),
             None => None,
         };
@@ -700,20 +709,12 @@ impl JobSpec {
             .with_noise(self.noise, self.seed)
             .or_else(|e| bad("noise", e.to_string()))?;
         let observed_label = observed_label(&sources, &targets);
-        let (sigma, given_sigma, summaries) = self.sigma(&sources, &targets, &averaged, metric)?;
+        let (sigma, noise, summaries) = self.sigma(&sources, &targets, &averaged, metric)?;
         // Synthetic patients: guesses around the truth, as in the paper; measured targets:
         // around the reference fetus (or the given truth). With a prior: around its median.
         let free = self.free_indices()?;
         let (prior, centre) = self.prior_and_centre(&sigma, &free, truth)?;
-        let objective = objective(
-            &sources,
-            targets,
-            metric,
-            sigma,
-            prior,
-            &averaged,
-            &given_sigma,
-        )?;
+        let objective = objective(&sources, targets, metric, sigma, prior, &averaged, &noise)?;
         let (bounds, starts) = self.bounds_and_starts(&centre, free)?;
         Ok(Job {
             name: self.name.clone().unwrap_or_else(|| {
@@ -1008,10 +1009,20 @@ impl JobSpec {
             .or_else(|e| bad("dt", e.to_string()))?;
         let period = 60.0 / s.sim.heart_rate.expect("given or estimated");
         for rec in s.loaded {
-            averaged.push(
-                recordings::average_beats(rec, period, n)
-                    .or_else(|e| recording_bad("recording", e))?,
-            );
+            let avg = recordings::average_beats(rec, period, n).or_else(|e| {
+                if self.sigma_is_auto(rec) {
+                    bad(
+                        format!("recording[{}].sigma", self.spec_index(rec)),
+                        format!(
+                            "{e}; sigma = \"auto\" (the default without a σ) measures the \
+                             noise from the spread between beats"
+                        ),
+                    )
+                } else {
+                    recording_bad("recording", e)
+                }
+            })?;
+            averaged.push(avg);
         }
         Ok(Targets {
             observed: s.loaded.iter().map(|r| r.tracing).collect(),
@@ -1021,7 +1032,7 @@ impl JobSpec {
     }
 
     /// The noise level σ per observed tracing (the job's, or each recording's turned into
-    /// its averaged cycle's), each recording's σ as given, and the recordings' summaries.
+    /// its averaged cycle's), each recording's noise model, and the recordings' summaries.
     #[allow(clippy::type_complexity)]
     fn sigma(
         &self,
@@ -1029,62 +1040,88 @@ impl JobSpec {
         targets: &Targets,
         averaged: &[recordings::Averaged],
         metric: Metric,
-    ) -> Result<(Option<Vec<f64>>, Vec<Option<f64>>, Vec<RecordingSummary>), JobError> {
+    ) -> Result<(Option<Vec<f64>>, Vec<NoiseModel>, Vec<RecordingSummary>), JobError> {
         let loaded = sources.loaded;
         let mut sigma = self.noise_levels(targets)?;
         let mut summaries = Vec::new();
-        let mut given_sigma: Vec<Option<f64>> = Vec::with_capacity(loaded.len());
+        let mut noise: Vec<NoiseModel> = Vec::with_capacity(loaded.len());
         if !loaded.is_empty() {
-            // Each recording's σ (its own, else the job's), turned into the averaged cycle's.
-            let given = &mut given_sigma;
-            for (j, rec) in loaded.iter().enumerate() {
-                let s = match rec.sigma {
-                    Some(v) if v.is_finite() && v > 0.0 && v <= 1.0 => Some(v),
-                    Some(v) => {
+            // Each recording's σ (its own, else the job's, else measured from its beats),
+            // turned into the averaged cycle's.
+            let period = 60.0 / sources.sim.heart_rate.expect("given or estimated");
+            for (j, (rec, avg)) in loaded.iter().zip(averaged).enumerate() {
+                let level = match rec.sigma {
+                    Some(SigmaSpec::Level(v)) if v.is_finite() && v > 0.0 && v <= 1.0 => Some(v),
+                    Some(SigmaSpec::Level(v)) => {
                         return bad(
-                            "recording",
+                            format!("recording[{}].sigma", self.spec_index(rec)),
                             format!(
-                                "{}: sigma must be a relative noise level in (0, 1], got {v}",
+                                "{}: sigma must be a relative noise level in (0, 1] or \
+                                 \"auto\", got {v}",
                                 rec.file
                             ),
                         );
                     }
+                    Some(SigmaSpec::Auto) => None,
                     None => sigma.as_ref().map(|s| s[j]),
                 };
-                given.push(s);
-            }
-            if given.iter().any(Option::is_some) && given.iter().any(Option::is_none) {
-                let j = given.iter().position(Option::is_none).expect("one");
-                return bad(
-                    "sigma",
-                    format!(
-                        "{} has no σ while other recordings have one: give it `sigma`, or the \
-                         job a `sigma` for all",
-                        loaded[j].file
-                    ),
-                );
-            }
-            let eff: Option<Vec<f64>> = given
-                .iter()
-                .zip(loaded)
-                .zip(averaged)
-                .map(|((s, rec), avg)| {
-                    s.map(|s| {
-                        // L2 compares the recording's own samples (their σ as given); the
-                        // FFT metric the mean beat's spectrum.
-                        let compared = match metric {
-                            Metric::L2 => 0,
-                            Metric::Fft => avg.cycle.len(),
+                let model = match level {
+                    Some(v) => NoiseModel {
+                        sigma: v,
+                        rho: 0.0,
+                        measured: None,
+                    },
+                    None => {
+                        let Some(e) = recordings::estimate_noise(rec, period, avg.beats) else {
+                            return bad(
+                                format!("recording[{}].sigma", self.spec_index(rec)),
+                                format!(
+                                    "{}: no phase of the cycle holds samples of two beats, so \
+                                     sigma = \"auto\" cannot measure the noise; give a number",
+                                    rec.file
+                                ),
+                            );
                         };
-                        recordings::averaged_sigma(s, rec.peak(), avg, compared)
-                    })
+                        if !(e.sigma > 0.0 && e.sigma.is_finite()) {
+                            return bad(
+                                format!("recording[{}].sigma", self.spec_index(rec)),
+                                format!(
+                                    "{}: its beats are identical, so sigma = \"auto\" finds \
+                                     no noise; give a number",
+                                    rec.file
+                                ),
+                            );
+                        }
+                        NoiseModel {
+                            sigma: e.sigma,
+                            rho: e.rho,
+                            measured: Some(e),
+                        }
+                    }
+                };
+                noise.push(model);
+            }
+            let eff: Vec<f64> = loaded
+                .iter()
+                .zip(averaged)
+                .zip(noise.iter())
+                .map(|((rec, avg), nm)| {
+                    // L2 compares the recording's own samples (their σ as given); the
+                    // FFT metric the mean beat's spectrum.
+                    let compared = match metric {
+                        Metric::L2 => 0,
+                        Metric::Fft => avg.cycle.len(),
+                    };
+                    recordings::averaged_sigma(nm.effective_sigma(), rec.peak(), avg, compared)
                 })
                 .collect();
             for (j, (rec, avg)) in loaded.iter().zip(averaged).enumerate() {
-                let e = eff.as_ref().map(|e| e[j]);
-                summaries.push(RecordingSummary::of(rec, avg, given[j], e));
+                let nm = &noise[j];
+                let mut summary = RecordingSummary::of(rec, avg, Some(nm.sigma), Some(eff[j]));
+                summary.noise = nm.measured;
+                summaries.push(summary);
             }
-            sigma = eff;
+            sigma = Some(eff);
         }
         let sigma = match sigma {
             None if !sources.index_targets.is_empty() && targets.observed.is_empty() => {
@@ -1099,7 +1136,28 @@ impl JobSpec {
             }
             sigma => sigma,
         };
-        Ok((sigma, given_sigma, summaries))
+        Ok((sigma, noise, summaries))
+    }
+
+    /// The `[[recording]]` index of a loaded recording (they are read in the job's order and
+    /// then kept by tracing).
+    fn spec_index(&self, rec: &recordings::Loaded) -> usize {
+        self.recordings
+            .iter()
+            .position(|r| r.file.display().to_string() == rec.file)
+            .unwrap_or(0)
+    }
+
+    /// Whether recording `rec`'s σ is measured from its beats: its own `"auto"`, or no σ
+    /// for it in the job.
+    fn sigma_is_auto(&self, rec: &recordings::Loaded) -> bool {
+        match rec.sigma {
+            Some(s) => s == SigmaSpec::Auto,
+            None => {
+                self.sigma.and_then(SigmaSpec::level).is_none()
+                    && !self.sigma_tracing.contains_key(TRACING_NAMES[rec.tracing])
+            }
+        }
     }
 
     /// The prior (the job's, or the default one when σ is given) and the centre of the
@@ -1185,6 +1243,27 @@ impl JobSpec {
     }
 }
 
+/// A recording's noise: its σ (relative to its largest |value|, given or measured) and the
+/// lag-one correlation ρ (0 when given).
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct NoiseModel {
+    sigma: f64,
+    rho: f64,
+    measured: Option<recordings::NoiseEstimate>,
+}
+
+impl NoiseModel {
+    /// σ·√((1 + ρ)/(1 − ρ)): the sd that makes n correlated samples weigh as their
+    /// effective number of independent ones (σ itself for white noise).
+    fn effective_sigma(&self) -> f64 {
+        if self.rho == 0.0 {
+            self.sigma
+        } else {
+            self.sigma * ((1.0 + self.rho) / (1.0 - self.rho)).sqrt()
+        }
+    }
+}
+
 /// An [[index]] target: tracing, kind, value and sd.
 type IndexTarget = (usize, recordings::IndexKind, f64, f64);
 
@@ -1241,7 +1320,7 @@ fn objective(
     sigma: Option<Vec<f64>>,
     prior: Option<Prior>,
     averaged: &[recordings::Averaged],
-    given_sigma: &[Option<f64>],
+    noise: &[NoiseModel],
 ) -> Result<Objective, JobError> {
     let aligned: Vec<usize> = s.loaded.iter().map(|r| r.tracing).collect();
     let n_cycle = targets.samples;
@@ -1251,11 +1330,13 @@ fn objective(
         for (j, (rec, avg)) in s.loaded.iter().zip(averaged).enumerate() {
             let points = recordings::phase_points(rec, period, n_cycle, avg.beats);
             let count: usize = points.iter().map(|p| p.2).sum();
-            let weight = match given_sigma.get(j).copied().flatten() {
-                Some(s) => 1.0 / (s * rec.peak()),
+            let weight = match noise.get(j) {
+                Some(nm) => 1.0 / (nm.effective_sigma() * rec.peak()),
                 None => 1.0 / (rec.peak() * (count.max(1) as f64).sqrt()),
             };
-            objective = objective.with_recording_points(rec.tracing, &points, weight);
+            objective = objective
+                .with_recording_points(rec.tracing, &points, weight)
+                .with_recording_noise(rec.tracing, rec.gain, noise.get(j).map_or(0.0, |n| n.rho));
         }
     }
     let objective = objective.with_indices(s.index_targets);

@@ -6,6 +6,7 @@ mod common;
 use common::truth_toml;
 use fetalfarm_shared::fit::evaluator::LocalEvaluator;
 use fetalfarm_shared::fit::patients::growth_restricted;
+use fetalfarm_shared::fit::recordings::SigmaSpec;
 use fetalfarm_shared::job::JobSpec;
 use fetalfarm_shared::methods::posterior;
 use fetalfarm_shared::methods::study::run_study;
@@ -115,7 +116,7 @@ fn spec(heart_rate: Option<f64>, targets: Option<&str>) -> JobSpec {
         guesses: 1,
         seed: 4,
         noise: if targets.is_some() { 0.0 } else { 0.02 },
-        sigma: Some(0.02),
+        sigma: Some(SigmaSpec::Level(0.02)),
         heart_rate,
         targets: targets.map(Into::into),
         free: Some(

@@ -127,7 +127,7 @@ fn bad_fields_are_named_for_what_they_are() {
     assert!(e.message.contains("`R_PLAC` is named twice"), "{e}");
     // A tracing that the job does not observe is called that, not unknown.
     let mut sigma = small();
-    sigma.sigma = Some(0.02);
+    sigma.sigma = Some(fetalfarm_shared::fit::recordings::SigmaSpec::Level(0.02));
     sigma.sigma_tracing.insert("V_LA".into(), 0.05);
     let e = sigma.resolve().unwrap_err();
     assert_eq!(e.field, "sigma_tracing.V_LA", "{e}");

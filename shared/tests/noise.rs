@@ -3,6 +3,7 @@
 
 mod common;
 
+use fetalfarm_shared::fit::recordings::SigmaSpec;
 use std::collections::BTreeMap;
 
 use common::truth_toml;
@@ -48,7 +49,7 @@ fn noisy_spec(seed: u64) -> JobSpec {
         guesses: 1,
         seed,
         noise: 0.02,
-        sigma: Some(0.02),
+        sigma: Some(SigmaSpec::Level(0.02)),
         free: Some(
             ["R_PLAC", "C_PLAC", "R_BR", "E_sysL"]
                 .iter()
@@ -143,28 +144,28 @@ fn bad_sigma_and_prior_entries_are_refused_naming_the_field() {
     for (spec, field) in [
         (
             JobSpec {
-                sigma: Some(0.0),
+                sigma: Some(SigmaSpec::Level(0.0)),
                 ..ok()
             },
             "sigma",
         ),
         (
             JobSpec {
-                sigma: Some(f64::NAN),
+                sigma: Some(SigmaSpec::Level(f64::NAN)),
                 ..ok()
             },
             "sigma",
         ),
         (
             JobSpec {
-                sigma: Some(2.0),
+                sigma: Some(SigmaSpec::Level(2.0)),
                 ..ok()
             },
             "sigma",
         ),
         (
             JobSpec {
-                sigma: Some(0.02),
+                sigma: Some(SigmaSpec::Level(0.02)),
                 sigma_tracing: per("Q_NOPE", 0.05),
                 ..ok()
             },
@@ -172,7 +173,7 @@ fn bad_sigma_and_prior_entries_are_refused_naming_the_field() {
         ),
         (
             JobSpec {
-                sigma: Some(0.02),
+                sigma: Some(SigmaSpec::Level(0.02)),
                 sigma_tracing: per("Q_MCA", 0.05),
                 ..ok()
             },
@@ -180,7 +181,7 @@ fn bad_sigma_and_prior_entries_are_refused_naming_the_field() {
         ),
         (
             JobSpec {
-                sigma: Some(0.02),
+                sigma: Some(SigmaSpec::Level(0.02)),
                 sigma_tracing: per("Q_AA", -1.0),
                 ..ok()
             },
@@ -202,7 +203,7 @@ fn bad_sigma_and_prior_entries_are_refused_naming_the_field() {
         ),
         (
             JobSpec {
-                sigma: Some(0.02),
+                sigma: Some(SigmaSpec::Level(0.02)),
                 prior: Some(PriorSpec::Named("uniform".into())),
                 ..ok()
             },
@@ -210,7 +211,7 @@ fn bad_sigma_and_prior_entries_are_refused_naming_the_field() {
         ),
         (
             JobSpec {
-                sigma: Some(0.02),
+                sigma: Some(SigmaSpec::Level(0.02)),
                 prior: Some(table("R_NOPE", None, None)),
                 ..ok()
             },
@@ -218,7 +219,7 @@ fn bad_sigma_and_prior_entries_are_refused_naming_the_field() {
         ),
         (
             JobSpec {
-                sigma: Some(0.02),
+                sigma: Some(SigmaSpec::Level(0.02)),
                 prior: Some(table("R_PLAC", Some(0.0), None)),
                 ..ok()
             },
@@ -226,7 +227,7 @@ fn bad_sigma_and_prior_entries_are_refused_naming_the_field() {
         ),
         (
             JobSpec {
-                sigma: Some(0.02),
+                sigma: Some(SigmaSpec::Level(0.02)),
                 prior: Some(table("R_PLAC", None, Some(-0.5))),
                 ..ok()
             },

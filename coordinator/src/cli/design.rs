@@ -59,11 +59,12 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         let j = observed.iter().position(|&o| o == i);
         match (&obj.sigma, j) {
             (Some(s), Some(j)) => s[j],
-            _ => spec.sigma.unwrap_or(0.02),
+            _ => spec.sigma.and_then(|s| s.level()).unwrap_or(0.02),
         }
     };
     let sigma = spec
         .sigma
+        .and_then(|s| s.level())
         .or(if spec.noise > 0.0 {
             Some(spec.noise)
         } else {

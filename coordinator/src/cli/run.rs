@@ -97,7 +97,7 @@ impl JobArgs {
             s.noise = v;
         }
         if let Some(v) = self.sigma {
-            s.sigma = Some(v);
+            s.sigma = Some(fetalfarm_shared::fit::recordings::SigmaSpec::Level(v));
         }
         if let Some(v) = &self.prior {
             s.prior = Some(fetalfarm_shared::fit::prior::PriorSpec::Named(v.clone()));

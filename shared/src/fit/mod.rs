@@ -3,6 +3,7 @@
 
 pub mod bounds;
 pub mod evaluator;
+pub mod gain;
 pub mod guesses;
 pub mod jacobian;
 pub mod objective;

@@ -11,6 +11,7 @@ use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, StandardNormal};
 use serde::{Deserialize, Serialize};
 
+use crate::fit::gain::{self, GainPrior};
 use crate::fit::prior::Prior;
 use crate::fit::recordings::IndexKind;
 use crate::model::tracings::{TRACING_NAMES, tracing_index};
@@ -340,9 +341,52 @@ struct Term {
     /// Recordings: each point's own weight factor (√ of the samples averaged into it).
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     point_weight: Vec<f64>,
+    /// A recording whose level is uncertain: its log scale's prior ([`gain`]); the scale is
+    /// fitted with the shift at every evaluation and its prior adds one row after the data's.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    gain: Option<GainPrior>,
+    /// A recording whose σ was measured from its beats: the lag-one correlation of its noise
+    /// (0: white). Its weight already carries the effective-samples factor √((1−ρ)/(1+ρ)).
+    #[serde(default, skip_serializing_if = "is_zero")]
+    rho: f64,
+}
+
+fn is_zero(x: &f64) -> bool {
+    *x == 0.0
 }
 
 impl Term {
+    /// Rows of the residual vector: the compared points, then the gain's prior row.
+    fn rows(&self) -> usize {
+        self.target.len() + usize::from(self.gain.is_some())
+    }
+
+    /// The shift and log scale of a recording with a free gain against the trial `cycle`
+    /// ([`gain::best_shift_scaled`], then [`gain::refine`]).
+    fn shift_gain(&self, cycle: &[f64], prior: &GainPrior) -> (f64, f64) {
+        let s0 = gain::best_shift_scaled(cycle, &self.samples, &self.target);
+        let pos: Vec<f64> = (0..self.target.len()).map(|p| self.position(p)).collect();
+        let w: Vec<f64> = (0..self.target.len()).map(|p| self.point_w(p)).collect();
+        let pts = gain::Points {
+            pos: &pos,
+            w: &w,
+            y: &self.target,
+        };
+        gain::refine(cycle, pts, prior, s0)
+    }
+
+    /// The shift and scale of an aligned term against the trial `cycle` (scale 1 with a
+    /// fixed gain).
+    fn alignment(&self, cycle: &[f64]) -> (f64, f64) {
+        match &self.gain {
+            Some(g) => {
+                let (s, u) = self.shift_gain(cycle, g);
+                (s, u.exp())
+            }
+            None => (self.shift(cycle), 1.0),
+        }
+    }
+
     /// Point `p`'s position in the cycle, model steps (its sample plus its fraction).
     #[inline]
     fn position(&self, p: usize) -> f64 {
@@ -427,7 +471,7 @@ impl Term {
 /// samples and is continuously differentiable, so a residual read at a shifted position is
 /// smooth in the shift and in the parameters.
 #[inline]
-fn cubic_weights(t: f64) -> ([f64; 4], [f64; 4], [f64; 4]) {
+pub(crate) fn cubic_weights(t: f64) -> ([f64; 4], [f64; 4], [f64; 4]) {
     let t2 = t * t;
     let t3 = t2 * t;
     (
@@ -450,7 +494,7 @@ fn cubic_weights(t: f64) -> ([f64; 4], [f64; 4], [f64; 4]) {
 /// The four samples of a periodic cycle of `n` around position `x` (model steps, any real)
 /// and the fraction of a step past the second.
 #[inline]
-fn taps(x: f64, n: usize) -> ([usize; 4], f64) {
+pub(crate) fn taps(x: f64, n: usize) -> ([usize; 4], f64) {
     let nf = n as f64;
     // x.rem_euclid(n), without the division for the usual −n ≤ x < 2n (x − n is exact there,
     // and x + n is what rem_euclid computes for −n ≤ x < 0).
@@ -483,7 +527,7 @@ fn taps(x: f64, n: usize) -> ([usize; 4], f64) {
 }
 
 #[inline]
-fn dot4(w: &[f64; 4], c: &[f64], ix: &[usize; 4]) -> f64 {
+pub(crate) fn dot4(w: &[f64; 4], c: &[f64], ix: &[usize; 4]) -> f64 {
     w[0] * c[ix[0]] + w[1] * c[ix[1]] + w[2] * c[ix[2]] + w[3] * c[ix[3]]
 }
 
@@ -613,12 +657,29 @@ pub struct TermFit {
     /// Recordings: the continuous circular shift of the trial cycle that fits best, in
     /// model steps (0 ≤ shift < steps per cycle).
     pub shift: Option<f64>,
+    /// Recordings with a free gain: the fitted scale, stated flow / model flow.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub scale: Option<f64>,
     /// Sum of squared residuals and their number.
     pub chi2: f64,
     pub n: usize,
     /// RMS of (trial − target) over the compared samples relative to the target's largest
     /// |value| (indices: the trial's index).
     pub rms: f64,
+}
+
+/// One term of an objective as the posterior sees it ([`Objective::layout`]).
+#[derive(Debug, Clone, PartialEq)]
+pub struct TermLayout {
+    pub tracing: usize,
+    /// `tracing`, `recording` or the index kind.
+    pub kind: String,
+    /// Its data rows.
+    pub data: std::ops::Range<usize>,
+    /// A free gain: the row of its prior, and the prior.
+    pub gain: Option<(usize, GainPrior)>,
+    /// Lag-one correlation of its noise (0: white).
+    pub rho: f64,
 }
 
 /// A calibration objective: targets and metric, as residuals; with a noise level σ per
@@ -679,6 +740,8 @@ impl Objective {
                         index: None,
                         frac: Vec::new(),
                         point_weight: Vec::new(),
+                        gain: None,
+                        rho: 0.0,
                     }
                 }
                 Metric::Fft => {
@@ -707,12 +770,14 @@ impl Objective {
                         index: None,
                         frac: Vec::new(),
                         point_weight: Vec::new(),
+                        gain: None,
+                        rho: 0.0,
                     }
                 }
             };
             terms.push(term);
         }
-        let residual_count = terms.iter().map(|t| t.target.len()).sum();
+        let residual_count = terms.iter().map(Term::rows).sum();
         Self {
             metric,
             targets,
@@ -767,7 +832,28 @@ impl Objective {
             t.weight = weight;
             t.align = true;
         }
-        self.residual_count = self.terms.iter().map(|t| t.target.len()).sum();
+        self.residual_count = self.terms.iter().map(Term::rows).sum();
+        self
+    }
+
+    /// Gives the recording of `tracing` (after [`Self::with_recording_points`]) a free gain
+    /// under `gain`'s prior (`None`: fixed) and its noise's lag-one correlation `rho` (the
+    /// weight given must already carry the effective-samples factor).
+    pub fn with_recording_noise(
+        mut self,
+        tracing: usize,
+        gain: Option<GainPrior>,
+        rho: f64,
+    ) -> Self {
+        if let Some(t) = self
+            .terms
+            .iter_mut()
+            .find(|t| t.tracing == tracing && t.align)
+        {
+            t.gain = gain;
+            t.rho = rho;
+        }
+        self.residual_count = self.terms.iter().map(Term::rows).sum();
         self
     }
 
@@ -784,9 +870,11 @@ impl Objective {
                 index: Some(kind),
                 frac: Vec::new(),
                 point_weight: Vec::new(),
+                gain: None,
+                rho: 0.0,
             });
         }
-        self.residual_count = self.terms.iter().map(|t| t.target.len()).sum();
+        self.residual_count = self.terms.iter().map(Term::rows).sum();
         self
     }
 
@@ -804,13 +892,17 @@ impl Objective {
             .map(|term| {
                 let m = term.target.len();
                 let rows = &r[at..at + m];
-                at += m;
+                at += term.rows();
                 let cycle = t.last_cycle(term.tracing);
                 let chi2 = sum_of_squares(rows);
+                let mut scale = None;
                 let (kind, shift, rms) = match term.index {
                     Some(kind) => (kind.name().to_string(), None, kind.of(cycle).0),
                     None => {
-                        let shift = term.align.then(|| term.shift(cycle));
+                        let aligned = term.align.then(|| term.alignment(cycle));
+                        let shift = aligned.map(|a| a.0);
+                        let k = aligned.map_or(1.0, |a| a.1);
+                        scale = term.gain.map(|_| k);
                         let j = self
                             .targets
                             .observed
@@ -821,12 +913,12 @@ impl Objective {
                         let peak = target.iter().fold(0.0f64, |a, v| a.max(v.abs()));
                         let n = cycle.len();
                         let ss: f64 = (0..n)
-                            .map(|k| {
+                            .map(|q| {
                                 let m = match shift {
-                                    Some(s) => cycle_at(cycle, k as f64 + s),
-                                    None => cycle[k],
+                                    Some(s) => cycle_at(cycle, q as f64 + s),
+                                    None => cycle[q],
                                 };
-                                let d = m - target[k];
+                                let d = k * m - target[q];
                                 d * d
                             })
                             .sum();
@@ -838,6 +930,7 @@ impl Objective {
                     tracing: TRACING_NAMES[term.tracing],
                     kind,
                     shift,
+                    scale,
                     chi2,
                     n: m,
                     rms,
@@ -852,11 +945,11 @@ impl Objective {
         let mut out = self.targets.clone();
         for term in self.terms.iter().filter(|t| t.align) {
             let cycle = t.last_cycle(term.tracing);
-            let s = term.shift(cycle);
+            let (s, scale) = term.alignment(cycle);
             if let Some(j) = out.observed.iter().position(|&o| o == term.tracing) {
                 let src = &self.targets.values[j];
                 out.values[j] = (0..src.len())
-                    .map(|k| cycle_at(src, k as f64 - s))
+                    .map(|k| cycle_at(src, k as f64 - s) / scale)
                     .collect();
             }
         }
@@ -879,11 +972,53 @@ impl Objective {
         self.terms
             .iter()
             .map(|t| {
-                let r = at..at + t.target.len();
+                let r = at..at + t.rows();
                 at = r.end;
                 (t.tracing, r)
             })
             .collect()
+    }
+
+    /// Each term's place in the residual vector and its noise model, for the posterior's
+    /// misfit tests and gain intervals.
+    pub fn layout(&self) -> Vec<TermLayout> {
+        let mut at = 0;
+        self.terms
+            .iter()
+            .map(|t| {
+                let data = at..at + t.target.len();
+                at += t.rows();
+                TermLayout {
+                    tracing: t.tracing,
+                    kind: match t.index {
+                        Some(k) => k.name().to_string(),
+                        None if t.align => "recording".into(),
+                        None => "tracing".into(),
+                    },
+                    gain: t.gain.map(|g| (data.end, g)),
+                    data,
+                    rho: t.rho,
+                }
+            })
+            .collect()
+    }
+
+    /// The sd of term `i`'s log scale given the parameters, from its data residuals `r`
+    /// (κ·m·w = r + y·w): 1/√(Σ(κ·m·w)² + 1/τ²), the shift's coupling left out. `None`
+    /// with a fixed gain.
+    pub fn gain_conditional_sd(&self, i: usize, r: &[f64]) -> Option<f64> {
+        let t = self.terms.get(i)?;
+        let g = t.gain?;
+        let info: f64 = r
+            .iter()
+            .zip(&t.target)
+            .enumerate()
+            .map(|(p, (&rp, &y))| {
+                let x = rp + y * t.point_w(p);
+                x * x
+            })
+            .sum();
+        Some(1.0 / (info + 1.0 / (g.sd_log * g.sd_log)).sqrt())
     }
 
     /// Residuals of parameters `ps` whose run gave `t`: the data's, then the prior's.
@@ -905,12 +1040,23 @@ impl Objective {
                 continue;
             }
             match self.metric {
-                Metric::L2 if term.align => {
-                    let s = term.shift(cycle);
-                    for (p, &y) in term.target.iter().enumerate() {
-                        r.push((cycle_at(cycle, term.position(p) + s) - y) * term.point_w(p));
+                Metric::L2 if term.align => match &term.gain {
+                    Some(g) => {
+                        let (s, u) = term.shift_gain(cycle, g);
+                        let k = u.exp();
+                        for (p, &y) in term.target.iter().enumerate() {
+                            let m = cycle_at(cycle, term.position(p) + s);
+                            r.push((k * m - y) * term.point_w(p));
+                        }
+                        r.push((u - g.mean_log) / g.sd_log);
                     }
-                }
+                    None => {
+                        let s = term.shift(cycle);
+                        for (p, &y) in term.target.iter().enumerate() {
+                            r.push((cycle_at(cycle, term.position(p) + s) - y) * term.point_w(p));
+                        }
+                    }
+                },
                 Metric::L2 => {
                     if term.frac.is_empty() {
                         for (&k, &y) in term.samples.iter().zip(&term.target) {
@@ -974,9 +1120,21 @@ impl Objective {
                 continue;
             }
             match self.metric {
-                Metric::L2 if term.align => {
-                    term.aligned_with_tangents(cycle, tangents, &mut r, &mut dr);
-                }
+                Metric::L2 if term.align => match &term.gain {
+                    Some(g) => {
+                        let z = term.shift_gain(cycle, g);
+                        let pos: Vec<f64> =
+                            (0..term.target.len()).map(|p| term.position(p)).collect();
+                        let w: Vec<f64> = (0..term.target.len()).map(|p| term.point_w(p)).collect();
+                        let pts = gain::Points {
+                            pos: &pos,
+                            w: &w,
+                            y: &term.target,
+                        };
+                        gain::residuals_with_tangents(cycle, tangents, pts, g, z, &mut r, &mut dr);
+                    }
+                    None => term.aligned_with_tangents(cycle, tangents, &mut r, &mut dr),
+                },
                 Metric::L2 => {
                     if term.frac.is_empty() {
                         for (&k, &y) in term.samples.iter().zip(&term.target) {

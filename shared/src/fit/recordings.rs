@@ -20,6 +20,11 @@ pub const ALIASES: [(&str, &str); 2] = [("Q_UA", "Q_AOM"), ("Q_DV", "Q_VDUC")];
 
 /// Heart periods searched for, s (240 down to 60 bpm).
 pub const PERIOD_RANGE: (f64, f64) = (0.25, 1.0);
+/// The normalised autocorrelation a recording's beat period must reach to count: a
+/// periodic signal of variance S under noise of variance N peaks at S/(S + N), so 0.6 asks
+/// for S ≥ 1.5·N. Below it (a nearly flat venous flow under 3% correlated noise peaks at
+/// 0.15–0.42, at lags up to 27% off its period) the peak's place is the noise's.
+pub const CLEAR_PEAK: f64 = 0.6;
 /// A recording whose own beat period differs from the heart period by more than this
 /// fraction is refused.
 pub const PERIOD_TOLERANCE: f64 = 0.04;
@@ -41,8 +46,70 @@ pub fn resolve_tracing(name: &str) -> Option<usize> {
     })
 }
 
+/// Default sd of a stated vessel diameter, as a fraction of it: repeated caliper
+/// measurements of the umbilical vein and ductus venosus have a within-subject sd of
+/// 0.23 mm on 2–8 mm and 0.17 mm on 0.3–2.3 mm (Kiserud & Rasmussen 1998), 5–11% of a
+/// typical diameter (docs/RECORDINGS.md, "Gains").
+pub const DEFAULT_DIAMETER_SD: f64 = 0.08;
+/// Default sd of the profile (mean over envelope velocity): 0.5 for a parabolic profile,
+/// up to 0.7–0.8 for the blunt ones of the fetal veins.
+pub const DEFAULT_PROFILE_SD: f64 = 0.1;
+/// Default sd of the insonation angle, degrees: clinical practice keeps it within 30°
+/// (ISUOG 2013) and the operator's estimate of the vessel's axis is good to about 10°.
+pub const DEFAULT_ANGLE_SD_DEG: f64 = 10.0;
+
+/// A noise level given as a number or measured from the beats (`"auto"`).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(try_from = "SigmaRaw", into = "SigmaRaw")]
+pub enum SigmaSpec {
+    /// Relative to the recording's (or tracing's) largest |value|.
+    Level(f64),
+    /// Measured from the beat-to-beat spread of a recording ([`estimate_noise`]).
+    Auto,
+}
+
+impl SigmaSpec {
+    /// The level given, `None` for `"auto"`.
+    pub fn level(self) -> Option<f64> {
+        match self {
+            Self::Level(v) => Some(v),
+            Self::Auto => None,
+        }
+    }
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(untagged)]
+enum SigmaRaw {
+    Number(f64),
+    Word(String),
+}
+
+impl TryFrom<SigmaRaw> for SigmaSpec {
+    type Error = String;
+    fn try_from(r: SigmaRaw) -> Result<Self, String> {
+        match r {
+            SigmaRaw::Number(v) => Ok(Self::Level(v)),
+            SigmaRaw::Word(w) if w == "auto" => Ok(Self::Auto),
+            SigmaRaw::Word(w) => Err(format!(
+                "sigma must be a relative noise level or \"auto\", got \"{}\"",
+                crate::files::excerpt(&w, 40)
+            )),
+        }
+    }
+}
+
+impl From<SigmaSpec> for SigmaRaw {
+    fn from(s: SigmaSpec) -> Self {
+        match s {
+            SigmaSpec::Level(v) => Self::Number(v),
+            SigmaSpec::Auto => Self::Word("auto".into()),
+        }
+    }
+}
+
 /// One `[[recording]]` of a job file.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct RecordingSpec {
     /// The model tracing it observes (or a clinical alias, [`ALIASES`]).
@@ -57,9 +124,27 @@ pub struct RecordingSpec {
     /// Mean velocity / envelope velocity (velocities only; default 0.5).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub profile: Option<f64>,
-    /// Noise sd relative to the recording's largest |value|.
+    /// The sd of `diameter_cm`, cm (default [`DEFAULT_DIAMETER_SD`] of it).
     #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub sigma: Option<f64>,
+    pub diameter_sd_cm: Option<f64>,
+    /// The sd of `profile` (default [`DEFAULT_PROFILE_SD`]).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub profile_sd: Option<f64>,
+    /// The angle between the beam and the flow at which the velocities were taken, not
+    /// corrected by the scanner, degrees (default 0: aligned, or angle-corrected).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub angle_deg: Option<f64>,
+    /// The sd of `angle_deg`, degrees (default [`DEFAULT_ANGLE_SD_DEG`]).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub angle_sd_deg: Option<f64>,
+    /// `free` (the default for cm/s): the velocity-to-flow gain is fitted under the prior
+    /// its diameter, profile and angle give; `fixed`: taken as exact (ml/s and mmHg always).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub gain: Option<String>,
+    /// Noise sd relative to the recording's largest |value|, or `"auto"` (the default when
+    /// the job gives no σ): measured from the beat-to-beat spread.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub sigma: Option<SigmaSpec>,
     /// The file's contents, filled in by a client that ships the job to a coordinator (a
     /// job file leaves it out).
     #[serde(default, skip_serializing_if = "Option::is_none")]
@@ -192,7 +277,11 @@ pub struct Loaded {
     /// The file, as named in errors.
     pub file: String,
     pub unit: Unit,
-    pub sigma: Option<f64>,
+    pub sigma: Option<SigmaSpec>,
+    /// The angle the velocities were taken at, degrees (their flow divided by its cosine).
+    pub angle_deg: f64,
+    /// A free gain's prior (`None`: the gain is fixed).
+    pub gain: Option<crate::fit::gain::GainPrior>,
     /// Sample times, s, increasing.
     pub t: Vec<f64>,
     /// Values in the model's unit.
@@ -272,7 +361,10 @@ pub fn load_all(
         let e = |m: String| spec_err(spec, job_file, k, m);
         let tracing = spec_tracing(spec, &out).map_err(e)?;
         let unit = spec_unit(spec, tracing).map_err(e)?;
-        out.push(read_recording(spec, tracing, unit, read)?);
+        let (angle, gain) = spec_gain(spec, unit).map_err(e)?;
+        let mut rec = read_recording(spec, tracing, unit, angle, read)?;
+        rec.gain = gain;
+        out.push(rec);
     }
     Ok(out)
 }
@@ -355,12 +447,89 @@ fn velocity_unit(spec: &RecordingSpec, tracing: usize) -> Result<Unit, String> {
     })
 }
 
+/// The angle of a `[[recording]]` and its gain's prior (`None`: fixed), its fields checked.
+fn spec_gain(
+    spec: &RecordingSpec,
+    unit: Unit,
+) -> Result<(f64, Option<crate::fit::gain::GainPrior>), String> {
+    let Unit::CmPerS {
+        diameter_cm,
+        profile,
+    } = unit
+    else {
+        let given = [
+            ("diameter_sd_cm", spec.diameter_sd_cm.is_some()),
+            ("profile_sd", spec.profile_sd.is_some()),
+            ("angle_deg", spec.angle_deg.is_some()),
+            ("angle_sd_deg", spec.angle_sd_deg.is_some()),
+        ];
+        if let Some((f, _)) = given.iter().find(|g| g.1) {
+            return Err(format!("{f} goes with unit = \"cm/s\" only"));
+        }
+        return match spec.gain.as_deref() {
+            None | Some("fixed") => Ok((0.0, None)),
+            Some("free") => Err(format!(
+                "gain = \"free\" goes with unit = \"cm/s\": a recording in {} has no \
+                 diameter or angle to be uncertain",
+                unit.label()
+            )),
+            Some(other) => Err(gain_word(other)),
+        };
+    };
+    let nonneg = |field: &str, v: Option<f64>, default: f64, max: f64| match v {
+        None => Ok(default),
+        Some(x) if x.is_finite() && (0.0..=max).contains(&x) => Ok(x),
+        Some(x) => Err(format!("{field} must be in [0, {max}], got {x}")),
+    };
+    let d_sd = nonneg(
+        "diameter_sd_cm",
+        spec.diameter_sd_cm,
+        DEFAULT_DIAMETER_SD * diameter_cm,
+        diameter_cm,
+    )?;
+    let p_sd = nonneg("profile_sd", spec.profile_sd, DEFAULT_PROFILE_SD, profile)?;
+    let a_sd = nonneg(
+        "angle_sd_deg",
+        spec.angle_sd_deg,
+        DEFAULT_ANGLE_SD_DEG,
+        45.0,
+    )?;
+    let angle = match spec.angle_deg {
+        None => 0.0,
+        Some(a) if a.is_finite() && (0.0..90.0).contains(&a) => a,
+        Some(a) => {
+            return Err(format!(
+                "angle_deg must be in [0, 90) degrees (at 90° the beam sees no velocity), got {a}"
+            ));
+        }
+    };
+    let free = match spec.gain.as_deref() {
+        None | Some("free") => true,
+        Some("fixed") => false,
+        Some(other) => return Err(gain_word(other)),
+    };
+    let prior = free
+        .then(|| {
+            crate::fit::gain::GainPrior::from_stated(diameter_cm, d_sd, profile, p_sd, angle, a_sd)
+        })
+        .flatten();
+    Ok((angle, prior))
+}
+
+fn gain_word(w: &str) -> String {
+    format!(
+        "gain must be \"free\" or \"fixed\", got \"{}\"",
+        crate::files::excerpt(w, 40)
+    )
+}
+
 /// Reads a checked `[[recording]]`'s samples (its own content, or its file through
 /// `read`) and converts them to the model's unit.
 fn read_recording(
     spec: &RecordingSpec,
     tracing: usize,
     unit: Unit,
+    angle_deg: f64,
     read: &dyn Fn(&std::path::Path) -> Result<String, String>,
 ) -> Result<Loaded, RecordingError> {
     let file = spec.file.display().to_string();
@@ -373,12 +542,18 @@ fn read_recording(
         })?,
     };
     let (t, raw, lines) = parse_csv(&text, &file, &spec.tracing)?;
-    let f = unit.factor();
+    let f = if angle_deg == 0.0 {
+        unit.factor()
+    } else {
+        unit.factor() / angle_deg.to_radians().cos()
+    };
     Ok(Loaded {
         tracing,
         file,
         unit,
         sigma: spec.sigma,
+        angle_deg,
+        gain: None,
         t,
         v: raw.iter().map(|v| v * f).collect(),
         lines,
@@ -536,7 +711,7 @@ pub fn estimate_period(rec: &Loaded) -> Option<PeriodEstimate> {
     let rs: Vec<f64> = (lo - 1..=hi + 1).map(r).collect();
     let at = |lag: usize| rs[lag + 1 - lo];
     let best = (lo..=hi).map(at).fold(f64::NEG_INFINITY, f64::max);
-    if best < 0.3 {
+    if best < CLEAR_PEAK {
         return None;
     }
     let lag =
@@ -760,6 +935,143 @@ pub fn phase_points(rec: &Loaded, period: f64, n: usize, beats: usize) -> Vec<(f
         .collect()
 }
 
+/// A recording's noise, measured from its beats ([`estimate_noise`]).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct NoiseEstimate {
+    /// sd relative to the recording's largest |value|.
+    pub sigma: f64,
+    /// Lag-one correlation of the noise from sample to sample (clamped to [0, 0.95]).
+    pub rho: f64,
+    /// Correlation time −h/ln ρ, s (0 for white noise).
+    pub correlation_time_s: f64,
+    /// Degrees of freedom of the variance.
+    pub dof: usize,
+}
+
+impl NoiseEstimate {
+    /// The effective-samples factor (1 − ρ)/(1 + ρ): n samples of AR(1) noise tell about a
+    /// slowly varying signal what n·(1 − ρ)/(1 + ρ) independent ones would.
+    pub fn effective_fraction(&self) -> f64 {
+        (1.0 - self.rho) / (1.0 + self.rho)
+    }
+}
+
+/// The noise of a recording from the beat-to-beat spread of its own samples: within its
+/// whole `beats`, the samples are folded onto one cycle into bins one sample spacing wide
+/// (as [`phase_points`]), and each sample's deviation from its bin's mean, corrected to its
+/// own phase by the bin's slope (the central difference of the neighbouring bins' means),
+/// is noise. σ² = Σe²/Σ(count − 1) (each bin's mean takes one degree of freedom), and the
+/// correlation ρ is the lag-one autocorrelation of the deviations of consecutive samples
+/// (its bias from the bin means cancels between the lag-one and the zero-lag sums). Bins
+/// where the cycle bends too sharply for the slope's correction are left out. `None` when
+/// no bin holds two beats' samples.
+pub fn estimate_noise(rec: &Loaded, period: f64, beats: usize) -> Option<NoiseEstimate> {
+    let h = rec.spacing();
+    let bins = ((period / h).round() as usize).max(1);
+    let nb = bins as f64;
+    let t0 = rec.t[0];
+    let end = t0 + beats as f64 * period;
+    let mut folded: Vec<(usize, f64, f64)> = Vec::with_capacity(rec.t.len());
+    for (&t, &v) in rec.t.iter().zip(&rec.v) {
+        if t >= end - 1e-9 * period {
+            break;
+        }
+        let x = ((t - t0) / period).rem_euclid(1.0) * nb;
+        let b = ((x + 0.5).floor() as usize) % bins;
+        let x = if b == 0 && x > 0.5 * nb { x - nb } else { x };
+        folded.push((b, x, v));
+    }
+    let mut acc = vec![(0.0f64, 0.0f64, 0usize); bins];
+    for &(b, x, v) in &folded {
+        acc[b].0 += x;
+        acc[b].1 += v;
+        acc[b].2 += 1;
+    }
+    let mean: Vec<Option<(f64, f64)>> = acc
+        .iter()
+        .map(|&(x, v, c)| (c > 0).then(|| (x / c as f64, v / c as f64)))
+        .collect();
+    let slope: Vec<f64> = (0..bins)
+        .map(|b| {
+            let (lo, hi) = ((b + bins - 1) % bins, (b + 1) % bins);
+            match (mean[lo], mean[hi]) {
+                (Some((xl, yl)), Some((xh, yh))) if bins >= 3 => {
+                    let xl = if lo > b { xl - nb } else { xl };
+                    let xh = if hi < b { xh + nb } else { xh };
+                    if xh > xl { (yh - yl) / (xh - xl) } else { 0.0 }
+                }
+                _ => 0.0,
+            }
+        })
+        .collect();
+    // Where the cycle bends sharply within a bin (a valve opening or closing), the slope's
+    // correction leaves part of the signal in the deviations: such bins are left out, those
+    // whose second difference of means exceeds 3 sd of what the noise alone would give
+    // (√(6/count)·σ, σ first taken over every bin).
+    let deviations = |keep: &dyn Fn(usize) -> bool| -> (Vec<Option<f64>>, usize) {
+        let dev = folded
+            .iter()
+            .map(|&(b, x, v)| {
+                let (xm, ym) = mean[b].expect("a sample's bin has it");
+                (acc[b].2 >= 2 && keep(b)).then(|| v - ym - slope[b] * (x - xm))
+            })
+            .collect();
+        let dof = (0..bins)
+            .filter(|&b| acc[b].2 >= 2 && keep(b))
+            .map(|b| acc[b].2 - 1)
+            .sum();
+        (dev, dof)
+    };
+    let (dev, dof) = deviations(&|_| true);
+    if dof == 0 {
+        return None;
+    }
+    let sd0 = (dev.iter().flatten().map(|e| e * e).sum::<f64>() / dof as f64).sqrt();
+    let bend: Vec<bool> = (0..bins)
+        .map(|b| {
+            let (lo, hi) = ((b + bins - 1) % bins, (b + 1) % bins);
+            match (mean[lo], mean[b], mean[hi]) {
+                (Some((_, yl)), Some((_, ym)), Some((_, yh))) if bins >= 3 => {
+                    let c = acc[b].2.max(1) as f64;
+                    (yh - 2.0 * ym + yl).abs() > 3.0 * (6.0 / c).sqrt() * sd0
+                }
+                _ => false,
+            }
+        })
+        .collect();
+    let smooth = |b: usize| !bend[b];
+    let (dev, dof) = match deviations(&smooth) {
+        // Keep the smooth bins when they hold at least half of the degrees of freedom.
+        (d, n) if 2 * n >= dof => (d, n),
+        _ => (dev, dof),
+    };
+    let (mut ss, mut n0) = (0.0, 0usize);
+    for e in dev.iter().flatten() {
+        ss += e * e;
+        n0 += 1;
+    }
+    let (mut s1, mut n1) = (0.0, 0usize);
+    for w in dev.windows(2) {
+        if let (Some(a), Some(b)) = (w[0], w[1]) {
+            s1 += a * b;
+            n1 += 1;
+        }
+    }
+    let peak = rec.peak().max(f64::MIN_POSITIVE);
+    let var = ss / dof as f64;
+    let rho = if ss > 0.0 && n1 > 0 {
+        ((s1 / n1 as f64) / (ss / n0 as f64)).clamp(0.0, 0.95)
+    } else {
+        0.0
+    };
+    Some(NoiseEstimate {
+        sigma: var.sqrt() / peak,
+        rho,
+        correlation_time_s: if rho > 0.0 { -h / rho.ln() } else { 0.0 },
+        dof,
+    })
+}
+
 /// The σ of an averaged cycle, relative to its largest |value|, for the objective's rule
 /// (residual / (σ·peak)) when the recording's samples have noise sd `sigma` relative to
 /// their largest |value|: the mean of `beats` beats has sd σ/√beats at a phase, and the
@@ -794,6 +1106,21 @@ pub struct RecordingSummary {
     pub sigma: Option<f64>,
     /// σ of the averaged cycle the objective uses (relative).
     pub sigma_averaged: Option<f64>,
+    /// The noise measured from the beats (`sigma = "auto"`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub noise: Option<NoiseEstimate>,
+    /// Velocities: the stated diameter, cm, and the angle they were taken at, degrees.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub diameter_cm: Option<f64>,
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub angle_deg: f64,
+    /// A free gain's prior on ln(stated flow / true flow).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub gain_prior: Option<crate::fit::gain::GainPrior>,
+}
+
+fn is_zero(x: &f64) -> bool {
+    *x == 0.0
 }
 
 impl RecordingSummary {
@@ -816,6 +1143,13 @@ impl RecordingSummary {
             spread: avg.spread,
             sigma,
             sigma_averaged,
+            noise: None,
+            diameter_cm: match rec.unit {
+                Unit::CmPerS { diameter_cm, .. } => Some(diameter_cm),
+                _ => None,
+            },
+            angle_deg: rec.angle_deg,
+            gain_prior: rec.gain,
         }
     }
 }
@@ -894,6 +1228,8 @@ pub fn synthesize(
         file: String::new(),
         unit,
         sigma: None,
+        angle_deg: 0.0,
+        gain: None,
         t: t.to_vec(),
         v: v.to_vec(),
         lines: Vec::new(),

@@ -5,6 +5,7 @@ pub mod design;
 pub mod driver;
 pub mod enkf;
 pub mod lm;
+pub mod misfit;
 pub mod posterior;
 pub mod psi;
 pub mod seeds;

@@ -136,6 +136,27 @@ pub struct Posterior {
     /// How J was taken; `None` in records written before this was kept.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub jacobian: Option<PosteriorJacobian>,
+    /// The χ² tests of the fit (with a noise level σ); their `inflation` has been applied to
+    /// every sd and interval here.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub misfit: Option<crate::methods::misfit::Misfit>,
+    /// Each recording with a free gain: its fitted scale and interval.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub gains: Vec<GainPosterior>,
+}
+
+/// A recording's fitted scale, stated flow / model flow (1.3: the velocities and the stated
+/// diameter, profile and angle give 30% more flow than the model's at the estimate).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct GainPosterior {
+    pub tracing: String,
+    pub scale: f64,
+    /// Posterior sd of ln(scale): given the parameters, plus what their uncertainty adds.
+    pub sd_log: f64,
+    pub interval95: [f64; 2],
+    /// The prior's median and sd of ln(scale).
+    pub prior_scale: f64,
+    pub prior_sd_log: f64,
 }
 
 /// How a posterior's Jacobian was taken.
@@ -337,11 +358,38 @@ pub fn laplace_from(
     let precision: Option<Vec<f64>> =
         prior.map(|pr| free.iter().map(|&i| 1.0 / (pr.sd[i] * pr.sd[i])).collect());
     let (cov, values, vectors) = laplace_covariance(&jac, residual_variance, precision.as_deref());
+    let layout = obj.layout();
+    let misfit = obj
+        .sigma
+        .is_some()
+        .then(|| crate::methods::misfit::assess(&layout, &jac, &cov, &r0));
+    let inflation = misfit.as_ref().map_or(1.0, |m| m.inflation);
+    let gains = layout
+        .iter()
+        .enumerate()
+        .filter_map(|(t, l)| {
+            let (row, g) = l.gain?;
+            let u_hat = g.mean_log + g.sd_log * r0[row];
+            let cond = obj.gain_conditional_sd(t, &r0[l.data.clone()])?;
+            // du/dθ = τ·(the prior row's derivative).
+            let du = jac.row(row).transpose() * g.sd_log;
+            let through = (du.transpose() * &cov * &du)[(0, 0)].max(0.0);
+            let sd = (cond * cond + through).sqrt() * inflation;
+            Some(GainPosterior {
+                tracing: crate::TRACING_NAMES[l.tracing].to_string(),
+                scale: u_hat.exp(),
+                sd_log: sd,
+                interval95: [(u_hat - Z95 * sd).exp(), (u_hat + Z95 * sd).exp()],
+                prior_scale: g.mean_log.exp(),
+                prior_sd_log: g.sd_log,
+            })
+        })
+        .collect();
     let params = free
         .iter()
         .enumerate()
         .map(|(j, &i)| {
-            let sd = cov[(j, j)].max(0.0).sqrt();
+            let sd = cov[(j, j)].max(0.0).sqrt() * inflation;
             let prior_sd = prior.map_or(DEFAULT_SD_LOG, |pr| pr.sd[i]);
             let ratio = sd / prior_sd;
             ParamPosterior {
@@ -396,6 +444,8 @@ pub fn laplace_from(
         residual_variance,
         evaluations,
         jacobian: Some(jacobian),
+        misfit,
+        gains,
     }
 }
 

@@ -4,3 +4,4 @@
 pub mod figures;
 pub mod simulation;
 pub mod study;
+pub mod warnings;

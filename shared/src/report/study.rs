@@ -152,15 +152,56 @@ fn recordings_json(study: &Study) -> Vec<serde_json::Value> {
             let f = fits
                 .iter()
                 .find(|f| f.tracing == r.tracing && f.kind == "recording");
+            let (gain, misfit) = recording_posterior(study, &r.tracing);
             serde_json::json!({
                 "summary": r,
                 "shift_samples": f.and_then(|f| f.shift),
                 "shift_s": f.and_then(|f| f.shift).map(|s| s * dt),
                 "fit_rms": f.map(|f| f.rms),
                 "fit_chi2_per_n": f.map(|f| f.chi2 / f.n.max(1) as f64),
+                "gain": gain.map(|g| serde_json::json!({
+                    "scale": g.scale,
+                    "interval95": g.interval95,
+                    "sd_log": g.sd_log,
+                    "prior_scale": g.prior_scale,
+                    "prior_sd_log": g.prior_sd_log,
+                    "implied_diameter_cm": r.diameter_cm.map(|d| implied_diameter(d, g.scale)),
+                    "implied_diameter_interval95_cm": r.diameter_cm.map(|d| [
+                        implied_diameter(d, g.interval95[1]),
+                        implied_diameter(d, g.interval95[0]),
+                    ]),
+                })),
+                "misfit": misfit,
             })
         })
         .collect()
+}
+
+/// The fitted gain and the χ² test of recording `tracing` at the best final estimate.
+fn recording_posterior<'a>(
+    study: &'a Study,
+    tracing: &str,
+) -> (
+    Option<&'a crate::methods::posterior::GainPosterior>,
+    Option<&'a crate::methods::misfit::TermMisfit>,
+) {
+    let Some(p) = crate::report::warnings::best_posterior(study) else {
+        return (None, None);
+    };
+    (
+        p.gains.iter().find(|g| g.tracing == tracing),
+        p.misfit.as_ref().and_then(|m| {
+            m.terms
+                .iter()
+                .find(|t| t.tracing == tracing && t.kind == "recording")
+        }),
+    )
+}
+
+/// The diameter a fitted scale implies, all of the level's error put on the caliper: the
+/// stated flow ∝ d², so d·/√scale.
+fn implied_diameter(stated_cm: f64, scale: f64) -> f64 {
+    stated_cm / scale.sqrt()
 }
 
 /// The report's section on recordings and index targets.
@@ -201,6 +242,7 @@ fn recordings_section(study: &Study) -> String {
             .unwrap();
         }
         md.push('\n');
+        md.push_str(&noise_and_gain_table(study));
     }
     let indices: Vec<_> = fits
         .iter()
@@ -224,6 +266,56 @@ fn recordings_section(study: &Study) -> String {
         }
         md.push('\n');
     }
+    md
+}
+
+/// Each recording's noise (given, or measured from its beats), its gain and its χ² test.
+fn noise_and_gain_table(study: &Study) -> String {
+    let job = &study.job;
+    let mut md = String::from(
+        "Noise: σ given, or measured from the beat-to-beat spread (`auto`, with the lag-one correlation ρ of its samples and the correlation time; the likelihood counts n·(1−ρ)/(1+ρ) effective samples). Scale = stated flow / model flow at the best estimate (1: the stated diameter, profile and angle are right), with its 95% interval; the diameter it implies puts all of the error on the caliper. χ² test against the noise (p < 0.01: does not fit).\n\n| tracing | σ % | source | ρ | corr. time ms | scale | 95% interval | prior scale (sd log) | stated d cm | implied d cm | χ² / expected | p |\n|---|---:|---|---:|---:|---:|---|---|---:|---:|---:|---:|\n",
+    );
+    for r in &job.recordings {
+        let (g, m) = recording_posterior(study, &r.tracing);
+        let (source, rho, tc) = match &r.noise {
+            Some(e) => (
+                "auto",
+                format!("{:.2}", e.rho),
+                format!("{:.1}", 1e3 * e.correlation_time_s),
+            ),
+            None => ("given", "–".into(), "–".into()),
+        };
+        writeln!(
+            md,
+            "| {} | {} | {source} | {rho} | {tc} | {} | {} | {} | {} | {} | {} | {} |",
+            r.tracing,
+            r.sigma.map_or("–".into(), |v| format!("{:.2}", 100.0 * v)),
+            g.map_or("fixed".into(), |g| format!("{:.3}", g.scale)),
+            g.map_or("–".into(), |g| format!(
+                "[{:.3}, {:.3}]",
+                g.interval95[0], g.interval95[1]
+            )),
+            g.map_or("–".into(), |g| format!(
+                "{:.3} ({:.3})",
+                g.prior_scale, g.prior_sd_log
+            )),
+            r.diameter_cm.map_or("–".into(), |d| format!("{d:.3}")),
+            match (g, r.diameter_cm) {
+                (Some(g), Some(d)) => format!("{:.3}", implied_diameter(d, g.scale)),
+                _ => "–".into(),
+            },
+            m.map_or("–".into(), |m| format!(
+                "{:.1} / {:.1}",
+                m.chi2, m.expected
+            )),
+            m.map_or("–".into(), |m| {
+                let p = format!("{:.2e}", m.p_value);
+                if m.fails() { format!("**{p}**") } else { p }
+            }),
+        )
+        .unwrap();
+    }
+    md.push('\n');
     md
 }
 
@@ -345,6 +437,8 @@ pub fn results_json(study: &Study) -> String {
             })),
         },
         "truth": job.truth,
+        "warnings": crate::report::warnings::warnings(study),
+        "misfit": crate::report::warnings::best_posterior(study).and_then(|p| p.misfit.as_ref()),
         "recordings": recordings_json(study),
         "targets_fit": best_fits(study),
         "wall_seconds": study.wall_seconds,
@@ -521,6 +615,7 @@ fn header_section(study: &Study, sim: &Simulator, final_method: Method) -> Resul
     let job = &study.job;
     let mut md = String::new();
     writeln!(md, "# fetalfarm study: {}\n", job.name).unwrap();
+    md.push_str(&crate::report::warnings::section(study));
     writeln!(
         md,
         "Case {} ({} observed tracings: {}), method {}, metric {}, {} guesses, seed {}.",
