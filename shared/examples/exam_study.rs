@@ -26,6 +26,8 @@ use fetalfarm_shared::methods::posterior;
 use fetalfarm_shared::methods::study::run_study;
 use fetalfarm_shared::model::params::KEY_PARAMS;
 use fetalfarm_shared::model::tracings::tr;
+use fetalfarm_shared::report::study::Study;
+use fetalfarm_shared::report::warnings;
 use fetalfarm_shared::{PARAM_NAMES, ParameterSet, Record, SimConfig, Simulator, TRACING_NAMES};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -486,6 +488,11 @@ struct Outcome {
     /// (the interval is estimate ×/÷ this).
     key_width: f64,
     seconds: f64,
+    /// Free gains whose 95% interval holds the true scale, and how many were fitted (best
+    /// guess).
+    gains: (usize, usize),
+    /// The warnings of the best guess: kind, and the recording a misfit names.
+    warnings: String,
 }
 
 fn resolve(exam: &Exam, fit: Fit, guesses: u32) -> Result<(Job, String), String> {
@@ -508,7 +515,7 @@ fn resolve(exam: &Exam, fit: Fit, guesses: u32) -> Result<(Job, String), String>
     }
 }
 
-fn run_fit(job: &Job) -> Outcome {
+fn run_fit(job: &Job, exam: &Exam) -> Outcome {
     let t0 = Instant::now();
     let threads = LocalEvaluator::default_threads();
     let ev = LocalEvaluator::new(job.objective.clone(), job.sim, threads);
@@ -524,7 +531,46 @@ fn run_fit(job: &Job) -> Outcome {
         chi2_n: f64::NAN,
         key_width: f64::NAN,
         seconds,
+        gains: (0, 0),
+        warnings: String::new(),
     };
+    let study = Study {
+        job: job.clone(),
+        runs: runs.clone(),
+        pi_spread: Vec::new(),
+        wall_seconds: seconds,
+        threads,
+        posteriors: posts.clone(),
+    };
+    out.warnings = warnings::warnings(&study)
+        .iter()
+        .map(|w| match &w.tracing {
+            Some(t) => format!("{} {t}", w.kind),
+            None if w.kind == "fit" => format!(
+                "fit ×{:.2}",
+                warnings::best_posterior(&study)
+                    .and_then(|p| p.misfit.as_ref())
+                    .map_or(1.0, |m| m.inflation)
+            ),
+            None => w.kind.to_string(),
+        })
+        .collect::<Vec<_>>()
+        .join(", ");
+    if let Some(p) = warnings::best_posterior(&study) {
+        for g in &p.gains {
+            if let Some(m) = exam
+                .made
+                .iter()
+                .find(|m| TRACING_NAMES[m.tracing] == g.tracing)
+            {
+                let r = m.gain_ratio();
+                out.gains.1 += 1;
+                if g.interval95[0] <= r && r <= g.interval95[1] {
+                    out.gains.0 += 1;
+                }
+            }
+        }
+    }
     let mut best = f64::INFINITY;
     for (r, p) in runs.iter().zip(&posts) {
         if r.method.name() != "psi+lm" {
@@ -621,9 +667,9 @@ fn study(n: u64, guesses: u32, out: &Path, first: u64, fits: &[Fit]) {
         first + n - 1
     ));
     emit(
-        "| patient | bpm true (estimated) | fit | key-12 mean \\|err\\| % per guess | mean | best guess | 95% intervals hold truth, all guesses | best guess | key-12 intervals ×/÷ (median, best) | χ²/n (best) | s |",
+        "| patient | bpm true (estimated) | fit | key-12 mean \\|err\\| % per guess | mean | best guess | 95% intervals hold truth, all guesses | best guess | key-12 intervals ×/÷ (median, best) | χ²/n (best) | gain intervals hold the true scale | warnings | s |",
     );
-    emit("|---:|---|---|---|---:|---:|---|---|---:|---:|---:|");
+    emit("|---:|---|---|---|---:|---:|---|---|---:|---:|---|---|---:|");
     let mut sums: Vec<Vec<Outcome>> = fits.iter().map(|_| Vec::new()).collect();
     for seed in first..first + n {
         let exam = make(&out.join(format!("patient-{seed}")), seed, seed, guesses);
@@ -635,10 +681,10 @@ fn study(n: u64, guesses: u32, out: &Path, first: u64, fits: &[Fit]) {
                         .heart_rate_estimate
                         .as_ref()
                         .map_or("given".into(), |e| format!("{:.2}", e.bpm));
-                    let o = run_fit(&job);
+                    let o = run_fit(&job, &exam);
                     let mean = o.per_guess.iter().sum::<f64>() / o.per_guess.len() as f64;
                     let row = format!(
-                        "| {seed} | {:.2} ({est}) | {}{note} | {} | {mean:.1} | {:.1} | {} | {} | {} | {} | {:.0} |",
+                        "| {seed} | {:.2} ({est}) | {}{note} | {} | {mean:.1} | {:.1} | {} | {} | {} | {} | {} | {} | {:.0} |",
                         exam.bpm(),
                         fit.name(),
                         o.per_guess
@@ -651,13 +697,23 @@ fn study(n: u64, guesses: u32, out: &Path, first: u64, fits: &[Fit]) {
                         pct(o.covered_best.0, o.covered_best.1),
                         factor(o.key_width),
                         chi2(o.chi2_n),
+                        if o.gains.1 == 0 {
+                            "–".to_string()
+                        } else {
+                            format!("{}/{}", o.gains.0, o.gains.1)
+                        },
+                        if o.warnings.is_empty() {
+                            "–"
+                        } else {
+                            &o.warnings
+                        },
                         o.seconds
                     );
                     sums[f].push(o);
                     row
                 }
                 Err(e) => format!(
-                    "| {seed} | {:.2} | {} | refused: {} | | | | | | | |",
+                    "| {seed} | {:.2} | {} | refused: {} | | | | | | | | | |",
                     exam.bpm(),
                     fit.name(),
                     e.split_whitespace()

@@ -18,6 +18,7 @@ use std::time::Instant;
 use fetalfarm_shared::fit::evaluator::LocalEvaluator;
 use fetalfarm_shared::fit::objective::{Objective, Targets};
 use fetalfarm_shared::fit::patients::growth_restricted;
+use fetalfarm_shared::fit::recordings::SigmaSpec;
 use fetalfarm_shared::job::{Job, JobSpec};
 use fetalfarm_shared::methods::posterior::{self, Verdict};
 use fetalfarm_shared::methods::study::run_study;
@@ -54,7 +55,7 @@ fn job(c: &Config) -> Job {
         guesses: c.guesses,
         seed: c.seed,
         noise: c.noise,
-        sigma: Some(if c.noise > 0.0 { c.noise } else { 0.01 }),
+        sigma: Some(SigmaSpec::Level(if c.noise > 0.0 { c.noise } else { 0.01 })),
         prior: Some(fetalfarm_shared::fit::prior::PriorSpec::Named(
             if c.prior { "default" } else { "none" }.into(),
         )),
@@ -70,7 +71,7 @@ fn job(c: &Config) -> Job {
             .expect("runs")
             .with_noise(c.noise, c.seed)
             .expect("a level");
-        let sigma = vec![spec.sigma.expect("set"); t.observed.len()];
+        let sigma = vec![spec.sigma.and_then(SigmaSpec::level).expect("set"); t.observed.len()];
         job.objective = Arc::new(Objective::bayesian(
             t,
             job.metric,

@@ -20,7 +20,9 @@ use std::time::Instant;
 use fetalfarm_shared::fit::evaluator::LocalEvaluator;
 use fetalfarm_shared::fit::observation::SET_B;
 use fetalfarm_shared::fit::patients::scanner_patient;
-use fetalfarm_shared::fit::recordings::{RecordingSpec, Take, Unit, site_diameter_cm, synthesize};
+use fetalfarm_shared::fit::recordings::{
+    RecordingSpec, SigmaSpec, Take, Unit, site_diameter_cm, synthesize,
+};
 use fetalfarm_shared::job::{Job, JobSpec};
 use fetalfarm_shared::methods::posterior;
 use fetalfarm_shared::methods::study::run_study;
@@ -79,9 +81,12 @@ fn spec_of(i: usize, file: &str, content: Option<String>) -> RecordingSpec {
             _ => None,
         },
         profile: None,
-        sigma: Some(NOISE),
+        sigma: Some(SigmaSpec::Level(NOISE)),
+        // The study's diameters are exact, and its figures (docs/RESULTS.md) were taken
+        // with the gains fixed.
+        gain: Some("fixed".into()),
         content,
-        job_line: None,
+        ..RecordingSpec::default()
     }
 }
 
@@ -254,7 +259,7 @@ fn study(guesses: u32, patient: u64, noise_seed: u64, steady: bool) {
         method: "psi+lm".into(),
         guesses,
         seed: patient + 100 * noise_seed,
-        sigma: Some(NOISE),
+        sigma: Some(SigmaSpec::Level(NOISE)),
         ..JobSpec::default()
     };
     let rec_job = JobSpec {
