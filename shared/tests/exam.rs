@@ -463,3 +463,68 @@ fn guesses_in_distinct_minima_get_the_several_modes_warning() {
     ]));
     assert!(w.is_empty(), "{w:?}");
 }
+
+/// The exact Jacobian of a recording with a free gain (the variable projection through the
+/// shift and the scale, and the gain prior's row) matches central differences.
+#[test]
+fn a_free_gain_has_exact_derivatives() {
+    use fetalfarm_shared::fit::gain::GainPrior;
+    use fetalfarm_shared::fit::objective::{Metric, Objective, Targets};
+    let ps = scanner_patient(4);
+    let cfg = SimConfig {
+        heart_rate: Some(HR),
+        ..SimConfig::default()
+    };
+    let run = model::simulate(&ps, &cfg).unwrap();
+    let n = run.samples_per_cycle;
+    let observed = vec![tr::Q_AA, tr::Q_VDUC];
+    // Each 1.2 × the cycle, started 311 steps in.
+    let targets = Targets {
+        observed: observed.clone(),
+        samples: n,
+        values: observed
+            .iter()
+            .map(|&i| {
+                let c = run.last_cycle(i);
+                (0..n).map(|k| 1.2 * c[(k + 311) % n]).collect()
+            })
+            .collect(),
+    };
+    let prior = GainPrior {
+        mean_log: 0.05,
+        sd_log: 0.25,
+    };
+    let obj = Objective::bayesian(targets, Metric::L2, Some(vec![0.02; 2]), None)
+        .with_alignment(&observed)
+        .with_recording_noise(tr::Q_AA, Some(prior), 0.0)
+        .with_recording_noise(tr::Q_VDUC, Some(prior), 0.7);
+    let rows = obj.data_residual_count();
+    assert_eq!(
+        rows,
+        obj.layout().iter().map(|l| l.data.len() + 1).sum::<usize>()
+    );
+    let free = [model::params::p::R_PLAC, model::params::p::E_sysL];
+    let jac = fetalfarm_shared::fit::jacobian::exact_jacobian(&obj, &cfg, &ps, &free, 1).unwrap();
+    let sim = Simulator::new(cfg).unwrap();
+    let gain_rows: Vec<usize> = obj.layout().iter().map(|l| l.gain.unwrap().0).collect();
+    for (c, &i) in free.iter().enumerate() {
+        let column =
+            common::central_difference(|q| obj.residuals(&sim.run(q).unwrap()), &ps, i, 1e-5);
+        for r in [3, 40, 90, 150]
+            .into_iter()
+            .chain(gain_rows.iter().copied())
+        {
+            let (fd, ex) = (column[r], jac.columns[c][r]);
+            assert!(
+                (fd - ex).abs() < 1e-4 * (1.0 + fd.abs()),
+                "row {r}, column {c}: exact {ex} vs differences {fd}"
+            );
+        }
+        // The gain moves with the parameters: its prior row's derivative is not zero.
+        assert!(jac.columns[c][gain_rows[0]].abs() > 1e-6);
+    }
+    // The scale found is the data's 1.2 (the prior pulls it a little towards e^0.05).
+    let fits = obj.fits(&run);
+    let scale = fits[0].scale.unwrap();
+    assert!((scale - 1.2).abs() < 0.01, "{scale}");
+}
