@@ -51,6 +51,9 @@ pub fn config(py: Python<'_>, e: &ConfigError) -> PyErr {
         ConfigError::Dt(_) | ConfigError::DtNotDividingCycle(_) => "dt",
         ConfigError::HeartRate(_) => "heart_rate",
         ConfigError::Kernel(_) => "kernel",
+        ConfigError::OrbitTolerance(_) => "periodic.tolerance",
+        ConfigError::OrbitMaxCycles(_) => "periodic.max_cycles",
+        ConfigError::OrbitAllCycles => "all_cycles",
     };
     raise(py, "ConfigError", e.to_string(), Some(field))
 }

@@ -32,11 +32,12 @@ fn simulator(
     let integrator = match integrator.to_ascii_lowercase().as_str() {
         "euler" => Integrator::Euler,
         "heun" => Integrator::Heun,
+        "rk4" => Integrator::Rk4,
         other => {
             return Err(errors::raise(
                 py,
                 "ConfigError",
-                format!("unknown integrator `{other}` (expected euler or heun)"),
+                format!("unknown integrator `{other}` (expected euler, heun or rk4)"),
                 Some("integrator"),
             ));
         }
@@ -51,6 +52,7 @@ fn simulator(
             Record::LastCycle
         },
         heart_rate,
+        ..SimConfig::default()
     };
     Simulator::new(config).map_err(|e| errors::config(py, &e))
 }

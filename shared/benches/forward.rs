@@ -43,7 +43,7 @@ fn forward(c: &mut Criterion) {
 }
 
 fn jacobian(c: &mut Criterion) {
-    let (objective, point) = case_b_problem();
+    let (objective, point) = case_b_problem(&SimConfig::default());
     let free: Vec<usize> = (0..NUM_PARAMS).collect();
     let mut g = c.benchmark_group("jacobian");
     g.sample_size(10);
@@ -65,7 +65,7 @@ fn jacobian(c: &mut Criterion) {
 /// LM's factorisation of one Jacobian (the pivoted QR and Qᵀ·r of `Lls::new`): what the
 /// coordinator does between two fanned-out Jacobians, on case B's 72 exact columns.
 fn lm(c: &mut Criterion) {
-    let (objective, point) = case_b_problem();
+    let (objective, point) = case_b_problem(&SimConfig::default());
     let free: Vec<usize> = (0..NUM_PARAMS).collect();
     let sim = Simulator::new(SimConfig::default()).unwrap();
     let jac = jacobian_on(&objective, &sim, &point, &free, 1).unwrap();

@@ -10,6 +10,14 @@ use crate::{ObservationSet, ParameterSet, SimConfig, Simulator, model::params::p
 /// What a timing of forward runs measured.
 #[derive(Debug, Clone, serde::Serialize)]
 pub struct BenchReport {
+    /// `paper` or `periodic` (docs/MODEL.md, "Solvers").
+    pub solver: &'static str,
+    /// Integrator and step of the runs.
+    pub integrator: &'static str,
+    pub dt: f64,
+    /// Under the periodic solver, the mean cycles to the orbit of the lone runs timed;
+    /// `null` under the paper's scheme (its `cycles` are fixed).
+    pub cycles_to_orbit: Option<f64>,
     /// The SIMD kernel the batches ran on.
     pub kernel: Kernel,
     /// Runs stepped together in one batch on that kernel.
@@ -18,7 +26,7 @@ pub struct BenchReport {
     pub runs: usize,
     /// Threads that shared them.
     pub threads: usize,
-    /// Steps per run.
+    /// Steps per run (under the periodic solver, at the mean cycles to the orbit).
     pub steps_per_run: usize,
     /// Wall time of all runs, s.
     pub seconds: f64,
@@ -59,10 +67,12 @@ pub fn sample_sets(n: usize) -> Vec<ParameterSet> {
         .collect()
 }
 
-/// Times `runs` default forward runs (20 cycles, last cycle recorded) spread over
-/// `threads` threads, each stepping its share in SIMD batches as calibration does; then
-/// times `latency_runs` lone runs on one thread, then `jacobian_repeats` exact Jacobians.
+/// Times `runs` forward runs of `config` (the default: 20 cycles, last cycle recorded)
+/// spread over `threads` threads, each stepping its share in SIMD batches as calibration
+/// does; then times `latency_runs` lone runs on one thread, then `jacobian_repeats` exact
+/// Jacobians (under the periodic solver, the orbit's, which is its exact one).
 pub fn bench(
+    config: &SimConfig,
     kernel: Kernel,
     runs: usize,
     threads: usize,
@@ -71,9 +81,7 @@ pub fn bench(
 ) -> Result<BenchReport, crate::ConfigError> {
     let threads = threads.max(1);
     let runs = runs.max(threads);
-    let sim = Simulator::new(SimConfig::default())
-        .expect("the default configuration is valid")
-        .with_kernel(kernel)?;
+    let sim = Simulator::new(*config)?.with_kernel(kernel)?;
     let lanes = sim.batch_lanes();
     let sets = sample_sets(runs);
     // Warm up (page in code and buffers).
@@ -96,12 +104,18 @@ pub fn bench(
     let seconds = start.elapsed().as_secs_f64();
     let latency_runs = latency_runs.max(1);
     let start = Instant::now();
+    let mut cycles = 0u64;
     for ps in sets.iter().cycle().take(latency_runs) {
-        std::hint::black_box(sim.run(ps).expect("reference-like runs converge"));
+        let t = std::hint::black_box(sim.run(ps).expect("reference-like runs converge"));
+        cycles += t.cycles_to_orbit.map_or(0, u64::from);
     }
     let latency = start.elapsed().as_secs_f64() / latency_runs as f64;
+    let cycles_to_orbit = config
+        .solver
+        .periodic()
+        .map(|_| cycles as f64 / latency_runs as f64);
     let jacobian_repeats = jacobian_repeats.max(1);
-    let (objective, point) = case_b_problem();
+    let (objective, point) = case_b_problem(config);
     let free: Vec<usize> = (0..crate::NUM_PARAMS).collect();
     // Alternating, so that both see the same load.
     let (mut times, mut orbit): (Vec<f64>, Vec<f64>) = (0..jacobian_repeats)
@@ -125,12 +139,20 @@ pub fn bench(
     let jacobian_ms = times[times.len() / 2];
     let orbit_jacobian_ms = orbit[orbit.len() / 2];
     let ms_per_run = seconds * 1e3 / runs as f64;
+    let steps_per_run = match cycles_to_orbit {
+        None => sim.total_steps(),
+        Some(c) => (c * sim.activation().steps_per_cycle() as f64).round() as usize,
+    };
     Ok(BenchReport {
+        solver: config.solver.name(),
+        integrator: config.integrator.name(),
+        dt: config.dt,
+        cycles_to_orbit,
         kernel: sim.kernel(),
         batch: lanes,
         runs,
         threads,
-        steps_per_run: sim.total_steps(),
+        steps_per_run,
         seconds,
         ms_per_run,
         runs_per_s: runs as f64 / seconds,
@@ -143,12 +165,12 @@ pub fn bench(
     })
 }
 
-/// Case B's residual vector (the reference fetus seen through its 15 tracings, L2) and a
-/// trial point 5% off the truth in every parameter (alternately up and down), where the
-/// Jacobian of an LM iteration would be taken.
-pub fn case_b_problem() -> (Objective, ParameterSet) {
+/// Case B's residual vector (the reference fetus seen through its 15 tracings, L2, made by
+/// `config`'s solver) and a trial point 5% off the truth in every parameter (alternately up
+/// and down), where the Jacobian of an LM iteration would be taken.
+pub fn case_b_problem(config: &SimConfig) -> (Objective, ParameterSet) {
     let set = ObservationSet::from_case("B").expect("case B exists");
-    let targets = Targets::synthetic(&ParameterSet::reference(), &set, &SimConfig::default())
+    let targets = Targets::synthetic(&ParameterSet::reference(), &set, config)
         .expect("the reference fetus converges");
     let mut point = ParameterSet::reference();
     for i in 0..crate::NUM_PARAMS {

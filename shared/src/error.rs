@@ -46,6 +46,12 @@ pub enum ConfigError {
     DtNotDividingCycle(f64),
     #[error("heart rate must be a number of beats per minute in [60, 240], got {0}")]
     HeartRate(f64),
+    #[error("the periodic solver's tolerance must be a number in (0, 1), got {0}")]
+    OrbitTolerance(f64),
+    #[error("the periodic solver's cycle cap must be at least 1, got {0}")]
+    OrbitMaxCycles(u32),
+    #[error("the periodic solver records one cycle, the orbit; every cycle cannot be recorded")]
+    OrbitAllCycles,
     #[error(
         "kernel `{0}` does not run on this machine (see `fetalfarm bench --json` for the kernels it has)"
     )]

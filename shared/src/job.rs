@@ -123,7 +123,15 @@ pub struct JobSpec {
     /// The patient's heart rate, bpm: the model runs at period 60/HR (rounded to whole steps
     /// `dt`) with the activation timings scaled to it. Left out: the paper's 0.43 s cycle.
     pub heart_rate: Option<f64>,
+    /// `paper` (the paper's scheme: `cycles` cycles of Euler at `dt` from the fixed initial
+    /// state, the last recorded) or `periodic` (the periodic orbit at the solver's own
+    /// scheme; a `dt` other than the paper's 4e-4 sets its step). docs/MODEL.md, "Solvers".
+    #[serde(skip_serializing_if = "model::Solver::is_paper_name")]
+    pub solver: String,
     // Tables last (TOML writes them after the plain values).
+    /// The periodic solver's `tolerance` and `max_cycles` (`[periodic]`).
+    #[serde(skip_serializing_if = "model::Periodic::is_default")]
+    pub periodic: model::Periodic,
     /// Per-tracing σ, `NAME = 0.05`, overriding `sigma` for that tracing.
     pub sigma_tracing: BTreeMap<String, f64>,
     /// Per-parameter bounds, `NAME = [lo, hi]`, overriding `bounds_factor`.
@@ -162,6 +170,8 @@ impl Default for JobSpec {
             sigma: None,
             prior: None,
             heart_rate: None,
+            solver: "paper".into(),
+            periodic: model::Periodic::default(),
             sigma_tracing: BTreeMap::new(),
             bounds: BTreeMap::new(),
             psi: PsiConfig::default(),
@@ -849,11 +859,11 @@ impl JobSpec {
         };
         let sim = SimConfig {
             cycles: self.cycles,
-            dt: self.dt,
             heart_rate: self
                 .heart_rate
                 .or(heart_rate_estimate.as_ref().map(|e| e.bpm)),
-            ..SimConfig::default()
+            ..model::SimConfig::for_solver(&self.solver, self.periodic, self.dt)
+                .or_else(|(f, m)| bad(f, m))?
         };
         if self.cycles < 2 {
             return bad("cycles", "at least 2 (the recorded cycle is the last)");

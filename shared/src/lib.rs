@@ -25,4 +25,4 @@ pub use fit::observation::ObservationSet;
 pub use job::farm_context;
 pub use model::params::{NAMES as PARAM_NAMES, NUM_PARAMS, ParameterSet};
 pub use model::tracings::{NUM_TRACINGS, TRACING_NAMES, Tracings, pulsatility_index};
-pub use model::{Diverged, Integrator, Model, Record, SimConfig, Simulator};
+pub use model::{Diverged, Integrator, Model, Periodic, Record, SimConfig, Simulator, Solver};

@@ -18,6 +18,10 @@ pub struct Args {
     /// Prints one JSON object instead of text.
     #[arg(long)]
     json: bool,
+    /// `paper` (20 cycles of Euler from the fixed initial state) or `periodic` (the
+    /// periodic orbit at the solver's own scheme and default tolerance).
+    #[arg(long, value_enum, default_value_t = super::simulate::SolverArg::Paper)]
+    solver: super::simulate::SolverArg,
 }
 
 pub fn run(a: Args) -> anyhow::Result<()> {
@@ -29,7 +33,9 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             anyhow::anyhow!("--kernel: `{k}` is not one of avx512, avx2, sse2, portable")
         })?,
     };
+    let config = a.solver.config();
     let r = bench(
+        &config,
         kernel,
         a.runs,
         a.threads,
@@ -53,6 +59,14 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             r.ms_per_run, r.runs_per_s
         );
         println!("  one run alone (latency): {:.3} ms", r.latency_ms);
+        println!(
+            "  solver {}: {} at dt = {} s{}",
+            r.solver,
+            r.integrator,
+            r.dt,
+            r.cycles_to_orbit
+                .map_or(String::new(), |c| format!(", {c:.1} cycles to the orbit"))
+        );
         println!(
             "  kernel {} ({} runs per batch); exact 72-column Jacobian of case B: {:.2} ms ({:.1} runs)",
             r.kernel, r.batch, r.jacobian_ms, r.jacobian_runs

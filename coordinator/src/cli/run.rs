@@ -51,6 +51,9 @@ pub struct JobArgs {
     /// The patient's heart rate, bpm (default: the paper's 0.43 s cycle).
     #[arg(long, value_name = "BPM")]
     pub heart_rate: Option<f64>,
+    /// paper (the paper's scheme) or periodic (the periodic orbit); docs/MODEL.md "Solvers".
+    #[arg(long, value_name = "paper|periodic")]
+    pub solver: Option<String>,
     /// PSI forward runs per guess.
     #[arg(long, value_name = "RUNS")]
     pub psi_budget: Option<usize>,
@@ -104,6 +107,9 @@ impl JobArgs {
         }
         if let Some(v) = self.heart_rate {
             s.heart_rate = Some(v);
+        }
+        if let Some(v) = &self.solver {
+            s.solver = v.clone();
         }
         if let Some(v) = self.psi_budget {
             s.psi.budget = v;

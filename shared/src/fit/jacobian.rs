@@ -177,8 +177,9 @@ pub fn orbit_jacobian_on(
         return no_columns(objective, sim, point);
     }
     let cycles = sim.config().cycles as usize;
+    let periodic = sim.config().solver.periodic().is_some();
     let x0 = initial_state();
-    let (x_s, states) = if cycles > 1 {
+    let (x_s, states) = if cycles > 1 || periodic {
         (sim.state_before_last_cycle(point)?, NUM_STATES)
     } else {
         (x0, 0)
@@ -205,7 +206,11 @@ pub fn orbit_jacobian_on(
     if states > 0 {
         let (m, g) = ends.split_at(states);
         let Some(sens) = orbit_sensitivities(point, &x0, &x_s, m, g, free) else {
-            // The bordered system is singular (never seen): the whole run's derivative.
+            // The bordered system is singular (never seen): under the paper's scheme, the
+            // whole run's derivative; the periodic solver's answer then has none.
+            if periodic {
+                return Err(singular_orbit(sim));
+            }
             return jacobian_on(objective, sim, point, free, threads);
         };
         // dr/dp_j = ∂r/∂p_j + Σ_k ∂r/∂x_k · s_jk, k in order.
@@ -223,6 +228,22 @@ pub fn orbit_jacobian_on(
         free: free.to_vec(),
         columns,
     })
+}
+
+/// The periodic orbit whose monodromy leaves `I − M` singular beyond the volume's direction
+/// (never seen): reported as an orbit not found.
+fn singular_orbit(sim: &Simulator) -> Diverged {
+    let p = sim.config().solver.periodic().copied().unwrap_or_default();
+    Diverged {
+        step: 0,
+        time: 0.0,
+        variable: "the orbit's monodromy",
+        value: f64::INFINITY,
+        no_orbit: Some(crate::model::NoOrbit {
+            cycles: 0,
+            tolerance: p.tolerance,
+        }),
+    }
 }
 
 /// The sensitivities `s_j = dx_s/d ln p_j` of the last cycle's start state on the periodic
@@ -293,6 +314,12 @@ pub fn jacobian_columns(
     point: &ParameterSet,
     chunk: &[usize],
 ) -> Result<Columns, Diverged> {
+    if sim.config().solver.periodic().is_some() {
+        // The periodic answer's exact derivative is its orbit's (the columns do not depend
+        // on which others are asked for).
+        let j = orbit_jacobian_on(objective, sim, point, chunk, 1)?;
+        return Ok((j.residuals, j.columns));
+    }
     // d p / d ln p = p.
     let seeds: Vec<(usize, f64)> = chunk.iter().map(|&i| (i, point.get(i))).collect();
     let trace = sim.run_tangents(point, &seeds, &objective.tracings())?;
@@ -324,6 +351,10 @@ pub fn jacobian_on(
     free: &[usize],
     threads: usize,
 ) -> Result<Jacobian, Diverged> {
+    if sim.config().solver.periodic().is_some() {
+        // The periodic answer's exact derivative is its orbit's.
+        return orbit_jacobian_on(objective, sim, point, free, threads);
+    }
     if free.is_empty() {
         return no_columns(objective, sim, point);
     }

@@ -17,6 +17,10 @@ use std::mem::MaybeUninit;
 
 mod tangent;
 
+pub use orbit::{
+    DEFAULT_ORBIT_MAX_CYCLES, DEFAULT_ORBIT_TOLERANCE, PERIODIC_DT, PERIODIC_INTEGRATOR,
+};
+
 /// Cardiac cycle, s.
 pub const T_C: f64 = 0.43;
 /// Ventricular systole, s.
@@ -184,6 +188,117 @@ pub enum Integrator {
     Euler,
     /// Heun, the explicit trapezoidal rule (second order).
     Heun,
+    /// The classical fourth-order Runge–Kutta scheme (the activations also at mid-step).
+    Rk4,
+}
+
+impl Integrator {
+    /// The name in job files and on the command line.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Euler => "euler",
+            Self::Heun => "heun",
+            Self::Rk4 => "rk4",
+        }
+    }
+
+    /// Evaluations of the right-hand side per step.
+    pub fn stages(self) -> usize {
+        match self {
+            Self::Euler => 1,
+            Self::Heun => 2,
+            Self::Rk4 => 4,
+        }
+    }
+}
+
+/// What a run's answer is (docs/MODEL.md, "Solvers").
+#[derive(Debug, Clone, Copy, PartialEq, Default, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Solver {
+    /// The paper's numerical experiment: `cycles` cycles from the fixed initial state, the
+    /// last one recorded.
+    #[default]
+    Paper,
+    /// The periodic orbit of the ODE through the blood volume of the fixed initial state,
+    /// found by Anderson-accelerated iteration of the one-cycle map.
+    Periodic(Periodic),
+}
+
+impl Solver {
+    /// The name in job files and on the command line.
+    pub fn name(&self) -> &'static str {
+        match self {
+            Self::Paper => "paper",
+            Self::Periodic(_) => "periodic",
+        }
+    }
+
+    pub fn is_paper(&self) -> bool {
+        matches!(self, Self::Paper)
+    }
+
+    /// Whether a job file's `solver` is the default, `paper` (left out when serialised).
+    pub fn is_paper_name(name: &String) -> bool {
+        name == "paper"
+    }
+
+    /// The periodic solver's settings, if this is it.
+    pub fn periodic(&self) -> Option<&Periodic> {
+        match self {
+            Self::Paper => None,
+            Self::Periodic(p) => Some(p),
+        }
+    }
+}
+
+/// Settings of the periodic solver.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct Periodic {
+    /// The orbit is found when one cycle changes no state by more than this fraction of the
+    /// state's range over the cycle.
+    pub tolerance: f64,
+    /// Cycles integrated before the search gives up (a run that does not converge is
+    /// reported as such, like a diverged one).
+    pub max_cycles: u32,
+}
+
+impl Periodic {
+    /// Whether these are the default settings (left out of a job when serialised).
+    pub fn is_default(&self) -> bool {
+        *self == Self::default()
+    }
+
+    /// Checks the settings, naming the job field at fault.
+    pub fn check(&self) -> Result<(), (&'static str, String)> {
+        if !(self.tolerance > 0.0 && self.tolerance < 1.0) {
+            return Err((
+                "periodic.tolerance",
+                format!(
+                    "the largest change of a state over the orbit's cycle, a fraction of its \
+                     range in (0, 1), got {}",
+                    self.tolerance
+                ),
+            ));
+        }
+        if self.max_cycles == 0 {
+            return Err((
+                "periodic.max_cycles",
+                "the cap on the cycles of the search must be at least 1, got 0".into(),
+            ));
+        }
+        Ok(())
+    }
+}
+
+impl Default for Periodic {
+    fn default() -> Self {
+        Self {
+            tolerance: DEFAULT_ORBIT_TOLERANCE,
+            max_cycles: DEFAULT_ORBIT_MAX_CYCLES,
+        }
+    }
 }
 
 /// Which cycles a run records.
@@ -210,6 +325,12 @@ pub struct SimConfig {
     /// scale with it ([`Timing::with_period`]).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub heart_rate: Option<f64>,
+    /// The paper's scheme (the default; left out when serialised, so the farm's content
+    /// hashes of paper runs are unchanged) or the periodic orbit. Under `periodic`, `cycles`
+    /// is unused and `dt` and `integrator` are the orbit's scheme
+    /// ([`SimConfig::periodic`] gives the one chosen by the convergence study).
+    #[serde(default, skip_serializing_if = "Solver::is_paper")]
+    pub solver: Solver,
 }
 
 impl Default for SimConfig {
@@ -220,6 +341,7 @@ impl Default for SimConfig {
             integrator: Integrator::Euler,
             record: Record::LastCycle,
             heart_rate: None,
+            solver: Solver::Paper,
         }
     }
 }
@@ -260,27 +382,111 @@ impl SimConfig {
         })
     }
 
+    /// The periodic solver at `settings` with the scheme the convergence study chose
+    /// ([`PERIODIC_INTEGRATOR`] at [`PERIODIC_DT`], docs/MODEL.md "Solvers").
+    pub fn periodic(settings: Periodic) -> Self {
+        Self {
+            dt: PERIODIC_DT,
+            integrator: PERIODIC_INTEGRATOR,
+            solver: Solver::Periodic(settings),
+            ..Self::default()
+        }
+    }
+
+    /// The settings of a job's `solver` (`paper` or `periodic`, else an error naming the
+    /// field): the paper's scheme at step `dt`, or the periodic solver at `periodic` with its
+    /// own scheme, `dt` its step unless it is the paper's default.
+    pub fn for_solver(
+        solver: &str,
+        periodic: Periodic,
+        dt: f64,
+    ) -> Result<Self, (&'static str, String)> {
+        match solver {
+            "paper" => Ok(Self {
+                dt,
+                ..Self::default()
+            }),
+            "periodic" => {
+                periodic.check()?;
+                let mut c = Self::periodic(periodic);
+                if dt != DEFAULT_DT {
+                    c.dt = dt;
+                }
+                Ok(c)
+            }
+            other => Err((
+                "solver",
+                format!("unknown solver `{other}` (expected paper or periodic)"),
+            )),
+        }
+    }
+
     /// Checks the settings.
     pub fn validate(&self) -> Result<(), ConfigError> {
         if self.cycles == 0 {
             return Err(ConfigError::Cycles(self.cycles));
         }
+        if let Solver::Periodic(p) = self.solver {
+            if !(p.tolerance > 0.0 && p.tolerance < 1.0) {
+                return Err(ConfigError::OrbitTolerance(p.tolerance));
+            }
+            if p.max_cycles == 0 {
+                return Err(ConfigError::OrbitMaxCycles(p.max_cycles));
+            }
+            if self.record == Record::AllCycles {
+                return Err(ConfigError::OrbitAllCycles);
+            }
+        }
         self.steps_per_cycle().map(|_| ())
     }
 }
 
-/// A run that blew up: the typed outcome that replaces NaN tracings.
-#[derive(Debug, Clone, Copy, PartialEq, thiserror::Error)]
-#[error("the model diverged at step {step} (t = {time:.4} s): {variable} = {value}")]
+/// A run that blew up, or a periodic solve that found no orbit: the typed outcome that
+/// replaces NaN tracings (and never passes for a result).
+#[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Diverged {
-    /// Index of the step whose result was out of bounds (0-based).
+    /// Index of the step whose result was out of bounds (0-based); for no orbit, the steps
+    /// integrated.
     pub step: usize,
     /// Time at the end of that step, s.
     pub time: f64,
-    /// The first state found out of bounds.
+    /// The first state found out of bounds; for no orbit, the state that still changed most
+    /// over the last cycle, relative to its range.
     pub variable: &'static str,
+    /// Its value; for no orbit, that change over the state's range.
     pub value: f64,
+    /// `Some` when the periodic solver found no orbit (no bound was crossed).
+    pub no_orbit: Option<NoOrbit>,
 }
+
+/// A periodic solve that did not converge.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct NoOrbit {
+    /// Cycles integrated.
+    pub cycles: u32,
+    /// The tolerance asked for.
+    pub tolerance: f64,
+}
+
+impl std::fmt::Display for Diverged {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self.no_orbit {
+            None => write!(
+                f,
+                "the model diverged at step {} (t = {:.4} s): {} = {}",
+                self.step, self.time, self.variable, self.value
+            ),
+            Some(o) => write!(
+                f,
+                "the model found no periodic orbit in {} cycles ({} steps): {} still changed \
+                 by {:.3e} of its range over the last cycle (tolerance {:e})",
+                o.cycles, self.step, self.variable, self.value, o.tolerance
+            ),
+        }
+    }
+}
+
+impl std::error::Error for Diverged {}
 
 /// Sanity bounds of |state|: pressures (mmHg), flows (ml/s), volumes (ml). Beyond them a
 /// run is diverged: no fetal circulation reaches them.
@@ -769,11 +975,59 @@ pub fn heun_step<R: Real>(
     clamp_valves(x);
 }
 
+/// One classical Runge–Kutta step: `k1 = dt·f(t, x)`, `k2 = dt·f(t + dt/2, x + k1/2)`,
+/// `k3 = dt·f(t + dt/2, x + k2/2)`, `k4 = dt·f(t + dt, x + k3)`,
+/// `x ← x + (k1 + 2·k2 + 2·k3 + k4)/6`; every stage's state has its valve flows clamped, as
+/// the step's result has. `act0`, `mid` and `act1` are the activations at t, t + dt/2 and
+/// t + dt. Each stage's increment conserves the blood volume, so the step does.
+#[inline(always)]
+pub fn rk4_step<R: Real>(
+    model: &Model<R>,
+    x: &mut [R; NUM_STATES],
+    act0: (f64, f64),
+    mid: (f64, f64),
+    act1: (f64, f64),
+    y: &mut [R; NUM_OUTPUTS],
+) {
+    let zero = R::splat(0.0);
+    let half = R::splat(0.5);
+    let mut k1 = [zero; NUM_STATES];
+    let mut k2 = [zero; NUM_STATES];
+    let mut k3 = [zero; NUM_STATES];
+    let mut k4 = [zero; NUM_STATES];
+    let mut ys = [zero; NUM_OUTPUTS];
+    model.increment(x, R::splat(act0.0), R::splat(act0.1), &mut k1, y);
+    let mut xs = *x;
+    for i in 0..NUM_STATES {
+        xs[i] = x[i] + half * k1[i];
+    }
+    clamp_valves(&mut xs);
+    model.increment(&xs, R::splat(mid.0), R::splat(mid.1), &mut k2, &mut ys);
+    for i in 0..NUM_STATES {
+        xs[i] = x[i] + half * k2[i];
+    }
+    clamp_valves(&mut xs);
+    model.increment(&xs, R::splat(mid.0), R::splat(mid.1), &mut k3, &mut ys);
+    for i in 0..NUM_STATES {
+        xs[i] = x[i] + k3[i];
+    }
+    clamp_valves(&mut xs);
+    model.increment(&xs, R::splat(act1.0), R::splat(act1.1), &mut k4, &mut ys);
+    let sixth = R::splat(1.0 / 6.0);
+    let two = R::splat(2.0);
+    for i in 0..NUM_STATES {
+        x[i] = x[i] + sixth * (k1[i] + two * (k2[i] + k3[i]) + k4[i]);
+    }
+    clamp_valves(x);
+}
+
 /// Activation values tabulated per step of one cycle (computed once per phase).
 #[derive(Debug, Clone)]
 pub struct ActivationTable {
     dt: f64,
     table: Vec<(f64, f64)>,
+    /// At mid-step, `(j + 1/2)·dt` (only for [`Integrator::Rk4`], else empty).
+    mid: Vec<(f64, f64)>,
 }
 
 impl ActivationTable {
@@ -790,7 +1044,23 @@ impl ActivationTable {
                 (timing.ventricular(t), timing.atrial(t))
             })
             .collect();
-        Self { dt, table }
+        Self {
+            dt,
+            table,
+            mid: Vec::new(),
+        }
+    }
+
+    /// With the mid-step activations too (for [`Integrator::Rk4`]).
+    pub fn with_mid_steps(mut self, timing: &Timing) -> Self {
+        let dt = self.dt;
+        self.mid = (0..self.table.len())
+            .map(|j| {
+                let t = (j as f64 + 0.5) * dt;
+                (timing.ventricular(t), timing.atrial(t))
+            })
+            .collect();
+        self
     }
 
     /// (A, A_a) at step `k` (time `k·dt`).
@@ -843,6 +1113,48 @@ impl<R: Real> Stepper<R> for HeunStepper<'_, R> {
         heun_step(self.model, x, self.act[j], self.act[next], y)
     }
 }
+
+struct Rk4Stepper<'a, R> {
+    model: &'a Model<R>,
+    act: &'a [(f64, f64)],
+    mid: &'a [(f64, f64)],
+}
+
+impl<R: Real> Stepper<R> for Rk4Stepper<'_, R> {
+    #[inline(always)]
+    fn step(&self, x: &mut [R; NUM_STATES], j: usize, y: &mut [R; NUM_OUTPUTS]) {
+        let next = if j + 1 == self.act.len() { 0 } else { j + 1 };
+        rk4_step(self.model, x, self.act[j], self.mid[j], self.act[next], y)
+    }
+}
+
+/// Runs `$body` with `$s` bound to a stepper of `$model` for `$sim`'s integrator.
+macro_rules! with_stepper {
+    ($sim:expr, $model:expr, |$s:ident| $body:expr) => {{
+        let act = &$sim.act.table[..];
+        match $sim.config.integrator {
+            Integrator::Euler => {
+                let $s = &EulerStepper { model: $model, act };
+                $body
+            }
+            Integrator::Heun => {
+                let $s = &HeunStepper { model: $model, act };
+                $body
+            }
+            Integrator::Rk4 => {
+                let $s = &Rk4Stepper {
+                    model: $model,
+                    act,
+                    mid: &$sim.act.mid[..],
+                };
+                $body
+            }
+        }
+    }};
+}
+
+// After `with_stepper!`, which it uses.
+mod orbit;
 
 /// Where a run's samples go: `write(lane, tracing, sample, value)`.
 trait Sink<R> {
@@ -1069,9 +1381,14 @@ impl Simulator {
     pub fn new(config: SimConfig) -> Result<Self, ConfigError> {
         config.validate()?;
         let n = config.steps_per_cycle()?;
+        let timing = config.timing()?;
+        let mut act = ActivationTable::with_timing(config.dt, n, &timing);
+        if config.integrator == Integrator::Rk4 {
+            act = act.with_mid_steps(&timing);
+        }
         Ok(Self {
             config,
-            act: ActivationTable::with_timing(config.dt, n, &config.timing()?),
+            act,
             kernel: Kernel::best(),
         })
     }
@@ -1125,8 +1442,12 @@ impl Simulator {
         self.run_from(params, &initial_state())
     }
 
-    /// One run from a given state at t = 0.
+    /// One run from a given state at t = 0: under the periodic solver, the orbit found from
+    /// it.
     pub fn run_from(&self, params: &ParameterSet, x0: &State) -> Result<Tracings, Diverged> {
+        if let Solver::Periodic(p) = &self.config.solver {
+            return self.run_periodic(params, p, x0);
+        }
         let model = Model::new(params, self.config.dt);
         let n = self.act.steps_per_cycle();
         let first_cycle = self.config.cycles as usize - self.recorded_cycles();
@@ -1134,22 +1455,13 @@ impl Simulator {
         let mut data = vec![0.0; samples * NUM_TRACINGS];
         let mut x = *x0;
         let mut sink = ScalarSink::new(&mut data, samples);
-        let act = &self.act.table[..];
         let mut unused = 0;
-        let result = match self.config.integrator {
-            Integrator::Euler => self.integrate(
-                &mut x,
-                &mut sink,
-                &EulerStepper { model: &model, act },
-                &mut unused,
-            ),
-            Integrator::Heun => self.integrate(
-                &mut x,
-                &mut sink,
-                &HeunStepper { model: &model, act },
-                &mut unused,
-            ),
-        };
+        let result = with_stepper!(self, &model, |step| self.integrate(
+            &mut x,
+            &mut sink,
+            step,
+            &mut unused
+        ));
         result.map_err(|(saved, first_step, phases)| {
             self.locate_divergence(params, saved, first_step, phases)
         })?;
@@ -1184,30 +1496,23 @@ impl Simulator {
     /// for bit the plain run's (nothing is recorded). A diverged run is reported as
     /// [`Self::run`] reports it, when it diverges before the last cycle.
     pub fn state_before_last_cycle(&self, params: &ParameterSet) -> Result<State, Diverged> {
+        if self.config.solver.periodic().is_some() {
+            let t = self.run(params)?;
+            return Ok(std::array::from_fn(|i| t.series(i)[0]));
+        }
         let model = Model::new(params, self.config.dt);
         let cycles = self.config.cycles as usize;
         let mut x = initial_state();
-        let act = &self.act.table[..];
         let mut unused = 0;
         let mut sink = NoSink;
-        let result = match self.config.integrator {
-            Integrator::Euler => self.integrate_cycles(
-                &mut x,
-                &mut sink,
-                &EulerStepper { model: &model, act },
-                &mut unused,
-                0..cycles - 1,
-                cycles,
-            ),
-            Integrator::Heun => self.integrate_cycles(
-                &mut x,
-                &mut sink,
-                &HeunStepper { model: &model, act },
-                &mut unused,
-                0..cycles - 1,
-                cycles,
-            ),
-        };
+        let result = with_stepper!(self, &model, |step| self.integrate_cycles(
+            &mut x,
+            &mut sink,
+            step,
+            &mut unused,
+            0..cycles - 1,
+            cycles
+        ));
         result.map_err(|(saved, first_step, phases)| {
             self.locate_divergence(params, saved, first_step, phases)
         })?;
@@ -1320,28 +1625,17 @@ impl Simulator {
                 x[i].t[s] = 1.0;
             }
         }
-        let act = &self.act.table[..];
         let mut unused = 0;
         // Only the last cycle is recorded.
         let last = cycles.end - 1;
-        let result = match self.config.integrator {
-            Integrator::Euler => self.integrate_cycles(
-                &mut x,
-                &mut sink,
-                &EulerStepper { model: &model, act },
-                &mut unused,
-                cycles,
-                last,
-            ),
-            Integrator::Heun => self.integrate_cycles(
-                &mut x,
-                &mut sink,
-                &HeunStepper { model: &model, act },
-                &mut unused,
-                cycles,
-                last,
-            ),
-        };
+        let result = with_stepper!(self, &model, |step| self.integrate_cycles(
+            &mut x,
+            &mut sink,
+            step,
+            &mut unused,
+            cycles,
+            last
+        ));
         result.map_err(|(saved, first_step, phases)| {
             let saved: State = std::array::from_fn(|i| saved[i].v);
             self.locate_divergence(params, saved, first_step, phases)
@@ -1364,7 +1658,7 @@ impl Simulator {
         tracings: &[usize],
     ) -> Result<DualTrace<NUM_PARAMS>, Diverged> {
         assert!(seeds.len() <= NUM_PARAMS, "at most {NUM_PARAMS} tangents");
-        if self.config.integrator == Integrator::Heun {
+        if self.config.integrator != Integrator::Euler {
             return self.tangents_by_dual_passes(params, seeds, tracings);
         }
         match self.kernel {
@@ -1595,6 +1889,12 @@ impl Simulator {
         &self,
         params: &[ParameterSet],
     ) -> Vec<Result<Tracings, Diverged>> {
+        if let Solver::Periodic(p) = &self.config.solver {
+            if params.len() < 2 {
+                return params.iter().map(|x| self.run(x)).collect();
+            }
+            return self.run_periodic_lanes::<W>(params, p);
+        }
         let mut out = Vec::with_capacity(params.len());
         for chunk in params.chunks(W::WIDTH) {
             if chunk.len() < 2 {
@@ -1637,21 +1937,12 @@ impl Simulator {
                 .map(|b| &mut b.spare_capacity_mut()[..total])
                 .collect();
             let mut sink = LaneSink::<W>::new(data, samples);
-            let act = &self.act.table[..];
-            let result = match self.config.integrator {
-                Integrator::Euler => self.integrate(
-                    &mut x,
-                    &mut sink,
-                    &EulerStepper { model: &model, act },
-                    &mut retired,
-                ),
-                Integrator::Heun => self.integrate(
-                    &mut x,
-                    &mut sink,
-                    &HeunStepper { model: &model, act },
-                    &mut retired,
-                ),
-            };
+            let result = with_stepper!(self, &model, |step| self.integrate(
+                &mut x,
+                &mut sink,
+                step,
+                &mut retired
+            ));
             debug_assert!(result.is_ok(), "a batch retires lanes instead of stopping");
             sink.start
         };
@@ -1770,14 +2061,10 @@ impl Simulator {
         phases: std::ops::Range<usize>,
     ) -> Diverged {
         let model = Model::new(params, self.config.dt);
-        let act = &self.act.table[..];
         let mut y = [0.0; NUM_OUTPUTS];
         let last = phases.end - 1;
         for j in phases.clone() {
-            match self.config.integrator {
-                Integrator::Euler => EulerStepper { model: &model, act }.step(&mut x, j, &mut y),
-                Integrator::Heun => HeunStepper { model: &model, act }.step(&mut x, j, &mut y),
-            }
+            with_stepper!(self, &model, |step| step.step(&mut x, j, &mut y));
             if !in_bounds(&x) || j == last {
                 let k = first_step + (j - phases.start);
                 let (i, value) = first_out_of_bounds(&x);
@@ -1786,6 +2073,7 @@ impl Simulator {
                     time: (k + 1) as f64 * self.config.dt,
                     variable: TRACING_NAMES[i],
                     value,
+                    no_orbit: None,
                 };
             }
         }

@@ -93,6 +93,9 @@ pub struct Tracings {
     data: Vec<f64>,
     /// The state after the last step (at the end of the last cycle).
     pub final_state: [f64; NUM_STATES],
+    /// Under the periodic solver, the cycles integrated to find the orbit (the recorded one
+    /// included); `None` under the paper's scheme.
+    pub cycles_to_orbit: Option<u32>,
 }
 
 impl Tracings {
@@ -112,6 +115,7 @@ impl Tracings {
             samples_per_cycle,
             data,
             final_state,
+            cycles_to_orbit: None,
         }
     }
 
