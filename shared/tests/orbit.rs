@@ -398,3 +398,65 @@ fn the_paper_scheme_is_unchanged_by_the_solver_field() {
     assert_eq!(t.cycles_to_orbit, None);
     assert_eq!(t.first_step, 19 * 1075);
 }
+
+#[test]
+fn a_job_takes_the_solver_and_refuses_bad_settings_naming_the_field() {
+    use fetalfarm_shared::job::JobSpec;
+    let base = JobSpec {
+        case: Some("C".into()),
+        guesses: 1,
+        ..JobSpec::default()
+    };
+    let with = |solver: &str, tolerance: f64, max_cycles: u32| JobSpec {
+        solver: solver.into(),
+        periodic: Periodic {
+            tolerance,
+            max_cycles,
+        },
+        ..base.clone()
+    };
+    for (spec, field) in [
+        (with("steady", 1e-6, 200), "solver"),
+        (with("periodic", 0.0, 200), "periodic.tolerance"),
+        (with("periodic", -1e-3, 200), "periodic.tolerance"),
+        (with("periodic", f64::NAN, 200), "periodic.tolerance"),
+        (with("periodic", 1e-6, 0), "periodic.max_cycles"),
+    ] {
+        let e = spec.resolve().unwrap_err();
+        assert_eq!(e.field, field, "{e}");
+        assert!(e.to_string().contains(field), "{e}");
+    }
+    // The paper's scheme is the default, and its job serialises without the new fields.
+    let paper = base.resolve().unwrap();
+    assert_eq!(paper.sim, SimConfig::default());
+    let text = toml::to_string(&base).unwrap();
+    assert!(
+        !text.contains("solver") && !text.contains("periodic"),
+        "{text}"
+    );
+    // From a job file.
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("job.toml");
+    std::fs::write(
+        &path,
+        "case = \"C\"\nguesses = 1\nsolver = \"periodic\"\n[periodic]\ntolerance = 1e-8\nmax_cycles = 50\n",
+    )
+    .unwrap();
+    let job = JobSpec::from_toml_file(&path).unwrap().resolve().unwrap();
+    let want = SimConfig::periodic(Periodic {
+        tolerance: 1e-8,
+        max_cycles: 50,
+    });
+    assert_eq!(job.sim, want);
+    assert_eq!((job.sim.integrator, job.sim.dt), (Integrator::Rk4, 5e-4));
+    // The targets are the periodic solver's: the truth fits them exactly.
+    let truth = job.truth.unwrap_or_else(ParameterSet::reference);
+    let run = Simulator::new(job.sim).unwrap().run(&truth).unwrap();
+    assert!(job.objective.residuals(&run).iter().all(|&r| r == 0.0));
+    // A step of its own.
+    let fine = JobSpec {
+        dt: 2.5e-4,
+        ..with("periodic", 1e-6, 200)
+    };
+    assert_eq!(fine.resolve().unwrap().sim.dt, 2.5e-4);
+}

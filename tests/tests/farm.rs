@@ -347,6 +347,27 @@ fn dual_jacobian_lm_on_the_farm(scheme: fetalfarm_shared::methods::lm::JacobianS
     });
 }
 
+/// The periodic solver through the farm: PSI's batches and LM's exact Jacobian (the
+/// orbit's, in tasks of columns) on one and on two workers give the library's bits.
+#[test]
+fn periodic_solver_jobs_on_the_farm_match_the_library() {
+    let _g = serial();
+    let mut spec = small_job();
+    spec.solver = "periodic".into();
+    spec.free = free_params(&["R_BR", "R_PLAC", "C_PLAC", "E_sysL", "R_DV", "K_DV"]);
+    let want = reference(&spec);
+    assert!(want.iter().any(|r| r.iterations > 0));
+    for count in [1, 2] {
+        let (_dir, coord) = Coordinator::fresh(&[]);
+        let _ws = workers(&coord.url(), count, 1, 1);
+        runtime().block_on(async {
+            let mut c = connect(&coord.url()).await;
+            let (_, got) = run_to_done(&mut c, &spec).await;
+            assert_identical(&want, &got);
+        });
+    }
+}
+
 #[test]
 fn enkf_jobs_on_the_farm_match_the_library() {
     let _g = serial();
