@@ -89,16 +89,18 @@ impl Anderson {
                 r[k][c] = rkc;
                 let qk = q[k];
                 for i in 0..NUM_STATES {
-                    q[c][i] = q[c][i] - rkc * qk[i];
+                    q[c][i] -= rkc * qk[i];
                 }
             }
             let norm = dot(&q[c], &q[c]).sqrt();
-            if !(norm > DROP * norm0) {
+            // NaN is dropped too.
+            let independent = norm > DROP * norm0;
+            if !independent {
                 continue;
             }
             r[c][c] = norm;
             for i in 0..NUM_STATES {
-                q[c][i] = q[c][i] / norm;
+                q[c][i] /= norm;
             }
             kept.push(c);
         }
@@ -108,7 +110,7 @@ impl Anderson {
         for (a, &c) in kept.iter().enumerate().rev() {
             let mut v = dot(&q[c], &fw);
             for &k in &kept[a + 1..] {
-                v = v - r[c][k] * gamma[k];
+                v -= r[c][k] * gamma[k];
             }
             gamma[c] = v / r[c][c];
         }
@@ -116,7 +118,7 @@ impl Anderson {
         for &c in &kept {
             let (a, b) = (m - 1 - c, m - c);
             for i in 0..NUM_STATES {
-                out[i] = out[i] - gamma[c] * (self.gs[b][i] - self.gs[a][i]);
+                out[i] -= gamma[c] * (self.gs[b][i] - self.gs[a][i]);
             }
         }
         clamp_valves(&mut out);
