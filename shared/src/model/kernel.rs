@@ -1456,11 +1456,13 @@ impl Simulator {
         let mut x = *x0;
         let mut sink = ScalarSink::new(&mut data, samples);
         let mut unused = 0;
-        let result = with_stepper!(self, &model, |step| self.integrate(
+        let cycles = self.config.cycles as usize;
+        let result = with_stepper!(self, &model, |step| self.cycles_alone(
             &mut x,
             &mut sink,
             step,
-            &mut unused
+            0..cycles,
+            first_cycle
         ));
         result.map_err(|(saved, first_step, phases)| {
             self.locate_divergence(params, saved, first_step, phases)
@@ -1503,13 +1505,11 @@ impl Simulator {
         let model = Model::new(params, self.config.dt);
         let cycles = self.config.cycles as usize;
         let mut x = initial_state();
-        let mut unused = 0;
         let mut sink = NoSink;
-        let result = with_stepper!(self, &model, |step| self.integrate_cycles(
+        let result = with_stepper!(self, &model, |step| self.cycles_alone(
             &mut x,
             &mut sink,
             step,
-            &mut unused,
             0..cycles - 1,
             cycles
         ));
@@ -2006,6 +2006,24 @@ impl Simulator {
             0..cycles,
             cycles - self.recorded_cycles(),
         )
+    }
+
+    /// [`Self::integrate_cycles`] of one run, compiled once per stepper and sink: each
+    /// integrator's loop in a function of its own. (With the three integrators' loops inlined
+    /// into one caller, rustc 1.95 miscompiled the Euler one: the paper's run lost blood
+    /// volume, while the same loop in a smaller function conserved it.)
+    #[inline(never)]
+    #[allow(clippy::type_complexity)]
+    fn cycles_alone<F: Stepper<f64>, S: Sink<f64>>(
+        &self,
+        x: &mut State,
+        sink: &mut S,
+        step: &F,
+        cycles: std::ops::Range<usize>,
+        first_recorded_cycle: usize,
+    ) -> Result<(), (State, usize, std::ops::Range<usize>)> {
+        let mut unused = 0;
+        self.integrate_cycles(x, sink, step, &mut unused, cycles, first_recorded_cycle)
     }
 
     /// [`Self::integrate`] over the cycles `cycles` only (`x` is the state at the start of

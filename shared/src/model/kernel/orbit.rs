@@ -258,7 +258,6 @@ impl Simulator {
         let n = self.act.steps_per_cycle();
         let mut data = vec![0.0; n * NUM_TRACINGS];
         let mut search = OrbitSearch::new(*x0);
-        let mut unused = 0;
         loop {
             let c = search.cycles as usize;
             if c >= p.max_cycles as usize {
@@ -278,11 +277,10 @@ impl Simulator {
             let mut x = search.x;
             let result = {
                 let mut sink = ScalarSink::new(&mut data, n);
-                with_stepper!(self, &model, |step| self.integrate_cycles(
+                with_stepper!(self, &model, |step| self.cycles_alone(
                     &mut x,
                     &mut sink,
                     step,
-                    &mut unused,
                     c..c + 1,
                     c
                 ))
