@@ -1455,7 +1455,6 @@ impl Simulator {
         let mut data = vec![0.0; samples * NUM_TRACINGS];
         let mut x = *x0;
         let mut sink = ScalarSink::new(&mut data, samples);
-        let mut unused = 0;
         let cycles = self.config.cycles as usize;
         let result = with_stepper!(self, &model, |step| self.cycles_alone(
             &mut x,
@@ -2009,9 +2008,10 @@ impl Simulator {
     }
 
     /// [`Self::integrate_cycles`] of one run, compiled once per stepper and sink: each
-    /// integrator's loop in a function of its own. (With the three integrators' loops inlined
-    /// into one caller, rustc 1.95 miscompiled the Euler one: the paper's run lost blood
-    /// volume, while the same loop in a smaller function conserved it.)
+    /// integrator's loop in a function of its own. Inlined into [`Self::run_from`] beside
+    /// RK4's (its loop inlined or only called), rustc 1.95 miscompiled the Euler loop: the
+    /// paper's run lost blood volume (p_AA's mean 30.8 mmHg after 20 cycles instead of 44.3).
+    /// Each loop on its own gives the paper's run bit for bit as before RK4 came.
     #[inline(never)]
     #[allow(clippy::type_complexity)]
     fn cycles_alone<F: Stepper<f64>, S: Sink<f64>>(
