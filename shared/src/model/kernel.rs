@@ -2013,7 +2013,7 @@ impl Simulator {
     /// paper's run lost blood volume (p_AA's mean 30.8 mmHg after 20 cycles instead of 44.3).
     /// Each loop on its own gives the paper's run bit for bit as before RK4 came.
     #[inline(never)]
-    #[allow(clippy::type_complexity)]
+    #[allow(clippy::type_complexity, clippy::result_large_err)]
     fn cycles_alone<F: Stepper<f64>, S: Sink<f64>>(
         &self,
         x: &mut State,
