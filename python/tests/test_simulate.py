@@ -119,7 +119,7 @@ def test_names_and_reference():
         (lambda: ff.simulate(dt=3e-4), ff.ConfigError, "dt"),
         (lambda: ff.simulate(cycles=0), ff.ConfigError, "cycles"),
         (lambda: ff.simulate(cycles=-2), ff.ConfigError, "cycles"),
-        (lambda: ff.simulate(integrator="rk4"), ff.ConfigError, "integrator"),
+        (lambda: ff.simulate(integrator="rk45"), ff.ConfigError, "integrator"),
         (lambda: ff.simulate(heart_rate=300), ff.ConfigError, "heart_rate"),
         (lambda: ff.simulate_batch([None], heart_rate=float("nan")), ff.ConfigError, "heart_rate"),
         (lambda: ff.simulate_batch([None, {"K_DV": -1}]), ff.ParameterError, "params[1].K_DV"),
