@@ -7,7 +7,7 @@ mod common;
 
 use std::path::Path;
 
-use common::truth_toml;
+use common::{long_run, times, truth_toml};
 use fetalfarm_shared::fit::evaluator::LocalEvaluator;
 use fetalfarm_shared::fit::patients::scanner_patient;
 use fetalfarm_shared::fit::recordings::{self, Loaded, Take, Unit, estimate_noise, synthesize};
@@ -22,25 +22,6 @@ use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, StandardNormal};
 
 const HR: f64 = 140.0;
-
-/// `ps` at `hr` bpm over 21 cycles, every cycle recorded (the tool's own scheme: these tests
-/// are about the recordings, not the model's error).
-fn long_run(ps: &ParameterSet, hr: f64) -> Tracings {
-    model::simulate(
-        ps,
-        &SimConfig {
-            heart_rate: Some(hr),
-            cycles: 21,
-            record: Record::AllCycles,
-            ..SimConfig::default()
-        },
-    )
-    .unwrap()
-}
-
-fn times(run: &Tracings) -> Vec<f64> {
-    (0..run.samples).map(|k| run.time(k)).collect()
-}
 
 fn velocity(i: usize) -> Unit {
     Unit::CmPerS {

@@ -8,7 +8,7 @@ mod common;
 
 use std::path::Path;
 
-use common::{central_difference, truth_toml};
+use common::{central_difference, long_run, times, truth_toml};
 use fetalfarm_shared::fit::evaluator::LocalEvaluator;
 use fetalfarm_shared::fit::objective::{
     Metric, Objective, Targets, best_shift, cycle_at, refine_shift,
@@ -34,21 +34,6 @@ fn at_150_bpm() -> SimConfig {
     }
 }
 
-/// A run of `ps` at `hr` bpm over 21 cycles, every cycle recorded: recordings are taken
-/// from cycles 17–21, about the periodic state whose 20th cycle a fit compares.
-fn long_run(ps: &ParameterSet, hr: f64) -> Tracings {
-    model::simulate(
-        ps,
-        &SimConfig {
-            heart_rate: Some(hr),
-            cycles: 21,
-            record: Record::AllCycles,
-            ..SimConfig::default()
-        },
-    )
-    .unwrap()
-}
-
 /// Targets of the tracings `observed`: each `scale` × `run`'s last cycle, started `shift`
 /// steps into it.
 fn shifted_targets(run: &Tracings, observed: &[usize], shift: usize, scale: f64) -> Targets {
@@ -64,10 +49,6 @@ fn shifted_targets(run: &Tracings, observed: &[usize], shift: usize, scale: f64)
             })
             .collect(),
     }
-}
-
-fn times(run: &Tracings) -> Vec<f64> {
-    (0..run.samples).map(|k| run.time(k)).collect()
 }
 
 fn loaded(t: Vec<f64>, v: Vec<f64>) -> Loaded {

@@ -11,7 +11,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use crate::fit::objective::{L2_STRIDE, cubic_weights, dot4, taps};
+use crate::fit::objective::{cubic_weights, dot4, search_shifts, taps};
 
 /// The prior of a recording's log scale u = ln(stated flow / true flow): N(mean_log, sd_log²).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -81,9 +81,8 @@ impl GainPrior {
 }
 
 /// The whole-step circular shift that fits best once the scale is profiled out: the one
-/// maximising (Σ m·y)²/Σ m² over the compared samples (where Σ m·y > 0), every
-/// `L2_STRIDE`-th first, then every shift within a stride of the best two; ties to the
-/// smaller shift.
+/// maximising (Σ m·y)²/Σ m² over the compared samples (where Σ m·y > 0), searched as
+/// [`search_shifts`] does.
 pub fn best_shift_scaled(cycle: &[f64], samples: &[usize], target: &[f64]) -> usize {
     let n = cycle.len();
     let crit = |s: usize| -> f64 {
@@ -98,28 +97,7 @@ pub fn best_shift_scaled(cycle: &[f64], samples: &[usize], target: &[f64]) -> us
         }
         if a > 0.0 && b > 0.0 { -a * a / b } else { 0.0 }
     };
-    let better = |a: (f64, usize), b: (f64, usize)| a.0 < b.0 || (a.0 == b.0 && a.1 < b.1);
-    let mut top = [(f64::INFINITY, 0usize); 2];
-    for s in (0..n).step_by(L2_STRIDE) {
-        let c = (crit(s), s);
-        if better(c, top[0]) {
-            top[1] = top[0];
-            top[0] = c;
-        } else if better(c, top[1]) {
-            top[1] = c;
-        }
-    }
-    let mut best = (f64::INFINITY, 0usize);
-    for &(_, centre) in &top {
-        for d in 0..=2 * L2_STRIDE {
-            let s = (centre + n + d - L2_STRIDE) % n;
-            let c = (crit(s), s);
-            if better(c, best) {
-                best = c;
-            }
-        }
-    }
-    best.1
+    search_shifts(n, crit)
 }
 
 /// E(s, u) = Σ w²(e^u·m(x + s) − y)² + ((u − μ)/τ)², the gradient of E/2 in (s, u) and its

@@ -624,10 +624,17 @@ pub fn best_shift(cycle: &[f64], samples: &[usize], target: &[f64]) -> usize {
         }
         e
     };
+    search_shifts(n, sse)
+}
+
+/// The whole-step circular shift of a cycle of `n` that minimises `crit`: every
+/// `L2_STRIDE`-th shift, then every shift within a stride of the best two; ties go to the
+/// smaller shift, so the result is a function of the numbers only.
+pub(crate) fn search_shifts(n: usize, crit: impl Fn(usize) -> f64) -> usize {
     let better = |a: (f64, usize), b: (f64, usize)| a.0 < b.0 || (a.0 == b.0 && a.1 < b.1);
     let mut top = [(f64::INFINITY, 0usize); 2];
     for s in (0..n).step_by(L2_STRIDE) {
-        let c = (sse(s), s);
+        let c = (crit(s), s);
         if better(c, top[0]) {
             top[1] = top[0];
             top[0] = c;
@@ -639,7 +646,7 @@ pub fn best_shift(cycle: &[f64], samples: &[usize], target: &[f64]) -> usize {
     for &(_, centre) in &top {
         for d in 0..=2 * L2_STRIDE {
             let s = (centre + n + d - L2_STRIDE) % n;
-            let c = (sse(s), s);
+            let c = (crit(s), s);
             if better(c, best) {
                 best = c;
             }

@@ -3,7 +3,7 @@
 //! a part of it.
 #![allow(dead_code)]
 
-use fetalfarm_shared::ParameterSet;
+use fetalfarm_shared::{ParameterSet, Record, SimConfig, Tracings, model};
 
 /// The `[parameters]` table of a truth file that gives every parameter of `ps` exactly.
 pub fn truth_toml(ps: &ParameterSet) -> String {
@@ -34,4 +34,24 @@ pub fn central_difference(
         .zip(&down)
         .map(|(a, b)| (a - b) / (2.0 * h))
         .collect()
+}
+
+/// A run of `ps` at `hr` bpm over 21 cycles, every cycle recorded: recordings are taken
+/// from its later cycles, about the periodic state whose 20th cycle a fit compares.
+pub fn long_run(ps: &ParameterSet, hr: f64) -> Tracings {
+    model::simulate(
+        ps,
+        &SimConfig {
+            heart_rate: Some(hr),
+            cycles: 21,
+            record: Record::AllCycles,
+            ..SimConfig::default()
+        },
+    )
+    .unwrap()
+}
+
+/// The sample times of a run, s.
+pub fn times(run: &Tracings) -> Vec<f64> {
+    (0..run.samples).map(|k| run.time(k)).collect()
 }
