@@ -49,7 +49,10 @@ fn the_orbit_is_periodic_to_its_tolerance_and_keeps_the_blood_volume() {
             let sim = Simulator::new(periodic(tol)).unwrap();
             let t = sim.run(&ps).unwrap();
             let cycles = t.cycles_to_orbit.unwrap();
-            assert!((2..100).contains(&cycles), "{name}: {cycles} cycles");
+            // The search starts on the reference fetus's orbit (moved to the run's volume), so
+            // the reference is there in one cycle.
+            let least = if name == "reference" { 1 } else { 2 };
+            assert!((least..100).contains(&cycles), "{name}: {cycles} cycles");
             assert_eq!(t.samples, t.samples_per_cycle);
             let range = ranges(&t);
             let start = start_of(&t);
@@ -114,26 +117,50 @@ fn two_starting_states_of_the_same_volume_reach_the_same_orbit() {
     let tol = 1e-10;
     let sim = Simulator::new(periodic(tol)).unwrap();
     let a = sim.run_from(&ps, &x0).unwrap();
-    let b = sim.run_from(&ps, &x1).unwrap();
-    assert!(a.final_state != b.final_state, "different iterates");
-    let range = ranges(&a);
-    for i in 0..NUM_TRACINGS {
-        let (sa, sb) = (a.series(i), b.series(i));
-        let hi = sa.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
-        let lo = sa.iter().cloned().fold(f64::INFINITY, f64::min);
-        let worst = sa
-            .iter()
-            .zip(sb)
-            .map(|(u, v)| (u - v).abs())
-            .fold(0.0, f64::max);
-        assert!(
-            worst <= 1e-7 * (hi - lo).max(1e-9),
-            "{}: {worst:e} apart (range {:e})",
-            TRACING_NAMES[i],
-            hi - lo
-        );
+    // The standard search starts from the reference fetus's orbit moved to this volume.
+    for b in [sim.run_from(&ps, &x1).unwrap(), sim.run(&ps).unwrap()] {
+        assert!(a.final_state != b.final_state, "different iterates");
+        for i in 0..NUM_TRACINGS {
+            let (sa, sb) = (a.series(i), b.series(i));
+            let hi = sa.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
+            let lo = sa.iter().cloned().fold(f64::INFINITY, f64::min);
+            let worst = sa
+                .iter()
+                .zip(sb)
+                .map(|(u, v)| (u - v).abs())
+                .fold(0.0, f64::max);
+            assert!(
+                worst <= 1e-7 * (hi - lo).max(1e-9),
+                "{}: {worst:e} apart (range {:e})",
+                TRACING_NAMES[i],
+                hi - lo
+            );
+        }
     }
-    assert!(range.iter().all(|r| r.is_finite()));
+    assert!(ranges(&a).iter().all(|r| r.is_finite()));
+}
+
+/// The chord step (Newton with the reference fetus's cycle-map Jacobian) and the start on
+/// the reference's orbit: the growth-restricted fetuses reach 10⁻⁶ in at most 8 cycles
+/// (plain Anderson from the fixed initial state took 15–16), fetuses near the reference in
+/// at most 4, and the reference itself in 1 — an unrecorded orbit integrated once more,
+/// recorded, included.
+#[test]
+fn the_chord_search_finds_the_orbit_in_a_few_cycles() {
+    let sim = Simulator::new(periodic(1e-6)).unwrap();
+    for k in 1..=6 {
+        let t = sim.run(&growth_restricted(k)).unwrap();
+        let c = t.cycles_to_orbit.unwrap();
+        assert!(c <= 8, "growth_restricted({k}): {c} cycles");
+    }
+    let reference = ParameterSet::reference();
+    assert!(sim.run(&reference).unwrap().cycles_to_orbit.unwrap() <= 2);
+    for f in [0.95, 0.98, 1.02, 1.05] {
+        let mut ps = reference;
+        ps.set(p::R_PLAC, reference.get(p::R_PLAC) * f).unwrap();
+        let c = sim.run(&ps).unwrap().cycles_to_orbit.unwrap();
+        assert!(c <= 4, "R_PLAC × {f}: {c} cycles");
+    }
 }
 
 #[test]

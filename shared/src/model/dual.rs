@@ -170,4 +170,13 @@ impl<const K: usize> Real for Dual<K> {
             v
         }
     }
+    /// By value (the tangent of the one chosen).
+    #[inline(always)]
+    fn smaller(self, o: Self) -> Self {
+        if self.v < o.v { self } else { o }
+    }
+    #[inline(always)]
+    fn larger(self, o: Self) -> Self {
+        if self.v > o.v { self } else { o }
+    }
 }

@@ -1439,6 +1439,9 @@ impl Simulator {
 
     /// One run from the fixed initial state.
     pub fn run(&self, params: &ParameterSet) -> Result<Tracings, Diverged> {
+        if let Solver::Periodic(p) = &self.config.solver {
+            return self.run_periodic(params, p, None);
+        }
         self.run_from(params, &initial_state())
     }
 
@@ -1446,7 +1449,7 @@ impl Simulator {
     /// it.
     pub fn run_from(&self, params: &ParameterSet, x0: &State) -> Result<Tracings, Diverged> {
         if let Solver::Periodic(p) = &self.config.solver {
-            return self.run_periodic(params, p, x0);
+            return self.run_periodic(params, p, Some(x0));
         }
         let model = Model::new(params, self.config.dt);
         let n = self.act.steps_per_cycle();

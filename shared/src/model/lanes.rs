@@ -20,6 +20,10 @@ pub trait Real:
     fn powf(self, e: Self) -> Self;
     /// 0 where `q ≤ 0 and a < b` (a closed one-way valve), else `v`.
     fn closed_valve(q: Self, a: Self, b: Self, v: Self) -> Self;
+    /// `self < o ? self : o` per lane (x86's `minpd`).
+    fn smaller(self, o: Self) -> Self;
+    /// `self > o ? self : o` per lane (x86's `maxpd`).
+    fn larger(self, o: Self) -> Self;
 }
 
 impl Real for f64 {
@@ -46,6 +50,14 @@ impl Real for f64 {
     #[inline(always)]
     fn closed_valve(q: Self, a: Self, b: Self, v: Self) -> Self {
         if q <= 0.0 && a < b { 0.0 } else { v }
+    }
+    #[inline(always)]
+    fn smaller(self, o: Self) -> Self {
+        if self < o { self } else { o }
+    }
+    #[inline(always)]
+    fn larger(self, o: Self) -> Self {
+        if self > o { self } else { o }
     }
 }
 
@@ -158,6 +170,14 @@ mod imp {
                 Lanes(_mm_andnot_pd(c0, v.0), _mm_andnot_pd(c1, v.1))
             }
         }
+        #[inline(always)]
+        fn smaller(self, o: Self) -> Self {
+            unsafe { Lanes(_mm_min_pd(self.0, o.0), _mm_min_pd(self.1, o.1)) }
+        }
+        #[inline(always)]
+        fn larger(self, o: Self) -> Self {
+            unsafe { Lanes(_mm_max_pd(self.0, o.0), _mm_max_pd(self.1, o.1)) }
+        }
     }
 }
 
@@ -224,6 +244,14 @@ mod imp {
             Lanes(std::array::from_fn(|i| {
                 f64::closed_valve(q.0[i], a.0[i], b.0[i], v.0[i])
             }))
+        }
+        #[inline(always)]
+        fn smaller(self, o: Self) -> Self {
+            Lanes(std::array::from_fn(|i| self.0[i].smaller(o.0[i])))
+        }
+        #[inline(always)]
+        fn larger(self, o: Self) -> Self {
+            Lanes(std::array::from_fn(|i| self.0[i].larger(o.0[i])))
         }
     }
 }

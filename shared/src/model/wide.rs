@@ -115,6 +115,14 @@ mod x86 {
                 Self(_mm512_maskz_mov_pd(!closed, v.0))
             }
         }
+        #[inline(always)]
+        fn smaller(self, o: Self) -> Self {
+            unsafe { Self(_mm512_min_pd(self.0, o.0)) }
+        }
+        #[inline(always)]
+        fn larger(self, o: Self) -> Self {
+            unsafe { Self(_mm512_max_pd(self.0, o.0)) }
+        }
     }
 
     impl LaneVec for Avx512x8 {
@@ -180,6 +188,14 @@ mod x86 {
                 );
                 Self(_mm256_andnot_pd(c0, v.0), _mm256_andnot_pd(c1, v.1))
             }
+        }
+        #[inline(always)]
+        fn smaller(self, o: Self) -> Self {
+            unsafe { Self(_mm256_min_pd(self.0, o.0), _mm256_min_pd(self.1, o.1)) }
+        }
+        #[inline(always)]
+        fn larger(self, o: Self) -> Self {
+            unsafe { Self(_mm256_max_pd(self.0, o.0), _mm256_max_pd(self.1, o.1)) }
         }
     }
 
