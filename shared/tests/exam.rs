@@ -442,7 +442,8 @@ fn guesses_in_distinct_minima_get_the_several_modes_warning() {
         run(0, truth, f0, "converged (ftol)"),
         run(1, truth, f0 + 0.5, "converged (ftol)"),
     ]));
-    assert!(w.is_empty(), "{w:?}");
+    // (The paper's scheme's own numerical error may be warned about; not modes.)
+    assert!(w.iter().all(|w| w.kind == "numerics"), "{w:?}");
 }
 
 /// The exact Jacobian of a recording with a free gain (the variable projection through the

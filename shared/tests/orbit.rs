@@ -2,7 +2,7 @@
 //! is periodic to its tolerance and conserves the blood volume, it is the same orbit from two
 //! starting states of that volume, a search that cannot converge is reported as such, its
 //! exact Jacobian matches central differences of the solver, and batches, kernels and
-//! threads give the lone run's bits.
+//! threads give the lone run's bits, and the numerical error at an estimate is stated.
 
 mod common;
 
@@ -486,4 +486,50 @@ fn a_job_takes_the_solver_and_refuses_bad_settings_naming_the_field() {
         ..with("periodic", 1e-6, 200)
     };
     assert_eq!(fine.resolve().unwrap().sim.dt, 2.5e-4);
+}
+
+/// The numerical error at an estimate (report.md's "Numerical error at the estimate",
+/// results.json `numerics`): under the periodic solver the half step moves case B's tracings
+/// by well under 0.2% of their range and the tighter tolerance by far less; under the
+/// paper's scheme the half step moves them by percents, and with σ = 2% that is warned about,
+/// naming the tracing and the fix.
+#[test]
+fn the_numerical_error_at_the_estimate_is_stated_and_warned_about() {
+    use fetalfarm_shared::fit::observation::SET_B;
+    use fetalfarm_shared::report::numerics::at_estimate;
+    let ps = growth_restricted(5);
+    let observed: Vec<usize> = SET_B.to_vec();
+    let sigma = |_: usize| Some(0.02);
+    let n = at_estimate(&periodic(1e-6), &ps, &observed, &sigma).unwrap();
+    assert_eq!(
+        (n.solver, n.integrator, n.steps_per_cycle),
+        ("periodic", "rk4", 860)
+    );
+    assert_eq!(n.refinements.len(), 2);
+    let half = n.refinements[0].worst().unwrap();
+    assert!(half.pct_of_range < 0.2, "half step: {half:?}");
+    assert!(half.over_sigma.unwrap() < 0.1, "{half:?}");
+    let tight = n.refinements[1].worst().unwrap();
+    assert!(tight.pct_of_range < 1e-3, "tighter tolerance: {tight:?}");
+    assert!(n.refinements[1].cycles_to_orbit.unwrap() > n.cycles_to_orbit.unwrap());
+    assert!(n.warnings().is_empty(), "{:?}", n.warnings());
+    assert!(
+        n.section().contains("| half step (Δt = 2.5e-4 s) |"),
+        "{}",
+        n.section()
+    );
+
+    let paper = at_estimate(&SimConfig::default(), &ps, &observed, &sigma).unwrap();
+    assert_eq!(
+        paper.refinements.len(),
+        1,
+        "no tolerance under the paper's scheme"
+    );
+    let worst = paper.refinements[0].worst().unwrap();
+    assert!(worst.pct_of_range > 1.0, "{worst:?}");
+    let w = paper.warnings();
+    assert!(
+        w.len() == 1 && w[0].0 == worst.tracing && w[0].1.contains("solver = \"periodic\""),
+        "{w:?}"
+    );
 }

@@ -2,6 +2,7 @@
 //! SVG figures.
 
 pub mod figures;
+pub mod numerics;
 pub mod simulation;
 pub mod study;
 pub mod warnings;

@@ -141,6 +141,30 @@ pub fn best_fits(study: &Study) -> Option<Vec<crate::fit::objective::TermFit>> {
     Some(study.job.objective.fits(&run))
 }
 
+/// The numerical error of the model's answer at the best final estimate, on the observed
+/// tracings (report.md's "Numerical error at the estimate", results.json `numerics`).
+pub fn best_numerics(study: &Study) -> Option<crate::report::numerics::Numerics> {
+    let best = best_final(study)?;
+    let job = &study.job;
+    let mut observed = job.objective.tracings();
+    observed.sort_unstable();
+    observed.dedup();
+    let sigma = |i: usize| -> Option<f64> {
+        let targets = &job.objective.targets;
+        if let (Some(s), Some(j)) = (
+            &job.objective.sigma,
+            targets.observed.iter().position(|&o| o == i),
+        ) {
+            return s.get(j).copied();
+        }
+        job.recordings
+            .iter()
+            .find(|r| r.tracing == TRACING_NAMES[i])
+            .and_then(|r| r.sigma_averaged)
+    };
+    crate::report::numerics::at_estimate(&job.sim, &best.estimate, &observed, &sigma)
+}
+
 /// Each recording: what was read, averaged and fitted.
 fn recordings_json(study: &Study) -> Vec<serde_json::Value> {
     let job = &study.job;
@@ -415,6 +439,9 @@ pub fn results_json(study: &Study) -> String {
             "guesses": job.starts.len(),
             "seed": job.seed,
             "observed": job.objective.targets.names(),
+            "solver": job.sim.solver.name(),
+            "integrator": job.sim.integrator.name(),
+            "periodic": job.sim.solver.periodic(),
             "cycles": job.sim.cycles,
             "dt": job.sim.dt,
             "heart_rate": {
@@ -439,6 +466,7 @@ pub fn results_json(study: &Study) -> String {
         "truth": job.truth,
         "warnings": crate::report::warnings::warnings(study),
         "misfit": crate::report::warnings::best_posterior(study).and_then(|p| p.misfit.as_ref()),
+        "numerics": best_numerics(study),
         "recordings": recordings_json(study),
         "targets_fit": best_fits(study),
         "wall_seconds": study.wall_seconds,
@@ -607,6 +635,14 @@ pub fn write_study(dir: &Path, study: &Study) -> Result<(), String> {
         fit_figures(&files, study, &sim, best, final_method)?;
     }
     md.push_str(&enkf_section(&files, study)?);
+    match best_numerics(study) {
+        Some(n) => md.push_str(&n.section()),
+        None if best.is_some() => md.push_str(
+            "## Numerical error at the estimate\n\nNot measured: a refined run at the best \
+             estimate failed.\n\n",
+        ),
+        None => {}
+    }
     files.write("report.md", &md)
 }
 
@@ -647,6 +683,25 @@ fn header_section(study: &Study, sim: &Simulator, final_method: Method) -> Resul
         timing.t_s,
         timing.t_sa,
         timing.tau
+    )
+    .unwrap();
+    writeln!(
+        md,
+        "Solver `{}`: {}.",
+        job.sim.solver.name(),
+        match job.sim.solver.periodic() {
+            Some(p) => format!(
+                "the periodic orbit ({} at that step, to {:e} of each state's range, at most {} cycles)",
+                job.sim.integrator.name(),
+                p.tolerance,
+                p.max_cycles
+            ),
+            None => format!(
+                "the paper's run ({} at that step, {} cycles from the fixed initial state, the last recorded)",
+                job.sim.integrator.name(),
+                job.sim.cycles
+            ),
+        }
     )
     .unwrap();
     let evals: u64 = final_runs(&study.runs, final_method)

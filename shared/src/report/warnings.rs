@@ -21,7 +21,7 @@ pub const MODE_GAP: f64 = 6.634_896_601_021_214;
 /// One warning: a short kind and the sentence.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct Warning {
-    /// `misfit`, `fit`, `modes` or `budget`.
+    /// `misfit`, `fit`, `modes`, `numerics` or `budget`.
     pub kind: &'static str,
     /// The recording or tracing it names, when it names one.
     #[serde(skip_serializing_if = "Option::is_none")]
@@ -145,6 +145,15 @@ pub fn warnings(study: &Study) -> Vec<Warning> {
         .filter(|(_, r)| r.termination.contains("budget"))
         .map(|(_, r)| r.guess.to_string())
         .collect();
+    if let Some(n) = crate::report::study::best_numerics(study) {
+        for (tracing, message) in n.warnings() {
+            out.push(Warning {
+                kind: "numerics",
+                tracing: Some(tracing.to_string()),
+                message: format!("{message}."),
+            });
+        }
+    }
     if !at_budget.is_empty() {
         out.push(Warning {
             kind: "budget",
