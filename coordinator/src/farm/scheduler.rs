@@ -172,6 +172,9 @@ impl TaskSpec {
                 if !r.seconds.is_finite() || r.seconds < 0.0 {
                     return Err(R::Seconds(r.seconds));
                 }
+                if let Some(e) = &r.enkf {
+                    check_enkf(e)?;
+                }
                 Ok(())
             }
             (
@@ -212,12 +215,19 @@ impl TaskSpec {
                 }
                 Ok(())
             }
-            (Self::Jacobian { free, .. }, TaskOutput::Eval(values)) => {
-                // Empty: the run diverged; else the residuals and one column per parameter.
-                if !values.is_empty() && !values.len().is_multiple_of(free.len() + 1) {
+            (
+                Self::Jacobian {
+                    free, residuals, ..
+                },
+                TaskOutput::Eval(values),
+            ) => {
+                // Empty: the run diverged; else the residuals and one column per parameter,
+                // each of the task's count of residuals (the driver takes nothing else).
+                if !values.is_empty() && values.len() != (free.len() + 1) * residuals {
                     return Err(R::JacobianSize {
                         got: values.len(),
                         columns: free.len(),
+                        residuals: *residuals,
                     });
                 }
                 if let Some(&v) = values.iter().find(|v| !v.is_finite()) {
@@ -229,6 +239,36 @@ impl TaskSpec {
             (Self::Guess { .. }, TaskOutput::Eval(_)) => Err(R::ValuesForStage),
         }
     }
+}
+
+/// Why an EnKF stage's outcome cannot be stored, if it cannot: the reports index its
+/// snapshots by its free parameters, so each must be a parameter, once, with a sd and a
+/// mean in every snapshot, all finite (means positive, sds not negative).
+fn check_enkf(e: &fetalfarm_shared::methods::enkf::EnkfOutcome) -> Result<(), RefusedAnswer> {
+    let n = e.free.len();
+    let mut seen = [false; NUM_PARAMS];
+    for &i in &e.free {
+        if i >= NUM_PARAMS || seen[i] {
+            return Err(RefusedAnswer::Enkf(
+                "a free parameter out of range or given twice",
+            ));
+        }
+        seen[i] = true;
+    }
+    let sd_ok = |v: &[f64]| v.len() == n && v.iter().all(|x| x.is_finite() && *x >= 0.0);
+    if !sd_ok(&e.sd) {
+        return Err(RefusedAnswer::Enkf(
+            "the sds do not match the free parameters",
+        ));
+    }
+    if !e.history.iter().all(|s| {
+        sd_ok(&s.sd) && s.mean.len() == n && s.mean.iter().all(|x| x.is_finite() && *x > 0.0)
+    }) {
+        return Err(RefusedAnswer::Enkf(
+            "a snapshot does not match the free parameters",
+        ));
+    }
+    Ok(())
 }
 
 /// Why a worker's answer was refused.
@@ -255,10 +295,16 @@ pub enum RefusedAnswer {
     ResidualCount { got: usize, want: usize },
     #[error("a residual is {0}")]
     Residual(f64),
-    #[error("{got} values for {columns} columns")]
-    JacobianSize { got: usize, columns: usize },
+    #[error("{got} values for the residuals and {columns} columns of {residuals} each")]
+    JacobianSize {
+        got: usize,
+        columns: usize,
+        residuals: usize,
+    },
     #[error("a Jacobian value is {0}")]
     JacobianValue(f64),
+    #[error("the EnKF outcome: {0}")]
+    Enkf(&'static str),
     #[error("a stage result for values")]
     StageForValues,
     #[error("values for a stage")]
