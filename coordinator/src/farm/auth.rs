@@ -269,9 +269,10 @@ impl Tokens {
     pub fn parse(text: &str, origin: &str) -> anyhow::Result<Self> {
         let f: TokensFile = toml::from_str(text).map_err(|e| {
             let line = e.span().map(|s| line_of(text, s.start));
+            let msg = without_values(e.message());
             match line {
-                Some(l) => anyhow::anyhow!("{origin}:{l}: {}", e.message()),
-                None => anyhow::anyhow!("{origin}: {}", e.message()),
+                Some(l) => anyhow::anyhow!("{origin}:{l}: {msg}"),
+                None => anyhow::anyhow!("{origin}: {msg}"),
             }
         })?;
         anyhow::ensure!(
@@ -282,8 +283,9 @@ impl Tokens {
         for e in f.token {
             let at = |s: &toml::Spanned<String>| line_of(text, s.span().start);
             let user = e.user.get_ref();
-            check_user(user)
-                .map_err(|m| anyhow::anyhow!("{origin}:{}: user `{user}`: {m}", at(&e.user)))?;
+            check_user(user).map_err(|m| {
+                anyhow::anyhow!("{origin}:{}: user {}: {m}", at(&e.user), shown_user(user))
+            })?;
             let l = at(&e.token);
             check_token(
                 &format!("{origin}:{l}: the token of user `{user}`"),
@@ -377,6 +379,63 @@ impl Tokens {
             None => Err(AuthError::Wrong),
         }
     }
+}
+
+/// A refused user name as its message shows it: in full, unless it holds what a quoting
+/// mistake swallows (a quote, `=`, a line end: the fields after it, a token among them) or
+/// is longer than a name.
+fn shown_user(user: &str) -> String {
+    let n = user.chars().count();
+    if n <= 64 && !user.chars().any(|c| "\"'=\\".contains(c) || c.is_control()) {
+        format!("`{user}`")
+    } else {
+        format!(
+            "of {n} characters (not shown: it may hold the fields after it, a token among them)"
+        )
+    }
+}
+
+/// A TOML error's message without the values it quotes: a misplaced token (`token = "…"`
+/// outside a `[[token]]` table, a number for a token, a token given as the role) would be
+/// quoted in full by the parser. Every `"…"` or `` `…` `` becomes `"…"` unless it is one of
+/// the file's own words (its keys and roles).
+fn without_values(msg: &str) -> String {
+    const WORDS: [&str; 6] = ["token", "user", "role", "researcher", "admin", "worker"];
+    let mut out = String::with_capacity(msg.len());
+    let mut rest = msg;
+    while let Some(open) = rest.find(['"', '`']) {
+        let q = rest[open..].chars().next().expect("found");
+        out.push_str(&rest[..=open]);
+        let after = &rest[open + 1..];
+        // A quoted value may hold escaped quotes (`\"`): up to the last unescaped one.
+        let mut end = None;
+        let mut escaped = false;
+        for (i, c) in after.char_indices() {
+            match c {
+                '\\' if !escaped => escaped = true,
+                c if c == q && !escaped => {
+                    end = Some(i);
+                    break;
+                }
+                _ => escaped = false,
+            }
+        }
+        let Some(end) = end else {
+            // No closing quote: the rest is cut.
+            out.push('…');
+            return out;
+        };
+        let quoted = &after[..end];
+        out.push_str(if WORDS.contains(&quoted) {
+            quoted
+        } else {
+            "…"
+        });
+        out.push(q);
+        rest = &after[end + 1..];
+    }
+    out.push_str(rest);
+    out
 }
 
 /// The 1-based line of byte `offset` in `text`.
@@ -506,7 +565,14 @@ token = "node-1176efcf4d283f605d8e"
         let e = bad("root-5d3f213c02f6d100ba46", "alice-80b5157f5882b91e5347");
         assert!(e.starts_with("t.toml:11:") && e.contains("twice"), "{e}");
         let e = bad("\"admin\"", "\"boss\"");
-        assert!(e.starts_with("t.toml:10:") && e.contains("boss"), "{e}");
+        // The role refused by its line and the roles there are, not quoted: it may be a
+        // token in the wrong field.
+        assert!(
+            e.starts_with("t.toml:10:")
+                && e.contains("expected one of `researcher`, `admin`, `worker`")
+                && !e.contains("boss"),
+            "{e}"
+        );
         let e = bad("user = \"root\"", "user = \"ro ot\"");
         assert!(e.starts_with("t.toml:9: user `ro ot`"), "{e}");
         let e = bad("user = \"node\"", "user = \"alice\"");
