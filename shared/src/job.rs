@@ -469,6 +469,72 @@ fn forward_runs(
     guesses as f64 * (first + second)
 }
 
+/// Checks a loaded recording before its beats are analysed: every value within
+/// [`MAX_SAMPLE_MAGNITUDE`](crate::limits::MAX_SAMPLE_MAGNITUDE) once in the model's unit
+/// (beyond, the averages overflow to NaN), and a span of at most
+/// [`MAX_RECORDING_STEPS_PER_SAMPLE`](crate::limits::MAX_RECORDING_STEPS_PER_SAMPLE) steps
+/// of its median spacing per sample (the analysis's grid: a gap of a year would be 10⁹
+/// points, and a pass over them per lag of the heart rate's estimate).
+pub fn check_recording(rec: &recordings::Loaded) -> Result<(), RecordingError> {
+    use crate::limits::{MAX_RECORDING_STEPS_PER_SAMPLE, MAX_SAMPLE_MAGNITUDE};
+    let err = |line: Option<usize>, message: String| RecordingError {
+        file: rec.file.clone(),
+        line,
+        message,
+    };
+    if let Some((k, v)) = rec
+        .v
+        .iter()
+        .enumerate()
+        .find(|(_, v)| v.is_nan() || v.abs() > MAX_SAMPLE_MAGNITUDE)
+    {
+        return Err(err(
+            rec.lines.get(k).copied(),
+            format!(
+                "the value is {v:e} {} in the model's unit, beyond any measurement (at most                  {MAX_SAMPLE_MAGNITUDE:e} in size)",
+                crate::model::tracings::TRACING_UNITS[rec.tracing]
+            ),
+        ));
+    }
+    let n = rec.t.len();
+    if n < 2 {
+        return Ok(());
+    }
+    let (span, h) = (rec.t[n - 1] - rec.t[0], rec.spacing());
+    let steps = span / h;
+    if steps.is_nan() || steps > (MAX_RECORDING_STEPS_PER_SAMPLE * n) as f64 {
+        return Err(err(
+            None,
+            format!(
+                "lines {}–{}: {n} samples span {span:.4e} s at a median spacing of {h:.4e} s,                  {steps:.3e} steps: a gap in the recording (at most                  {MAX_RECORDING_STEPS_PER_SAMPLE} steps a sample; send beats recorded in one                  go)",
+                rec.lines.first().copied().unwrap_or(2),
+                rec.lines.last().copied().unwrap_or(2),
+            ),
+        ));
+    }
+    Ok(())
+}
+
+/// Checks targets read from a CSV: every value finite and within
+/// [`MAX_SAMPLE_MAGNITUDE`](crate::limits::MAX_SAMPLE_MAGNITUDE) (values near the largest
+/// `f64` are finite but their differences are not, so a resampled cycle would hold ±∞ or NaN).
+/// `label` names the file.
+pub fn check_targets(t: &Targets, label: &str) -> Result<(), String> {
+    use crate::limits::MAX_SAMPLE_MAGNITUDE;
+    for (&i, cycle) in t.observed.iter().zip(&t.values) {
+        if let Some(v) = cycle
+            .iter()
+            .find(|v| v.is_nan() || v.abs() > MAX_SAMPLE_MAGNITUDE)
+        {
+            return Err(format!(
+                "{label}: column `{}`: a value of {v:e} in its last cycle, beyond any                  measurement (at most {MAX_SAMPLE_MAGNITUDE:e} in size)",
+                TRACING_NAMES[i]
+            ));
+        }
+    }
+    Ok(())
+}
+
 fn recording_bad<T>(field: &str, e: RecordingError) -> Result<T, JobError> {
     bad(field, e.to_string())
 }
@@ -818,6 +884,9 @@ impl JobSpec {
             Disk::Refuse => Err(Disk::REFUSED.to_string()),
         })
         .or_else(|e| recording_bad("recording", e))?;
+        for rec in &loaded {
+            check_recording(rec).or_else(|e| recording_bad("recording", e))?;
+        }
         loaded.sort_by_key(|r| r.tracing);
         let mut index_targets = Vec::new();
         for (k, spec) in self.indices.iter().enumerate() {
@@ -943,6 +1012,7 @@ impl JobSpec {
                     (None, Disk::Read) => Targets::from_csv(path, s.sim),
                 }
                 .or_else(|e| bad("targets", e.to_string()))?;
+                check_targets(&t, &label).or_else(|m| bad("targets", m))?;
                 match case {
                     None => t,
                     Some(set) => {

@@ -18,6 +18,14 @@ pub const MAX_SPEC_BYTES: usize = 64 << 10;
 pub const MAX_TARGETS_BYTES: usize = 16 << 20;
 /// Largest parameter file (`truth`), bytes: the 72 parameters with comments take about 4 KiB.
 pub const MAX_TRUTH_BYTES: usize = 64 << 10;
+/// Largest |value| of a sample of a targets CSV or a recording, in the model's units (ml/s,
+/// mmHg; a velocity once turned into a flow): far beyond any measurement, and small enough
+/// that no sum of the samples can overflow.
+pub const MAX_SAMPLE_MAGNITUDE: f64 = 1e9;
+/// Most steps of a recording's median spacing that its span may hold per sample: the beat
+/// analysis puts the samples on that grid, so a gap (a sample hours after the others) would
+/// make it of billions of points. A few missing samples are far within it.
+pub const MAX_RECORDING_STEPS_PER_SAMPLE: usize = 4;
 /// Longest error message a coordinator sends back, characters (each line of it at most
 /// `files::MAX_EXCERPT`): an error quotes only a short excerpt of the caller's own data.
 pub const MAX_ERROR_CHARS: usize = 2000;

@@ -250,6 +250,14 @@ fn last_cycle_targets(
     // The last cycle: samples with t > t_end − t_c (+ half a spacing for rounding).
     let t_end = t[t.len() - 1];
     let start = t.partition_point(|&x| x < t_end - tc + 0.5 * spacing);
+    // Samples further apart than a cycle (a last time far beyond the others) leave none in
+    // the last one: as many as for any cycle are needed.
+    if t.len() - start < 4 {
+        return Err(format!(
+            "{} samples in the last {tc} s cardiac cycle (the samples are {spacing:.4e} s              apart on average): too few for a cardiac cycle",
+            t.len() - start
+        ));
+    }
     let on_grid = t.len() - start == steps
         && t[start..]
             .iter()
