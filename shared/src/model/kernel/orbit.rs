@@ -614,25 +614,9 @@ impl Simulator {
             let mut x = search.x;
             let record = search.records_next(p);
             let (result, lo, hi) = if record {
-                let mut sink = RangeSink::new(ScalarSink::new(&mut data, n));
-                let r = with_stepper!(self, &model, |step| self.cycles_alone(
-                    &mut x,
-                    &mut sink,
-                    step,
-                    c..c + 1,
-                    c
-                ));
-                (r, sink.lo, sink.hi)
+                self.lone_cycle(&model, &mut x, c, ScalarSink::new(&mut data, n))
             } else {
-                let mut sink = RangeSink::new(NoSink);
-                let r = with_stepper!(self, &model, |step| self.cycles_alone(
-                    &mut x,
-                    &mut sink,
-                    step,
-                    c..c + 1,
-                    c
-                ));
-                (r, sink.lo, sink.hi)
+                self.lone_cycle(&model, &mut x, c, NoSink)
             };
             if let Err((saved, first_step, phases)) = result {
                 if search.retreat() {
@@ -650,6 +634,54 @@ impl Simulator {
                 Progress::NoOrbit(d) => return Err(d),
             }
         }
+    }
+
+    /// Cycle `c` of a lone search from `x`, its samples into `inner`: the outcome and each
+    /// state's least and greatest sample.
+    #[allow(clippy::type_complexity)]
+    fn lone_cycle<S: Sink<f64>>(
+        &self,
+        model: &Model<f64>,
+        x: &mut State,
+        c: usize,
+        inner: S,
+    ) -> (
+        Result<(), (State, usize, std::ops::Range<usize>)>,
+        State,
+        State,
+    ) {
+        let mut sink = RangeSink::new(inner);
+        let r = with_stepper!(self, model, |step| self.cycles_alone(
+            x,
+            &mut sink,
+            step,
+            c..c + 1,
+            c
+        ));
+        (r, sink.lo, sink.hi)
+    }
+
+    /// One cycle of a batch's lanes from `x`, their samples into `inner` (a lane that leaves
+    /// the bounds is retired, not stopped at): each state's least and greatest sample.
+    #[inline(always)]
+    fn lanes_cycle<W: LaneVec + Bounded, S: Sink<W>>(
+        &self,
+        model: &Model<W>,
+        x: &mut [W; NUM_STATES],
+        retired: &mut u32,
+        inner: S,
+    ) -> ([W; NUM_STATES], [W; NUM_STATES]) {
+        let mut sink = RangeSink::new(inner);
+        let result = with_stepper!(self, model, |step| self.integrate_cycles(
+            x,
+            &mut sink,
+            step,
+            retired,
+            0..1,
+            0
+        ));
+        debug_assert!(result.is_ok(), "a batch retires lanes instead of stopping");
+        (sink.lo, sink.hi)
     }
 
     /// [`Self::run_periodic`] of many parameter sets, `W::WIDTH` stepped together a cycle at a
@@ -706,29 +738,9 @@ impl Simulator {
                         unsafe { std::slice::from_raw_parts_mut(ptr, s.len()) }
                     })
                     .collect();
-                let mut sink = RangeSink::new(LaneSink::<W>::new(data, n));
-                let result = with_stepper!(self, &model, |step| self.integrate_cycles(
-                    &mut x,
-                    &mut sink,
-                    step,
-                    &mut retired,
-                    0..1,
-                    0
-                ));
-                debug_assert!(result.is_ok(), "a batch retires lanes instead of stopping");
-                (sink.lo, sink.hi)
+                self.lanes_cycle(&model, &mut x, &mut retired, LaneSink::<W>::new(data, n))
             } else {
-                let mut sink = RangeSink::new(NoSink);
-                let result = with_stepper!(self, &model, |step| self.integrate_cycles(
-                    &mut x,
-                    &mut sink,
-                    step,
-                    &mut retired,
-                    0..1,
-                    0
-                ));
-                debug_assert!(result.is_ok(), "a batch retires lanes instead of stopping");
-                (sink.lo, sink.hi)
+                self.lanes_cycle(&model, &mut x, &mut retired, NoSink)
             };
             let lanes_of = |v: &[W; NUM_STATES]| -> Vec<[f64; MAX_WIDTH]> {
                 v.iter()
