@@ -46,6 +46,13 @@ pub struct FarmConfig {
     /// How often the store is checked for damage (`PRAGMA quick_check`) while serving, on
     /// top of the check when the coordinator starts (`None`: only then).
     pub integrity_check: Option<Duration>,
+    /// Store work and the drivers' CPU work (PSI's sampling, LM's tells) run on the async
+    /// task that needs them, not on the blocking pool, and block pieces are written by
+    /// their drivers, not by the piece writer's thread: the whole farm runs on the threads
+    /// of its runtime. Only for the deterministic simulation (`coordinator/tests/sim.rs`),
+    /// whose single thread and simulated clock then see every step in an order that the
+    /// events alone fix; never for serving, where a store write would hold up the RPCs.
+    pub inline_blocking: bool,
 }
 
 /// Jobs one user may have queued or running at once, unless set.
@@ -73,6 +80,7 @@ impl Default for FarmConfig {
             max_running_jobs: Some(DEFAULT_MAX_RUNNING_JOBS),
             retention: None,
             integrity_check: Some(DEFAULT_INTEGRITY_CHECK),
+            inline_blocking: false,
         }
     }
 }
@@ -140,7 +148,9 @@ impl Farm {
         let (events, _) = broadcast::channel(4096);
         let store = Arc::new(store);
         let (pieces, queue) = std::sync::mpsc::channel();
-        {
+        if config.inline_blocking {
+            drop(queue); // no writer: each piece is written by its driver (`save_piece`)
+        } else {
             let store = store.clone();
             std::thread::Builder::new()
                 .name("piece-writer".into())
@@ -524,6 +534,26 @@ impl Farm {
             .is_ok_and(|row| row.is_none_or(|r| r.state == JobState::Cancelled))
     }
 
+    /// Runs `f` on the blocking pool (or, with `inline_blocking`, here and now); a panic is
+    /// its message.
+    async fn blocking<T: Send + 'static>(
+        &self,
+        f: impl FnOnce() -> T + Send + 'static,
+    ) -> Result<T, String> {
+        if self.config.inline_blocking {
+            std::panic::catch_unwind(std::panic::AssertUnwindSafe(f)).map_err(|p| {
+                p.downcast_ref::<&str>()
+                    .map(|s| s.to_string())
+                    .or_else(|| p.downcast_ref::<String>().cloned())
+                    .unwrap_or_else(|| "a panic".into())
+            })
+        } else {
+            tokio::task::spawn_blocking(f)
+                .await
+                .map_err(|e| e.to_string())
+        }
+    }
+
     /// A store write off the async threads, retried until it is written: a full disk or a
     /// locked file is waited out (and logged), never a reason to fail the job. Only an error
     /// no retry can mend (a damaged file) ends it.
@@ -536,7 +566,7 @@ impl Farm {
         let mut wait = Duration::from_millis(100);
         loop {
             let (me, g) = (self.clone(), f.clone());
-            match tokio::task::spawn_blocking(move || g(&me.store)).await {
+            match self.blocking(move || g(&me.store)).await {
                 Ok(Ok(v)) => return Ok(v),
                 Ok(Err(e)) if !e.retryable() => return Err(e),
                 Ok(Err(e)) => {
@@ -597,11 +627,11 @@ impl Farm {
         let mut k = 0;
         loop {
             let (me, g) = (self.clone(), f.clone());
-            match tokio::task::spawn_blocking(move || g(&me.store)).await {
+            match self.blocking(move || g(&me.store)).await {
                 Ok(Ok(v)) => return Ok(v),
                 Ok(Err(e)) if !e.retryable() || k == 2 => return Err(e.into()),
                 Ok(Err(_)) => {}
-                Err(e) => return Err(DriveError::Panicked(e.to_string())),
+                Err(e) => return Err(DriveError::Panicked(e)),
             }
             tokio::time::sleep(Duration::from_millis(100 << k)).await;
             k += 1;
@@ -703,12 +733,12 @@ impl Farm {
             // Jacobian) are CPU work: off the async threads, so RPCs never wait behind them.
             let (d, step) = {
                 let job = job.clone();
-                tokio::task::spawn_blocking(move || {
+                self.blocking(move || {
                     let s = driver.next(&job);
                     (driver, s)
                 })
                 .await
-                .map_err(|e| DriveError::Panicked(e.to_string()))?
+                .map_err(DriveError::Panicked)?
             };
             driver = d;
             let t_next = t0.elapsed().as_secs_f64();
@@ -739,12 +769,12 @@ impl Farm {
             let seconds = t0.elapsed().as_secs_f64();
             let (d, finished) = {
                 let job = job.clone();
-                tokio::task::spawn_blocking(move || {
+                self.blocking(move || {
                     let f = driver.tell(&job, reply, seconds);
                     (driver, f)
                 })
                 .await
-                .map_err(|e| DriveError::Panicked(e.to_string()))?
+                .map_err(DriveError::Panicked)?
             };
             driver = d;
             let t_tell = t0.elapsed().as_secs_f64();

@@ -4,6 +4,12 @@
 //! workers lease, heartbeat and complete; `tick` expires leases and workers, re-dispatches
 //! stragglers and gives up when no worker is left. Nothing here is durable — the drivers
 //! re-create missing tasks from the store after a restart.
+//!
+//! Its clock is tokio's ([`clock`]): the real time, except on a runtime whose time is paused,
+//! where it is that runtime's simulated time (the deterministic simulation of the farm,
+//! `coordinator/tests/sim.rs`). Whatever it iterates to decide (expired leases, stragglers,
+//! a cancelled job's tasks) it takes in the order of the task ids, so that the same events
+//! give the same decisions.
 
 use std::collections::{HashMap, HashSet, VecDeque};
 use std::sync::{Arc, Mutex};
@@ -617,7 +623,7 @@ impl Scheduler {
         running: &[(String, u32)],
     ) -> String {
         let mut g = self.lock();
-        let now = Instant::now();
+        let now = clock();
         let known = g.workers.contains_key(previous);
         if let Some(w) = g.workers.get_mut(previous)
             && w.name == name
@@ -633,8 +639,8 @@ impl Scheduler {
             WorkerInfo {
                 name: name.to_string(),
                 slots,
-                last_seen: Instant::now(),
-                registered: Instant::now(),
+                last_seen: clock(),
+                registered: clock(),
                 tasks_done: 0,
                 evaluations: 0,
             },
@@ -661,7 +667,7 @@ impl Scheduler {
     /// was refused) keeps its place in the queue.
     pub fn try_lease(&self, worker: &str, max: usize) -> Option<Vec<Leased>> {
         let mut g = self.lock();
-        g.workers.get_mut(worker)?.last_seen = Instant::now();
+        g.workers.get_mut(worker)?.last_seen = clock();
         Some(self.take(&mut g, worker, max))
     }
 
@@ -671,7 +677,7 @@ impl Scheduler {
     pub async fn lease(&self, worker: &str, max: usize, wait: Duration) -> Option<Vec<Leased>> {
         let mut waiting = {
             let mut g = self.lock();
-            g.workers.get_mut(worker)?.last_seen = Instant::now();
+            g.workers.get_mut(worker)?.last_seen = clock();
             let got = self.take(&mut g, worker, max);
             if !got.is_empty() || wait.is_zero() {
                 return Some(got);
@@ -711,7 +717,7 @@ impl Scheduler {
 
     /// Takes up to `max` queued tasks for `worker` (see [`try_lease`](Self::try_lease)).
     fn take(&self, g: &mut Inner, worker: &str, max: usize) -> Vec<Leased> {
-        let now = Instant::now();
+        let now = clock();
         let ttl = self.config.lease_ttl;
         let Inner {
             tasks,
@@ -807,7 +813,7 @@ impl Scheduler {
     /// worker is unknown.
     pub fn heartbeat(&self, worker: &str, running: &[(String, u32)]) -> Option<Vec<(String, u32)>> {
         let mut g = self.lock();
-        let now = Instant::now();
+        let now = clock();
         g.workers.get_mut(worker)?.last_seen = now;
         let ttl = self.config.lease_ttl;
         let mut cancel: Vec<(String, u32)> = g
@@ -855,7 +861,7 @@ impl Scheduler {
     ) -> (bool, Option<oneshot::Receiver<()>>) {
         let mut g = self.lock();
         if let Some(w) = g.workers.get_mut(worker) {
-            w.last_seen = Instant::now();
+            w.last_seen = clock();
         }
         let Some(e) = g.tasks.get_mut(task) else {
             return (false, None); // finished already (a duplicate lost the race), or cancelled
@@ -885,7 +891,7 @@ impl Scheduler {
         };
         match outcome {
             Ok(output) => {
-                let elapsed = run.started.elapsed().as_secs_f64();
+                let elapsed = clock().duration_since(run.started).as_secs_f64();
                 let kind = e.spec.kind();
                 let evaluations = match (&*e.spec, &output) {
                     (TaskSpec::Eval { params, .. }, _)
@@ -999,12 +1005,13 @@ impl Scheduler {
     pub fn cancel_job(&self, job: &str) {
         let mut g = self.lock();
         g.closed_jobs.insert(job.to_string());
-        let ids: Vec<String> = g
+        let mut ids: Vec<String> = g
             .tasks
             .iter()
             .filter(|(_, e)| e.job_id == job)
             .map(|(k, _)| k.clone())
             .collect();
+        ids.sort();
         for id in ids {
             let e = g.tasks.remove(&id).expect("present");
             for r in &e.running {
@@ -1029,13 +1036,13 @@ impl Scheduler {
     pub fn no_worker_seconds(&self) -> f64 {
         self.lock()
             .no_workers_since
-            .map_or(0.0, |t| t.elapsed().as_secs_f64())
+            .map_or(0.0, |t| clock().duration_since(t).as_secs_f64())
     }
 
     /// Periodic housekeeping: lost leases and workers, stragglers, the no-worker warning.
     pub fn tick(&self) {
         let mut g = self.lock();
-        let now = Instant::now();
+        let now = clock();
         let ttl = self.config.lease_ttl;
         // Workers not seen for a lease time are gone; so are their leases.
         let gone: Vec<String> = g
@@ -1063,6 +1070,7 @@ impl Scheduler {
                 failed.push(id.clone());
             }
         }
+        failed.sort();
         for id in failed {
             self.retry_or_fail(&mut g, &id);
         }
@@ -1095,6 +1103,7 @@ impl Scheduler {
                 }
             }
         }
+        again.sort();
         for id in again {
             g.queue.push_back(id);
             g.counters.attempts_speculative += 1;
@@ -1119,7 +1128,7 @@ impl Scheduler {
 
     pub fn snapshot(&self) -> Snapshot {
         let g = self.lock();
-        let now = Instant::now();
+        let now = clock();
         Snapshot {
             queued: g.tasks.values().filter(|e| e.queued).count(),
             running: g.tasks.values().filter(|e| !e.running.is_empty()).count(),
@@ -1142,7 +1151,7 @@ impl Scheduler {
     /// The live workers with what they run and have run, by id.
     pub fn workers(&self) -> Vec<WorkerView> {
         let g = self.lock();
-        let now = Instant::now();
+        let now = clock();
         let mut running: HashMap<&str, usize> = HashMap::new();
         for e in g.tasks.values() {
             for r in &e.running {
@@ -1170,6 +1179,11 @@ impl Scheduler {
     pub fn live_workers(&self) -> usize {
         self.lock().workers.len()
     }
+}
+
+/// The scheduler's clock: tokio's, so that a runtime with paused time simulates it.
+fn clock() -> Instant {
+    tokio::time::Instant::now().into_std()
 }
 
 /// A short id that differs between two starts of a coordinator (time and process).
