@@ -194,6 +194,8 @@ fn the_farm_keeps_its_invariants_under_simulated_faults() {
     let mut stats = Stats::default();
     let mut simulated = Duration::ZERO;
     let mut failures = Vec::new();
+    let mut results = results;
+    results.sort_by_key(|(seed, ..)| *seed);
     for (seed, r, at) in &results {
         match r {
             Ok(r) => {
@@ -215,6 +217,16 @@ fn the_farm_keeps_its_invariants_under_simulated_faults() {
         stats.store_write_failures,
         stats.counts
     );
+    if let Some((seed, _, at)) = results
+        .iter()
+        .filter(|(_, r, _)| r.is_err())
+        .min_by_key(|(_, _, at)| *at)
+    {
+        eprintln!(
+            "first failure found: seed {seed}, after {:.1} s",
+            at.as_secs_f64()
+        );
+    }
     assert!(
         failures.is_empty(),
         "{} seeds failed:\n{}",
