@@ -49,7 +49,7 @@ pub struct FarmConfig {
     /// Store work and the drivers' CPU work (PSI's sampling, LM's tells) run on the async
     /// task that needs them, not on the blocking pool, and block pieces are written by
     /// their drivers, not by the piece writer's thread: the whole farm runs on the threads
-    /// of its runtime. Only for the deterministic simulation (`coordinator/tests/sim.rs`),
+    /// of its runtime. Only for the deterministic simulation (`coordinator/tests/sim/`),
     /// whose single thread and simulated clock then see every step in an order that the
     /// events alone fix; never for serving, where a store write would hold up the RPCs.
     pub inline_blocking: bool,

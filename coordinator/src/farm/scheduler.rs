@@ -7,7 +7,7 @@
 //!
 //! Its clock is tokio's ([`clock`]): the real time, except on a runtime whose time is paused,
 //! where it is that runtime's simulated time (the deterministic simulation of the farm,
-//! `coordinator/tests/sim.rs`). Whatever it iterates to decide (expired leases, stragglers,
+//! `coordinator/tests/sim/`). Whatever it iterates to decide (expired leases, stragglers,
 //! a cancelled job's tasks) it takes in the order of the task ids, so that the same events
 //! give the same decisions.
 
