@@ -10,8 +10,9 @@ fn fetalfarm() -> Command {
 fn simulate_writes_the_59_tracings_summary_and_plot() {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("run");
+    // The paper's run (the default, the periodic orbit, is below).
     let o = fetalfarm()
-        .args(["simulate", "--out"])
+        .args(["simulate", "--solver", "paper", "--out"])
         .arg(&out)
         .output()
         .unwrap();
@@ -44,6 +45,18 @@ fn simulate_writes_the_59_tracings_summary_and_plot() {
 
     let svg = std::fs::read_to_string(out.join("tracings.svg")).unwrap();
     assert!(svg.starts_with("<svg") && svg.contains("Umbilical circulation"));
+
+    // The default: the periodic orbit, one cycle of the periodic solver's 1 720 steps.
+    let orbit = dir.path().join("orbit");
+    let o = fetalfarm()
+        .args(["simulate", "--out"])
+        .arg(&orbit)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(String::from_utf8_lossy(&o.stdout).contains("periodic orbit in"));
+    let csv = std::fs::read_to_string(orbit.join("tracings.csv")).unwrap();
+    assert_eq!(csv.lines().count(), 1 + 1720);
 }
 
 #[test]
@@ -77,11 +90,13 @@ fn simulate_applies_overrides_and_files() {
 #[test]
 fn bad_input_is_a_clear_error() {
     let dir = tempfile::tempdir().unwrap();
-    let cases: [(&[&str], &str); 4] = [
+    let cases: [(&[&str], &str); 5] = [
         (&["--set", "R_NOPE=1"], "R_NOPE"),
         (&["--set", "C_BR=-1"], "C_BR"),
         (&["--dt", "0.00033"], "0.00033"),
         (&["--params", "/nonexistent/p.toml"], "/nonexistent/p.toml"),
+        // A cycle count is the paper solver's, and the default is the periodic one.
+        (&["--cycles", "5"], "--solver paper"),
     ];
     for (args, culprit) in cases {
         let o = fetalfarm()
@@ -95,9 +110,9 @@ fn bad_input_is_a_clear_error() {
         let err = String::from_utf8_lossy(&o.stderr);
         assert!(err.contains(culprit), "{args:?}: {err}");
     }
-    // A set that makes Euler blow up is reported as diverged, not written as NaN.
+    // A set that makes the step blow up is reported as diverged, not written as NaN.
     let o = fetalfarm()
-        .args(["simulate", "--set", "C_AA=0.00001", "--out"])
+        .args(["simulate", "--set", "C_AA=0.000001", "--out"])
         .arg(dir.path().join("d"))
         .output()
         .unwrap();
@@ -109,7 +124,16 @@ fn bad_input_is_a_clear_error() {
 #[test]
 fn bench_json_reports_the_figures() {
     let o = fetalfarm()
-        .args(["bench", "--runs", "8", "--threads", "2", "--json"])
+        .args([
+            "bench",
+            "--runs",
+            "8",
+            "--threads",
+            "2",
+            "--json",
+            "--solver",
+            "paper",
+        ])
         .output()
         .unwrap();
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));

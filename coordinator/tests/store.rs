@@ -309,13 +309,12 @@ async fn a_damaged_page_makes_the_coordinator_not_serving_and_submits_are_refuse
         assert!(e.message().contains(&part), "{}", e.message());
     }
     // The unfinished job was not resumed, and a watch of it ends with the reason rather
-    // than waiting for ever.
-    let mut stream = c
-        .watch(pb::WatchRequest { job_id: id.clone() })
-        .await
-        .unwrap()
-        .into_inner();
-    let ended = watch_error(&mut stream).await;
+    // than waiting for ever: refused at once when the spoilt page holds the job's own row,
+    // else ended after it starts.
+    let ended = match c.watch(pb::WatchRequest { job_id: id.clone() }).await {
+        Ok(stream) => watch_error(&mut stream.into_inner()).await,
+        Err(refused) => refused,
+    };
     assert!(ended.message().contains("is damaged"), "{ended:?}");
     assert_eq!(r.farm.scheduler.snapshot().queued, 0, "no task of the job");
 }

@@ -6,7 +6,7 @@
 //!
 //! ```sh
 //! cargo run --release -p fetalfarm-shared --example orbit_convergence [-- -v]
-//! # -v: the five worst tracings of each patient; ONLY=rk4860 runs one scheme.
+//! # -v: the five worst tracings of each patient; ONLY=rk41720 runs one scheme.
 //! ```
 
 use std::time::Instant;
@@ -82,6 +82,7 @@ fn main() {
         (Integrator::Rk4, 430),
         (Integrator::Rk4, 860),
         (Integrator::Rk4, 1075),
+        (Integrator::Rk4, 1720),
     ];
     let references: Vec<Tracings> = patients
         .iter()

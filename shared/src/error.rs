@@ -50,7 +50,9 @@ pub enum ConfigError {
     OrbitTolerance(f64),
     #[error("the periodic solver's cycle cap must be at least 1, got {0}")]
     OrbitMaxCycles(u32),
-    #[error("the periodic solver records one cycle, the orbit; every cycle cannot be recorded")]
+    #[error(
+        "the periodic solver records one cycle, the orbit; every cycle is recorded by the paper solver only (solver = \"paper\", `--solver paper`)"
+    )]
     OrbitAllCycles,
     #[error(
         "kernel `{0}` does not run on this machine (see `fetalfarm bench --json` for the kernels it has)"

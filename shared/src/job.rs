@@ -123,10 +123,11 @@ pub struct JobSpec {
     /// The patient's heart rate, bpm: the model runs at period 60/HR (rounded to whole steps
     /// `dt`) with the activation timings scaled to it. Left out: the paper's 0.43 s cycle.
     pub heart_rate: Option<f64>,
-    /// `paper` (the paper's scheme: `cycles` cycles of Euler at `dt` from the fixed initial
-    /// state, the last recorded) or `periodic` (the periodic orbit at the solver's own
-    /// scheme; a `dt` other than the paper's 4e-4 sets its step). docs/MODEL.md, "Solvers".
-    #[serde(skip_serializing_if = "model::Solver::is_paper_name")]
+    /// `periodic` (the default: the periodic orbit at the solver's own scheme; a `dt` other
+    /// than the paper's 4e-4 sets its step) or `paper` (the paper's scheme: `cycles` cycles
+    /// of Euler at `dt` from the fixed initial state, the last recorded). docs/MODEL.md,
+    /// "Solvers".
+    #[serde(skip_serializing_if = "model::Solver::is_default_name")]
     pub solver: String,
     // Tables last (TOML writes them after the plain values).
     /// The periodic solver's `tolerance` and `max_cycles` (`[periodic]`).
@@ -170,7 +171,7 @@ impl Default for JobSpec {
             sigma: None,
             prior: None,
             heart_rate: None,
-            solver: "paper".into(),
+            solver: model::DEFAULT_SOLVER.into(),
             periodic: model::Periodic::default(),
             sigma_tracing: BTreeMap::new(),
             bounds: BTreeMap::new(),

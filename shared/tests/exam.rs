@@ -7,7 +7,7 @@ mod common;
 
 use std::path::Path;
 
-use common::{long_run, times, truth_toml};
+use common::{SteadyRun, paper_run, steady_run, truth_toml};
 use fetalfarm_shared::fit::evaluator::LocalEvaluator;
 use fetalfarm_shared::fit::patients::scanner_patient;
 use fetalfarm_shared::fit::recordings::{self, Loaded, Take, Unit, estimate_noise, synthesize};
@@ -33,7 +33,7 @@ fn velocity(i: usize) -> Unit {
 /// A recording's CSV: `take` of the series (no noise from `synthesize`), times `scale`, plus
 /// AR(1) noise of lag-one correlation `rho` and marginal sd `noise` of the clean peak.
 fn record(
-    run: &Tracings,
+    run: &SteadyRun,
     i: usize,
     unit: Unit,
     take: &Take,
@@ -42,7 +42,7 @@ fn record(
     rng: &mut ChaCha8Rng,
 ) -> String {
     let clean = synthesize(
-        &times(run),
+        &run.t,
         run.series(i),
         unit,
         &Take {
@@ -87,7 +87,7 @@ fn take(k: usize, beats: f64, rate_hz: f64, noise: f64) -> Take {
 #[test]
 fn sigma_auto_measures_white_and_ar1_noise_within_20_percent() {
     let ps = scanner_patient(7);
-    let run = long_run(&ps, HR);
+    let run = steady_run(&ps, HR);
     let period = 60.0 / HR;
     let mut rng = ChaCha8Rng::seed_from_u64(11);
     for (rho, label) in [(0.0, "white"), (0.7, "AR(1)")] {
@@ -146,10 +146,12 @@ fn write(dir: &Path, name: &str, body: &str) {
     std::fs::write(dir.join(name), body).unwrap();
 }
 
-/// Six velocity recordings of `ps` (3–5 beats, 150–250 Hz, AR(1) noise 3%), recording `k`
+/// Six velocity recordings of `ps` taken from `source`'s stretch (3–5 beats, 150–250 Hz,
+/// AR(1) noise 3%), recording `k`
 /// scaled by `scale[k]`; `extra[k]` is appended to its `[[recording]]`, `foreign` replaces
 /// the ductus venosus' recording by another patient's. Returns the job file.
 fn exam_job(
+    source: fn(&ParameterSet, f64) -> SteadyRun,
     dir: &Path,
     ps: &ParameterSet,
     scale: [f64; 6],
@@ -157,8 +159,8 @@ fn exam_job(
     foreign: Option<&ParameterSet>,
     head: &str,
 ) -> std::path::PathBuf {
-    let run = long_run(ps, HR);
-    let other = foreign.map(|q| long_run(q, HR));
+    let run = source(ps, HR);
+    let other = foreign.map(|q| source(q, HR));
     let mut rng = ChaCha8Rng::seed_from_u64(23);
     let mut job = format!(
         "guesses = 1\nseed = 2\nheart_rate = {HR}\nfree = [\"R_PLAC\", \"C_PLAC\", \"R_BR\", \"E_sysL\"]\n{head}\n[psi]\nblock = 40\nbudget = 201\n[lm]\nmax_iterations = 15\n"
@@ -236,13 +238,16 @@ fn recording<'a>(v: &'a serde_json::Value, tracing: &str) -> &'a serde_json::Val
 fn a_recording_scaled_by_1_3_comes_back_with_its_gain_interval_holding_1_3() {
     let dir = tempfile::tempdir().unwrap();
     let ps = scanner_patient(6);
+    // The paper's scheme, data and fit alike (its model is the data's exactly): the gains'
+    // own coverage, free of the solver's step error.
     let path = exam_job(
+        paper_run,
         dir.path(),
         &ps,
         [1.0, 1.0, 1.0, 1.0, 1.3, 1.0],
         [""; 6],
         None,
-        "",
+        "solver = \"paper\"",
     );
     let (study, v) = fit(&path, &ps);
     let aa = recording(&v, "Q_AA");
@@ -276,9 +281,15 @@ fn a_recording_scaled_by_1_3_comes_back_with_its_gain_interval_holding_1_3() {
             "{noise}"
         );
     }
+    let gains: Vec<String> = v["recordings"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|r| format!("{} {}", r["summary"]["tracing"], r["gain"]["interval95"]))
+        .collect();
     assert!(
         held >= 4,
-        "{held} of 5 unscaled recordings' intervals hold 1"
+        "{held} of 5 unscaled recordings' intervals hold 1: {gains:?}"
     );
     let post = study.posteriors.last().unwrap().as_ref().unwrap();
     let (hits, n) = post.coverage(&ps);
@@ -302,6 +313,7 @@ fn a_foreign_or_misscaled_fixed_recording_is_named_as_a_misfit() {
     let ps = scanner_patient(6);
     let other = fetalfarm_shared::fit::patients::growth_restricted(40);
     let path = exam_job(
+        steady_run,
         dir.path(),
         &ps,
         [1.0, 1.0, 1.0, 1.0, 1.5, 1.0],
@@ -337,7 +349,7 @@ fn bad_gain_and_noise_fields_are_refused_by_name() {
     let dir = tempfile::tempdir().unwrap();
     let ps = scanner_patient(6);
     let refused = |extra: [&str; 6], head: &str| {
-        let path = exam_job(dir.path(), &ps, [1.0; 6], extra, None, head);
+        let path = exam_job(steady_run, dir.path(), &ps, [1.0; 6], extra, None, head);
         JobSpec::from_toml_file(&path)
             .and_then(|s| s.resolve())
             .unwrap_err()
@@ -355,7 +367,7 @@ fn bad_gain_and_noise_fields_are_refused_by_name() {
     let e = refused(["", "", "", "sigma = \"manual\"", "", ""], "");
     assert!(e.contains("sigma") && e.contains("\"auto\""), "{e}");
     // One beat, σ measured from the beats: refused naming the recording's sigma.
-    let path = exam_job(dir.path(), &ps, [1.0; 6], [""; 6], None, "");
+    let path = exam_job(steady_run, dir.path(), &ps, [1.0; 6], [""; 6], None, "");
     let text = std::fs::read_to_string(dir.path().join("r0.csv")).unwrap();
     let one_beat: Vec<&str> = text.lines().take(60).collect();
     write(dir.path(), "r0.csv", &(one_beat.join("\n") + "\n"));

@@ -144,7 +144,8 @@ fn a_150_bpm_patient_is_fitted_at_its_own_rate() {
     let job = spec(Some(150.0), None)
         .resolve_with(Some(&text), None)
         .unwrap();
-    assert_eq!(job.objective.targets.samples, 1000);
+    // 0.4 s in steps of the periodic solver's 2.5e-4 s.
+    assert_eq!(job.objective.targets.samples, 1600);
     let ev = LocalEvaluator::new(job.objective.clone(), job.sim, 2);
     let runs = run_study(&job, &ev, &|_| {});
     let posts = posterior::of_runs(&job, &runs, 2);
@@ -164,7 +165,7 @@ fn a_150_bpm_patient_is_fitted_at_its_own_rate() {
     };
     let v: serde_json::Value = serde_json::from_str(&results_json(&study)).unwrap();
     assert_eq!(v["heart_rate_bpm"].as_f64().unwrap(), 150.0);
-    assert_eq!(v["job"]["heart_rate"]["steps_per_cycle"], 1000);
+    assert_eq!(v["job"]["heart_rate"]["steps_per_cycle"], 1600);
 
     // The same noisy cycle as a CSV of two beats, fitted without the heart rate: its last
     // 0.43 s are taken as the cycle.
@@ -188,7 +189,7 @@ fn a_150_bpm_patient_is_fitted_at_its_own_rate() {
     let wrong = spec(None, Some(csv.to_str().unwrap()))
         .resolve_with(Some(&text), None)
         .unwrap();
-    assert_eq!(wrong.objective.targets.samples, 1075);
+    assert_eq!(wrong.objective.targets.samples, 1720); // 0.43 s in steps of 2.5e-4 s
     let ev = LocalEvaluator::new(wrong.objective.clone(), wrong.sim, 2);
     let runs = run_study(&wrong, &ev, &|_| {});
     let posts = posterior::of_runs(&wrong, &runs, 2);
@@ -206,5 +207,5 @@ fn the_job_names_a_bad_heart_rate() {
     let e = spec(Some(20.0), None).resolve().unwrap_err();
     assert_eq!(e.field, "heart_rate");
     let job = spec(Some(150.0), None).resolve().unwrap();
-    assert_eq!(job.sim.steps_per_cycle().unwrap(), 1000);
+    assert_eq!(job.sim.steps_per_cycle().unwrap(), 1600);
 }

@@ -173,7 +173,7 @@ fn a_search_that_cannot_converge_is_reported_not_returned() {
     let e = Simulator::new(capped).unwrap().run(&ps).unwrap_err();
     let o = e.no_orbit.expect("reported as no orbit");
     assert_eq!(o.cycles, 3);
-    assert_eq!(e.step, 3 * 860);
+    assert_eq!(e.step, 3 * 1720);
     assert!(e.value > 1e-6 && e.value.is_finite(), "{e}");
     let msg = e.to_string();
     assert!(msg.contains("no periodic orbit in 3 cycles"), "{msg}");
@@ -187,7 +187,7 @@ fn a_search_that_cannot_converge_is_reported_not_returned() {
     assert_eq!(e.no_orbit.unwrap().cycles, 60, "{e}");
     // A set that makes the step blow up is a divergence, not a missing orbit.
     let mut wild = ps;
-    wild.set(p::C_AA, 1e-5).unwrap();
+    wild.set(p::C_AA, 1e-6).unwrap();
     let e = Simulator::new(periodic(1e-6))
         .unwrap()
         .run(&wild)
@@ -258,7 +258,7 @@ fn sets() -> Vec<ParameterSet> {
                 ps.set(i, ps.get(i) * f).unwrap();
             }
             if k == 5 {
-                ps.set(p::C_AA, 1e-5).unwrap(); // diverges
+                ps.set(p::C_AA, 1e-6).unwrap(); // diverges
             }
             if k == 9 {
                 ps.set(p::C_aL, ps.get(p::C_aL) * 0.3).unwrap();
@@ -453,14 +453,25 @@ fn a_job_takes_the_solver_and_refuses_bad_settings_naming_the_field() {
         assert_eq!(e.field, field, "{e}");
         assert!(e.to_string().contains(field), "{e}");
     }
-    // The paper's scheme is the default, and its job serialises without the new fields.
-    let paper = base.resolve().unwrap();
-    assert_eq!(paper.sim, SimConfig::default());
+    // The periodic solver is the default, and its job serialises without the new fields.
+    let default = base.resolve().unwrap();
+    assert_eq!(default.sim, periodic(1e-6));
     let text = toml::to_string(&base).unwrap();
     assert!(
         !text.contains("solver") && !text.contains("periodic"),
         "{text}"
     );
+    // The paper's scheme is named, and it is the run settings' default (what jobs stored
+    // before the solver existed decode to).
+    let paper = JobSpec {
+        solver: "paper".into(),
+        ..base.clone()
+    };
+    assert_eq!(paper.resolve().unwrap().sim, SimConfig::default());
+    let text = toml::to_string(&paper).unwrap();
+    assert!(text.contains("solver = \"paper\""), "{text}");
+    let back: JobSpec = toml::from_str(&text).unwrap();
+    assert_eq!(back.resolve().unwrap().sim, SimConfig::default());
     // From a job file.
     let dir = tempfile::tempdir().unwrap();
     let path = dir.path().join("job.toml");
@@ -475,17 +486,17 @@ fn a_job_takes_the_solver_and_refuses_bad_settings_naming_the_field() {
         max_cycles: 50,
     });
     assert_eq!(job.sim, want);
-    assert_eq!((job.sim.integrator, job.sim.dt), (Integrator::Rk4, 5e-4));
+    assert_eq!((job.sim.integrator, job.sim.dt), (Integrator::Rk4, 2.5e-4));
     // The targets are the periodic solver's: the truth fits them exactly.
     let truth = job.truth.unwrap_or_else(ParameterSet::reference);
     let run = Simulator::new(job.sim).unwrap().run(&truth).unwrap();
     assert!(job.objective.residuals(&run).iter().all(|&r| r == 0.0));
     // A step of its own.
     let fine = JobSpec {
-        dt: 2.5e-4,
+        dt: 1.25e-4,
         ..with("periodic", 1e-6, 200)
     };
-    assert_eq!(fine.resolve().unwrap().sim.dt, 2.5e-4);
+    assert_eq!(fine.resolve().unwrap().sim.dt, 1.25e-4);
 }
 
 /// The numerical error at an estimate (report.md's "Numerical error at the estimate",
@@ -503,7 +514,7 @@ fn the_numerical_error_at_the_estimate_is_stated_and_warned_about() {
     let n = at_estimate(&periodic(1e-6), &ps, &observed, &sigma).unwrap();
     assert_eq!(
         (n.solver, n.integrator, n.steps_per_cycle),
-        ("periodic", "rk4", 860)
+        ("periodic", "rk4", 1720)
     );
     assert_eq!(n.refinements.len(), 2);
     let half = n.refinements[0].worst().unwrap();
@@ -514,7 +525,7 @@ fn the_numerical_error_at_the_estimate_is_stated_and_warned_about() {
     assert!(n.refinements[1].cycles_to_orbit.unwrap() > n.cycles_to_orbit.unwrap());
     assert!(n.warnings().is_empty(), "{:?}", n.warnings());
     assert!(
-        n.section().contains("| half step (Δt = 2.5e-4 s) |"),
+        n.section().contains("| half step (Δt = 1.25e-4 s) |"),
         "{}",
         n.section()
     );

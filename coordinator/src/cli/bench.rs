@@ -18,9 +18,9 @@ pub struct Args {
     /// Prints one JSON object instead of text.
     #[arg(long)]
     json: bool,
-    /// `paper` (20 cycles of Euler from the fixed initial state) or `periodic` (the
-    /// periodic orbit at the solver's own scheme and default tolerance).
-    #[arg(long, value_enum, default_value_t = super::simulate::SolverArg::Paper)]
+    /// `periodic` (the periodic orbit at the solver's own scheme and default tolerance) or
+    /// `paper` (20 cycles of Euler from the fixed initial state).
+    #[arg(long, value_enum, default_value_t = super::simulate::SolverArg::Periodic)]
     solver: super::simulate::SolverArg,
 }
 

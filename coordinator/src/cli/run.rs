@@ -51,7 +51,8 @@ pub struct JobArgs {
     /// The patient's heart rate, bpm (default: the paper's 0.43 s cycle).
     #[arg(long, value_name = "BPM")]
     pub heart_rate: Option<f64>,
-    /// paper (the paper's scheme) or periodic (the periodic orbit); docs/MODEL.md "Solvers".
+    /// periodic (the periodic orbit, the default) or paper (the paper's scheme);
+    /// docs/MODEL.md "Solvers".
     #[arg(long, value_name = "paper|periodic")]
     pub solver: Option<String>,
     /// PSI forward runs per guess.

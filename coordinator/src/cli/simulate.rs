@@ -15,9 +15,9 @@ pub struct Args {
     /// Overrides one parameter, e.g. `--set R_PLAC=3.0`; may be repeated.
     #[arg(long = "set", value_name = "NAME=VALUE")]
     set: Vec<String>,
-    /// `paper` (the paper's scheme: `--cycles` cycles from the fixed initial state, the
-    /// last recorded) or `periodic` (the periodic orbit, docs/MODEL.md "Solvers").
-    #[arg(long, value_enum, default_value_t = SolverArg::Paper)]
+    /// `periodic` (the periodic orbit, docs/MODEL.md "Solvers") or `paper` (the paper's
+    /// scheme: `--cycles` cycles from the fixed initial state, the last recorded).
+    #[arg(long, value_enum, default_value_t = SolverArg::Periodic)]
     solver: SolverArg,
     /// Periodic solver: the largest change of any state over the orbit's cycle, as a
     /// fraction of the state's range.
@@ -26,9 +26,9 @@ pub struct Args {
     /// Periodic solver: the cap on the cycles of the search.
     #[arg(long, value_name = "N", default_value_t = model::DEFAULT_ORBIT_MAX_CYCLES)]
     orbit_max_cycles: u32,
-    /// Cardiac cycles to simulate (the last one is recorded); paper solver only.
-    #[arg(long, default_value_t = model::DEFAULT_CYCLES)]
-    cycles: u32,
+    /// Cardiac cycles to simulate (the last one is recorded; default 20); paper solver only.
+    #[arg(long)]
+    cycles: Option<u32>,
     /// Time step, s (must divide the 0.43 s cycle unless a heart rate is given). Default:
     /// 4e-4 for `paper`, the periodic solver's own step for `periodic`.
     #[arg(long)]
@@ -85,8 +85,14 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             max_cycles: a.orbit_max_cycles,
         }),
     };
+    if a.solver == SolverArg::Periodic && a.cycles.is_some() {
+        bail!(
+            "--cycles is the paper solver's: the periodic solver runs until the orbit is found \
+             (--orbit-tolerance, --orbit-max-cycles); add --solver paper for a run of --cycles cycles"
+        );
+    }
     let config = SimConfig {
-        cycles: a.cycles,
+        cycles: a.cycles.unwrap_or(model::DEFAULT_CYCLES),
         dt: a.dt.unwrap_or(base.dt),
         integrator: match a.integrator {
             None => base.integrator,
@@ -122,7 +128,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     let title = match tracings.cycles_to_orbit {
         None => format!(
             "fetalfarm forward run: {} cycles of {} s ({:.1} bpm), dt = {} s, {:?}{}",
-            a.cycles,
+            config.cycles,
             timing.t_c,
             timing.bpm(),
             config.dt,

@@ -212,6 +212,11 @@ impl Integrator {
     }
 }
 
+/// A job's solver when it names none: the periodic orbit (docs/MODEL.md, "Solvers"). The
+/// run settings' own default, [`SimConfig::default`], stays the paper's scheme, so that run
+/// settings stored or sent before the solver existed keep their meaning.
+pub const DEFAULT_SOLVER: &str = "periodic";
+
 /// What a run's answer is (docs/MODEL.md, "Solvers").
 #[derive(Debug, Clone, Copy, PartialEq, Default, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "lowercase")]
@@ -238,9 +243,10 @@ impl Solver {
         matches!(self, Self::Paper)
     }
 
-    /// Whether a job file's `solver` is the default, `paper` (left out when serialised).
-    pub fn is_paper_name(name: &String) -> bool {
-        name == "paper"
+    /// Whether a job file's `solver` is the default, [`DEFAULT_SOLVER`] (left out when
+    /// serialised).
+    pub fn is_default_name(name: &String) -> bool {
+        name == DEFAULT_SOLVER
     }
 
     /// The periodic solver's settings, if this is it.

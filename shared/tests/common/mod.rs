@@ -55,3 +55,54 @@ pub fn long_run(ps: &ParameterSet, hr: f64) -> Tracings {
 pub fn times(run: &Tracings) -> Vec<f64> {
     (0..run.samples).map(|k| run.time(k)).collect()
 }
+
+/// A long stretch of the fetus in steady state: the periodic orbit of `ps` at `hr` bpm, at a
+/// quarter of the periodic solver's step (RK4, converged to 10⁻¹⁰), repeated over 21 cycles.
+/// Recordings taken from it are what a scanner sees of a fetus beating for months: the
+/// continuous model's cycle, not any scheme's transient.
+pub struct SteadyRun {
+    /// The sample times, s.
+    pub t: Vec<f64>,
+    series: Vec<Vec<f64>>,
+}
+
+impl SteadyRun {
+    /// The samples of tracing `i`.
+    pub fn series(&self, i: usize) -> &[f64] {
+        &self.series[i]
+    }
+}
+
+pub fn steady_run(ps: &ParameterSet, hr: f64) -> SteadyRun {
+    use fetalfarm_shared::{NUM_TRACINGS, Periodic, Simulator};
+    let config = SimConfig {
+        dt: model::PERIODIC_DT / 4.0,
+        integrator: model::PERIODIC_INTEGRATOR,
+        heart_rate: Some(hr),
+        ..SimConfig::periodic(Periodic {
+            tolerance: 1e-10,
+            max_cycles: 2000,
+        })
+    };
+    let orbit = Simulator::new(config).unwrap().run(ps).unwrap();
+    let n = orbit.samples_per_cycle;
+    let cycles = 21;
+    SteadyRun {
+        t: (0..cycles * n).map(|k| k as f64 * config.dt).collect(),
+        series: (0..NUM_TRACINGS)
+            .map(|i| orbit.last_cycle(i).repeat(cycles))
+            .collect(),
+    }
+}
+
+/// [`long_run`] (the paper's scheme from the fixed initial state) as a [`SteadyRun`]'s
+/// stretch: recordings for a fit under `solver = "paper"`, whose model it is exactly.
+pub fn paper_run(ps: &ParameterSet, hr: f64) -> SteadyRun {
+    let run = long_run(ps, hr);
+    SteadyRun {
+        t: times(&run),
+        series: (0..fetalfarm_shared::NUM_TRACINGS)
+            .map(|i| run.series(i).to_vec())
+            .collect(),
+    }
+}

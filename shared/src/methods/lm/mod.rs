@@ -937,6 +937,9 @@ mod tests {
     }
 
     /// A case-B job with a few free parameters; its guesses start 30–40 % off.
+    /// A case-B job on the paper's scheme: these tests are of LM's own steps, and were
+    /// measured on it (the periodic solver's fits are tested in tests/steady.rs and
+    /// tests/orbit.rs).
     fn job(free: &[&str], scheme: JacobianScheme, iterations: usize) -> Job {
         let mut s = JobSpec {
             case: Some("B".into()),
@@ -944,6 +947,7 @@ mod tests {
             guesses: 2,
             seed: 5,
             free: Some(free.iter().map(|s| s.to_string()).collect()),
+            solver: "paper".into(),
             ..JobSpec::default()
         };
         s.lm.jacobian = scheme;

@@ -23,9 +23,12 @@ pub const DEFAULT_ORBIT_MAX_CYCLES: u32 = 200;
 /// `examples/orbit_convergence.rs`): Heun, whose order the valves' closing cuts to about
 /// one, needs a step 8 times finer for the same error.
 pub const PERIODIC_INTEGRATOR: Integrator = Integrator::Rk4;
-/// The periodic solver's step, s (0.43 s in 860 steps): the coarsest studied whose
-/// tracings are within 0.2% of their range of the Δt → 0 limit (0.13% at worst).
-pub const PERIODIC_DT: f64 = 5e-4;
+/// The periodic solver's step, s (0.43 s in 1 720 steps): at 860 steps patients away from
+/// the reference were up to 1.4% of range off the Δt → 0 limit and noise-free fits of
+/// fine-step data 0.2–1.5% off on the key parameters; at 1 720 the tracings are within
+/// 0.05% (a valve's closing 0.5% at worst) and the fits within 0.05–0.44% (docs/MODEL.md,
+/// "Convergence study").
+pub const PERIODIC_DT: f64 = 2.5e-4;
 
 /// Past iterates Anderson's least squares combines (the newest and this many before it):
 /// 10 takes the reference fetus to 10⁻⁶ in 15 cycles, 6 in 20, 3 in 24 (20 is no better).
