@@ -20,24 +20,27 @@ DEFAULT_DT: float
 
 def simulate(
     params: Params = None,
-    cycles: int = 20,
-    dt: float = 4e-4,
+    cycles: Optional[int] = None,
+    dt: Optional[float] = None,
     *,
-    integrator: Literal["euler", "heun"] = "euler",
+    solver: Literal["periodic", "paper"] = "periodic",
+    integrator: Optional[Literal["euler", "heun", "rk4"]] = None,
     all_cycles: bool = False,
     heart_rate: Optional[float] = None,
     **overrides: float,
 ) -> Tracings:
     """One forward run: ``t`` and the 59 tracings as float64 arrays (bit-identical to
-    ``fetalfarm simulate``'s CSV). ``heart_rate`` (bpm) runs the model at the period
+    ``fetalfarm simulate``'s CSV). ``solver="periodic"`` (default): the periodic orbit;
+    ``"paper"``: ``cycles`` (20) cycles of ``integrator`` (euler) at ``dt`` (4e-4). ``heart_rate`` (bpm) runs the model at the period
     60/heart_rate with the activation timings scaled. Releases the GIL."""
 
 def simulate_batch(
     params_list: Sequence[Params],
-    cycles: int = 20,
-    dt: float = 4e-4,
+    cycles: Optional[int] = None,
+    dt: Optional[float] = None,
     *,
-    integrator: Literal["euler", "heun"] = "euler",
+    solver: Literal["periodic", "paper"] = "periodic",
+    integrator: Optional[Literal["euler", "heun", "rk4"]] = None,
     all_cycles: bool = False,
     heart_rate: Optional[float] = None,
     threads: Optional[int] = None,

@@ -78,10 +78,14 @@ pub fn diverged(py: Python<'_>, d: &Diverged, context: &str) -> PyErr {
     let e = raise(
         py,
         "DivergedError",
-        format!(
-            "{context}{d}; the parameter set is too far from a physiological one for the \
-             explicit step (try a smaller dt)"
-        ),
+        if d.no_orbit.is_some() {
+            format!("{context}{d}")
+        } else {
+            format!(
+                "{context}{d}; the parameter set is too far from a physiological one for the \
+                 explicit step (try a smaller dt)"
+            )
+        },
         Some(d.variable),
     );
     let v = e.value(py);

@@ -5,46 +5,55 @@ use fetalfarm_shared::model::params::{KEY_PARAMS, UNITS};
 use fetalfarm_shared::model::tracings::TRACING_UNITS;
 use fetalfarm_shared::model::{DEFAULT_CYCLES, DEFAULT_DT};
 use fetalfarm_shared::{
-    Integrator, PARAM_NAMES, ParameterSet, Record, SimConfig, Simulator, TRACING_NAMES,
+    Integrator, PARAM_NAMES, ParameterSet, Periodic, Record, SimConfig, Simulator, TRACING_NAMES,
 };
 use pyo3::prelude::*;
 use pyo3::types::{PyDict, PyList, PyTuple};
 
 use crate::{convert, errors};
 
-/// The run settings, checked, naming the field at fault.
+/// The run settings, checked, naming the field at fault: `solver` `"periodic"` (the
+/// default, the periodic orbit at its own scheme, `cycles` not taken) or `"paper"` (`cycles`
+/// cycles from the fixed initial state); `dt` and `integrator` default to the solver's.
+#[allow(clippy::too_many_arguments)]
 fn simulator(
     py: Python<'_>,
-    cycles: i64,
-    dt: f64,
-    integrator: &str,
+    solver: &str,
+    cycles: Option<i64>,
+    dt: Option<f64>,
+    integrator: Option<&str>,
     all_cycles: bool,
     heart_rate: Option<f64>,
 ) -> PyResult<Simulator> {
-    let cycles = u32::try_from(cycles).map_err(|_| {
-        errors::raise(
-            py,
-            "ConfigError",
-            format!("cycles must be at least 1, got {cycles}"),
-            Some("cycles"),
-        )
-    })?;
-    let integrator = match integrator.to_ascii_lowercase().as_str() {
-        "euler" => Integrator::Euler,
-        "heun" => Integrator::Heun,
-        "rk4" => Integrator::Rk4,
-        other => {
-            return Err(errors::raise(
-                py,
-                "ConfigError",
+    let config_error =
+        |msg: String, field: &str| errors::raise(py, "ConfigError", msg, Some(field));
+    let base = SimConfig::for_solver(solver, Periodic::default(), dt.unwrap_or(DEFAULT_DT))
+        .map_err(|(field, msg)| config_error(msg, field))?;
+    if !base.solver.is_paper() && cycles.is_some() {
+        return Err(config_error(
+            "cycles is the paper solver's: the periodic solver runs until the orbit is found; \
+             pass solver=\"paper\" for a run of `cycles` cycles"
+                .into(),
+            "cycles",
+        ));
+    }
+    let cycles = cycles.unwrap_or(DEFAULT_CYCLES as i64);
+    let cycles = u32::try_from(cycles)
+        .map_err(|_| config_error(format!("cycles must be at least 1, got {cycles}"), "cycles"))?;
+    let integrator = match integrator.map(str::to_ascii_lowercase).as_deref() {
+        None => base.integrator,
+        Some("euler") => Integrator::Euler,
+        Some("heun") => Integrator::Heun,
+        Some("rk4") => Integrator::Rk4,
+        Some(other) => {
+            return Err(config_error(
                 format!("unknown integrator `{other}` (expected euler, heun or rk4)"),
-                Some("integrator"),
+                "integrator",
             ));
         }
     };
     let config = SimConfig {
         cycles,
-        dt,
         integrator,
         record: if all_cycles {
             Record::AllCycles
@@ -52,7 +61,7 @@ fn simulator(
             Record::LastCycle
         },
         heart_rate,
-        ..SimConfig::default()
+        ..base
     };
     Simulator::new(config).map_err(|e| errors::config(py, &e))
 }
@@ -64,29 +73,33 @@ fn simulator(
 /// file (TOML, as for `fetalfarm simulate --params`); keyword arguments named after
 /// parameters override single values, e.g. `simulate(R_PLAC=6.8)`.
 ///
-/// Returns a dict of float64 numpy arrays: `t` (s since the start of the run) and the 59
-/// tracings of `TRACINGS`, sampled every `dt` over the last cycle (every cycle with
-/// `all_cycles=True`). `heart_rate` (bpm) runs the model at the period 60/heart_rate in
+/// `solver="periodic"` (the default, as for jobs and `fetalfarm simulate`) gives the
+/// periodic orbit at the solver's own step and integrator; `solver="paper"` the paper's run,
+/// `cycles` (default 20) cycles of `integrator` (default euler) at `dt` (default 4e-4) from
+/// the fixed initial state. Returns a dict of float64 numpy arrays: `t` (s since the start of
+/// the run) and the 59 tracings of `TRACINGS`, sampled every `dt` over the last cycle (every
+/// cycle with `all_cycles=True`, paper solver only). `heart_rate` (bpm) runs the model at the period 60/heart_rate in
 /// whole steps of `dt`, with the activation timings scaled to it (docs/MODEL.md, "Heart
 /// rate"); None keeps the model's own 0.43 s. The numbers are bit-identical to `fetalfarm
 /// simulate`'s CSV (with `--heart-rate`). The run releases the GIL. Raises
 /// `ParameterError`, `ConfigError` (naming the field) or `DivergedError` (naming the variable
 /// that left its bounds).
 #[pyfunction]
-#[pyo3(signature = (params=None, cycles=DEFAULT_CYCLES as i64, dt=DEFAULT_DT, *, integrator="euler", all_cycles=false, heart_rate=None, **overrides))]
+#[pyo3(signature = (params=None, cycles=None, dt=None, *, solver="periodic", integrator=None, all_cycles=false, heart_rate=None, **overrides))]
 #[allow(clippy::too_many_arguments)]
 fn simulate<'py>(
     py: Python<'py>,
     params: Option<&Bound<'py, PyAny>>,
-    cycles: i64,
-    dt: f64,
-    integrator: &str,
+    cycles: Option<i64>,
+    dt: Option<f64>,
+    solver: &str,
+    integrator: Option<&str>,
     all_cycles: bool,
     heart_rate: Option<f64>,
     overrides: Option<&Bound<'py, PyDict>>,
 ) -> PyResult<Bound<'py, PyDict>> {
     let p = convert::params(py, params, overrides, "")?;
-    let sim = simulator(py, cycles, dt, integrator, all_cycles, heart_rate)?;
+    let sim = simulator(py, solver, cycles, dt, integrator, all_cycles, heart_rate)?;
     let t = py
         .detach(|| sim.run(&p))
         .map_err(|d| errors::diverged(py, &d, ""))?;
@@ -101,14 +114,15 @@ fn simulate<'py>(
 /// bit-identical to `simulate` of its item. A run that diverges raises `DivergedError`
 /// naming its index, or gives None in its place with `errors="none"`.
 #[pyfunction]
-#[pyo3(signature = (params_list, cycles=DEFAULT_CYCLES as i64, dt=DEFAULT_DT, *, integrator="euler", all_cycles=false, heart_rate=None, threads=None, errors="raise"))]
+#[pyo3(signature = (params_list, cycles=None, dt=None, *, solver="periodic", integrator=None, all_cycles=false, heart_rate=None, threads=None, errors="raise"))]
 #[allow(clippy::too_many_arguments)]
 fn simulate_batch<'py>(
     py: Python<'py>,
     params_list: &Bound<'py, PyAny>,
-    cycles: i64,
-    dt: f64,
-    integrator: &str,
+    cycles: Option<i64>,
+    dt: Option<f64>,
+    solver: &str,
+    integrator: Option<&str>,
     all_cycles: bool,
     heart_rate: Option<f64>,
     threads: Option<usize>,
@@ -143,7 +157,7 @@ fn simulate_batch<'py>(
             &format!("params[{i}]"),
         )?);
     }
-    let sim = simulator(py, cycles, dt, integrator, all_cycles, heart_rate)?;
+    let sim = simulator(py, solver, cycles, dt, integrator, all_cycles, heart_rate)?;
     let threads = threads.unwrap_or_else(LocalEvaluator::default_threads);
     let runs = py.detach(|| map_runs(&sim, &sets, threads, &|t| t.clone()));
     let out = PyList::empty(py);

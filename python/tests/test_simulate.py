@@ -40,9 +40,14 @@ def assert_bitwise(py: dict, cli: dict) -> None:
 
 
 def test_reference_matches_cli_bit_for_bit(fetalfarm_bin, tmp_path):
+    # The default, the periodic orbit: one cycle of the periodic solver's 2.5e-4 s steps.
     py = ff.simulate()
-    assert len(py["t"]) == round(0.43 / 4e-4)
+    assert len(py["t"]) == round(0.43 / 2.5e-4)
     assert_bitwise(py, cli_csv(fetalfarm_bin, tmp_path))
+    # The paper's run: its 20th cycle of 4e-4 s steps.
+    paper = ff.simulate(solver="paper")
+    assert len(paper["t"]) == round(0.43 / 4e-4)
+    assert_bitwise(paper, cli_csv(fetalfarm_bin, tmp_path, "--solver", "paper"))
 
 
 def test_growth_restricted_fetus_matches_cli_bit_for_bit(fetalfarm_bin, tmp_path):
@@ -55,9 +60,11 @@ def test_parameter_file_all_cycles_and_heun_match_cli(fetalfarm_bin, tmp_path):
     patient = random_fetus(7)
     path = tmp_path / "patient.toml"
     path.write_text("[parameters]\n" + "".join(f"{k} = {v!r}\n" for k, v in patient.items()))
-    py = ff.simulate(str(path), cycles=3, dt=2e-4, integrator="heun", all_cycles=True, K_DV=0.002)
+    py = ff.simulate(str(path), cycles=3, dt=2e-4, solver="paper", integrator="heun",
+                     all_cycles=True, K_DV=0.002)
     cli = cli_csv(
-        fetalfarm_bin, tmp_path, "--params", str(path), "--cycles", "3", "--dt", "2e-4",
+        fetalfarm_bin, tmp_path, "--solver", "paper", "--params", str(path), "--cycles", "3",
+        "--dt", "2e-4",
         "--integrator", "heun", "--all-cycles", "--set", "K_DV=0.002",
     )
     assert len(py["t"]) == 3 * round(0.43 / 2e-4)
@@ -65,7 +72,8 @@ def test_parameter_file_all_cycles_and_heun_match_cli(fetalfarm_bin, tmp_path):
     # The same run from a dict and from the 72 values in PARAMETERS order.
     values = [patient[n] for n in ff.PARAMETERS]
     for params in (patient, values, np.array(values)):
-        again = ff.simulate(params, cycles=3, dt=2e-4, integrator="heun", all_cycles=True, K_DV=0.002)
+        again = ff.simulate(params, cycles=3, dt=2e-4, solver="paper", integrator="heun",
+                            all_cycles=True, K_DV=0.002)
         assert_bitwise(again, cli)
 
 
@@ -73,16 +81,17 @@ def test_heart_rate_runs_at_its_period_and_matches_cli(fetalfarm_bin, tmp_path):
     patient = growth_restricted()
     sets = [f"--set={k}={v!r}" for k, v in patient.items()]
     py = ff.simulate(heart_rate=150, **patient)
-    # 0.4 s at 150 bpm: 1000 steps of 0.4 ms, against the model's own 1075 (0.43 s).
-    assert len(py["t"]) == 1000
-    assert len(ff.simulate(**patient)["t"]) == 1075
+    # 0.4 s at 150 bpm: 1600 steps of 0.25 ms, against the model's own 1720 (0.43 s).
+    assert len(py["t"]) == 1600
+    assert len(ff.simulate(**patient)["t"]) == 1720
     assert_bitwise(py, cli_csv(fetalfarm_bin, tmp_path, "--heart-rate", "150", *sets))
     # The batch runs at the same rate, bit for bit.
     (again,) = ff.simulate_batch([patient], heart_rate=150)
     assert_bitwise(again, py)
-    # 120 bpm: 0.5 s, 1250 steps.
+    # 120 bpm: 0.5 s, 2000 steps; the paper's 4e-4 s steps: 1250.
     slow = ff.simulate(heart_rate=120, **patient)
-    assert len(slow["t"]) == 1250
+    assert len(slow["t"]) == 2000
+    assert len(ff.simulate(heart_rate=120, solver="paper", **patient)["t"]) == 1250
 
 
 def test_batch_is_bit_identical_to_single_runs():
@@ -117,8 +126,12 @@ def test_names_and_reference():
         (lambda: ff.simulate([1.0] * 71), ff.ParameterError, "params"),
         (lambda: ff.simulate("/nonexistent/patient.toml"), ff.ParameterError, "params"),
         (lambda: ff.simulate(dt=3e-4), ff.ConfigError, "dt"),
-        (lambda: ff.simulate(cycles=0), ff.ConfigError, "cycles"),
-        (lambda: ff.simulate(cycles=-2), ff.ConfigError, "cycles"),
+        (lambda: ff.simulate(cycles=0, solver="paper"), ff.ConfigError, "cycles"),
+        (lambda: ff.simulate(cycles=-2, solver="paper"), ff.ConfigError, "cycles"),
+        # A cycle count is the paper solver's, and the default is the periodic one.
+        (lambda: ff.simulate(cycles=5), ff.ConfigError, "cycles"),
+        (lambda: ff.simulate(all_cycles=True), ff.ConfigError, "all_cycles"),
+        (lambda: ff.simulate(solver="steady"), ff.ConfigError, "solver"),
         (lambda: ff.simulate(integrator="rk45"), ff.ConfigError, "integrator"),
         (lambda: ff.simulate(heart_rate=300), ff.ConfigError, "heart_rate"),
         (lambda: ff.simulate_batch([None], heart_rate=float("nan")), ff.ConfigError, "heart_rate"),
