@@ -936,9 +936,8 @@ mod tests {
         assert!(smoothed_slope(&q, 0.1).abs() < 1e-12);
     }
 
-    /// A case-B job with a few free parameters; its guesses start 30–40 % off.
-    /// A case-B job on the paper's scheme: these tests are of LM's own steps, and were
-    /// measured on it (the periodic solver's fits are tested in tests/steady.rs and
+    /// A case-B job with a few free parameters; its guesses start 30–40 % off. It runs on the
+    /// paper's scheme: these tests are of LM's own steps, and were measured on it (the periodic solver's fits are tested in tests/steady.rs and
     /// tests/orbit.rs).
     fn job(free: &[&str], scheme: JacobianScheme, iterations: usize) -> Job {
         let mut s = JobSpec {
